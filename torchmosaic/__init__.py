@@ -1,0 +1,3 @@
+"""torchmosaic: learn a modular (MOSAIC) manipulation strategy from human demonstrations."""
+
+__version__ = "0.1.0"
