@@ -1,0 +1,30 @@
+# Robot evaluation (paper sec. 4.4, Algorithm 2); schema: torchmosaic.robot.config.RobotConfig
+evaluate: true
+model_path: null          # a full MJCF (e.g. local mujoco_menagerie kuka_iiwa_14/iiwa14.xml)
+cap: c3
+physics_dt: 0.002         # 500 Hz physics
+control_rate_hz: 100.0    # controller, mixer and Jacobian rate
+cycles: 4
+max_cycles: 12
+cycle_angle: null         # null: the demonstrated mean from the checkpoint
+angle_noise: 0.002        # rad, wrist-joint reading
+torque_noise: 0.0005      # N·m
+friction_randomization: 0.15
+grasp_offset_std: 0.001   # m
+max_grip: 300.0           # N, total squeeze
+max_cap_torque: 5.0       # N·m
+min_grip: 5.0
+joint_stiffness: 400.0
+joint_damping: 40.0
+wrist_margin: 0.15
+turn_timeout: 4.0
+episode_timeout: 60.0
+ramp_rate: 3.0
+ramp_grip_ratio: 110.0
+ramp_max_torque: 2.0
+controllers: [mosaic, single, hard_switch, ramp]
+workers: 0                # 0: one process per core
+render: false
+render_fps: 30
+trace_episodes: 1
+progress: true

@@ -1,0 +1,9 @@
+"""The MuJoCo robot loop (paper sec. 4.4): scene, kinematics, Algorithm 2, episodes.
+
+Importing this package does not import MuJoCo; the submodules ``scene``, ``kinematics``,
+``controller`` and ``episodes`` do.
+"""
+
+from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
+
+__all__ = ["RobotConfig", "robot_config_from_dict"]

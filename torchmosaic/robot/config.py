@@ -1,0 +1,192 @@
+"""Schema of the ``robot`` config group: a plain dataclass, no MuJoCo import.
+
+``torchmosaic.config`` registers :class:`RobotConfig` with Hydra's ConfigStore; the robot code
+takes it (or a mapping with the same keys) as plain arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+__all__ = ["RobotConfig", "robot_config_from_dict"]
+
+_CONTROLLERS = ("mosaic", "single", "hard_switch", "ramp")
+
+
+@dataclass
+class RobotConfig:
+    """Settings of the MuJoCo robot evaluation (paper sec. 4.4, Algorithm 2).
+
+    Parameters
+    ----------
+    evaluate : bool
+        Whether the training app runs the robot evaluation at its end.
+    model_path : str or None
+        MJCF of the arm to load instead of the shipped ``assets/iiwa14.xml`` (e.g. a local
+        mujoco_menagerie ``kuka_iiwa_14/iiwa14.xml``). It must name its 7 hinge joints
+        ``joint1`` ... ``joint7`` and have an ``attachment_site`` on the last link.
+    cap : str
+        Cap size the robot opens (``"c1"`` ... ``"c4"``); the paper's robot used c3.
+    physics_dt : float
+        MuJoCo timestep (s): 0.001 (1 kHz) or 0.002 (500 Hz).
+    control_rate_hz : float
+        Controller rate (Hz); the mixer and the Jacobian run at this rate.
+    cycles : int
+        Turning-releasing cycles before LIFTCAP is first tried (Algorithm 2 uses 4).
+    max_cycles : int
+        Hard cap on cycles: more without the cap coming off ends the episode as a failure.
+    cycle_angle : float or None
+        Turning angle (rad) per cycle; ``None`` takes the demonstrated mean from the checkpoint.
+    angle_noise : float
+        Standard deviation (rad) of the wrist-joint angle reading the controller sees.
+    torque_noise : float
+        Standard deviation (N·m) of the torque reading.
+    friction_randomization : float
+        Relative half-width of the uniform randomization of the bottle's friction torques
+        per episode (0.15 = +-15 %).
+    grasp_offset_std : float
+        Standard deviation (m) of the grasp position offset from the cap axis per episode.
+    max_grip : float
+        Largest total squeeze (N) the hand may command; larger commands are clamped and
+        counted.
+    max_cap_torque : float
+        Largest cap torque (N·m) the controller may command; larger ones are clamped.
+    min_grip : float
+        Smallest squeeze (N) while turning (keeps the fingers in contact).
+    joint_stiffness : float
+        Joint impedance stiffness (N·m/rad) holding the grasp pose's other directions.
+    joint_damping : float
+        Joint impedance damping (N·m·s/rad).
+    wrist_margin : float
+        Stop turning this far (rad) before the wrist joint's limit.
+    turn_timeout : float
+        Longest TURNING phase (s).
+    episode_timeout : float
+        Longest episode in simulated time (s).
+    ramp_rate : float
+        Torque slope (N·m/s) of the fixed torque-ramp baseline.
+    ramp_grip_ratio : float
+        Grip force per cap torque (N per N·m) of the ramp baseline.
+    ramp_max_torque : float
+        Torque plateau (N·m) of the ramp baseline.
+    controllers : list of str
+        Which controllers to evaluate: any of mosaic, single, hard_switch, ramp.
+    workers : int
+        Processes for the episodes (0 = one per CPU core).
+    render : bool
+        Write an MP4 of the first episode of each controller (offscreen, ``MUJOCO_GL=egl``).
+    render_fps : int
+        Frames per second of the video.
+    trace_episodes : int
+        Episodes per controller whose traces go to TensorBoard and PNG.
+    progress : bool
+        Show progress bars.
+    """
+
+    evaluate: bool = True
+    model_path: str | None = None
+    cap: str = "c3"
+    physics_dt: float = 0.002
+    control_rate_hz: float = 100.0
+    cycles: int = 4
+    max_cycles: int = 12
+    cycle_angle: float | None = None
+    angle_noise: float = 0.002
+    torque_noise: float = 0.0005
+    friction_randomization: float = 0.15
+    grasp_offset_std: float = 0.001
+    max_grip: float = 300.0
+    max_cap_torque: float = 5.0
+    min_grip: float = 5.0
+    joint_stiffness: float = 400.0
+    joint_damping: float = 40.0
+    wrist_margin: float = 0.15
+    turn_timeout: float = 4.0
+    episode_timeout: float = 60.0
+    ramp_rate: float = 3.0
+    ramp_grip_ratio: float = 110.0
+    ramp_max_torque: float = 2.0
+    controllers: list[str] = field(default_factory=lambda: list(_CONTROLLERS))
+    workers: int = 0
+    render: bool = False
+    render_fps: int = 30
+    trace_episodes: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> RobotConfig:
+        """Check every field; raise ValueError naming the key, the value and the fix."""
+        def positive(key: str) -> None:
+            value = getattr(self, key)
+            if (isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not math.isfinite(value) or value <= 0):
+                raise ValueError(f"robot.{key} must be a positive number, got {value!r}")
+
+        def non_negative(key: str) -> None:
+            value = getattr(self, key)
+            if (isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not math.isfinite(value) or value < 0):
+                raise ValueError(f"robot.{key} must be a number >= 0, got {value!r}")
+
+        for key in ("physics_dt", "control_rate_hz", "max_grip", "max_cap_torque",
+                    "joint_stiffness", "turn_timeout", "episode_timeout", "ramp_rate",
+                    "ramp_grip_ratio", "ramp_max_torque"):
+            positive(key)
+        for key in ("angle_noise", "torque_noise", "grasp_offset_std", "min_grip",
+                    "joint_damping", "wrist_margin", "friction_randomization"):
+            non_negative(key)
+        if self.physics_dt > 0.005:
+            raise ValueError(f"robot.physics_dt must be <= 0.005 s (use 0.001 or 0.002), "
+                             f"got {self.physics_dt}")
+        steps = 1.0 / (self.control_rate_hz * self.physics_dt)
+        if abs(steps - round(steps)) > 1e-6 or round(steps) < 1:
+            raise ValueError(
+                f"robot.control_rate_hz ({self.control_rate_hz}) must divide the physics rate "
+                f"1/physics_dt ({1.0 / self.physics_dt:g} Hz) into a whole number of steps")
+        if self.friction_randomization >= 1.0:
+            raise ValueError(f"robot.friction_randomization must be < 1 (a relative half-width),"
+                             f" got {self.friction_randomization}")
+        for key in ("cycles", "max_cycles", "render_fps"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"robot.{key} must be an integer >= 1, got {value!r}")
+        if self.max_cycles < self.cycles:
+            raise ValueError(f"robot.max_cycles ({self.max_cycles}) must be >= robot.cycles "
+                             f"({self.cycles})")
+        for key in ("workers", "trace_episodes"):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"robot.{key} must be an integer >= 0, got {value!r}")
+        if self.cycle_angle is not None:
+            positive("cycle_angle")
+        if self.min_grip >= self.max_grip:
+            raise ValueError(f"robot.min_grip ({self.min_grip}) must be below robot.max_grip "
+                             f"({self.max_grip})")
+        if self.cap not in ("c1", "c2", "c3", "c4"):
+            raise ValueError(f"robot.cap must be one of c1, c2, c3, c4, got {self.cap!r}")
+        unknown = [c for c in self.controllers if c not in _CONTROLLERS]
+        if unknown or not self.controllers:
+            raise ValueError(f"robot.controllers has unknown or no entries {unknown}; "
+                             f"choose from {list(_CONTROLLERS)}")
+        if self.model_path is not None and not str(self.model_path).endswith(".xml"):
+            raise ValueError(f"robot.model_path must point to an MJCF .xml file, "
+                             f"got {self.model_path!r}")
+        return self
+
+
+def robot_config_from_dict(data) -> RobotConfig:
+    """Build a :class:`RobotConfig` from a mapping (or DictConfig), naming unknown keys."""
+    if isinstance(data, RobotConfig):
+        return data
+    data = dict(data)
+    known = {f.name for f in dataclasses.fields(RobotConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown robot config key(s) {unknown}; valid keys: {sorted(known)}")
+    if "controllers" in data:
+        data["controllers"] = list(data["controllers"])
+    return RobotConfig(**data)
