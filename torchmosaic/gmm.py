@@ -1,0 +1,1162 @@
+"""Gaussian mixture models: EM and gradient fitting, regression (GMR), model selection (BIC).
+
+The paper encodes every forward and inverse model as a full-covariance Gaussian mixture over
+the joint space of states and actions (sec. 3.2.3, eqs. 1-2) and reads predictions and motor
+commands out of it with Gaussian mixture regression (sec. 3.3.1, eqs. 5-12). The number of
+components is chosen by the Bayesian information criterion (Fig. 9).
+
+`GaussianMixture` stores its parameters as unconstrained ``raw_*`` tensors (mixing logits,
+means, lower-Cholesky factors whose diagonal is stored as a logarithm), so the same module is
+fitted by EM (`fit`, equal to scikit-learn from the same start) or by gradient descent
+(`fit_gradient`). Densities are computed in log space with triangular solves against the
+Cholesky factors.
+
+The EM loop below works on several independent mixtures at once (a batch of ``B`` models of
+at most ``K`` components each, unused components padded with ``-inf`` mixing logits). One
+model is ``B = 1``; `select_n_components` and ``n_init > 1`` use larger batches.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from torchmosaic.progress import bar
+
+__all__ = [
+    "GaussianMixture",
+    "GaussianMixtureRegression",
+    "ConditionalMixture",
+    "select_n_components",
+]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+_CHOLESKY_HINT = (
+    "The covariance matrix of a component is not positive definite (for instance a component "
+    "collapsed onto a few identical points). Increase reg_covar or use float64 (or reduce "
+    "n_components / rescale the data)."
+)
+
+
+# --------------------------------------------------------------------------------------------
+# input checks
+# --------------------------------------------------------------------------------------------
+
+
+def _as_tensor(x, dtype: torch.dtype, device: torch.device, name: str = "x") -> Tensor:
+    if isinstance(x, Tensor):
+        return x.to(device=device, dtype=dtype)
+    try:
+        return torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=dtype, device=device)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a tensor or array of numbers; got {type(x).__name__}"
+                         f" ({err}).") from err
+
+
+def _check_data(x: Tensor, n_features: int, name: str = "x") -> None:
+    """Raise ValueError for a wrong last dimension or non-finite rows of ``x`` (..., D)."""
+    if x.dim() < 1 or x.shape[-1] != n_features:
+        raise ValueError(
+            f"{name} has shape {tuple(x.shape)}, but the model has n_features={n_features}: "
+            f"the last dimension of {name} must be {n_features} (reshape the data, or build the "
+            f"model with n_features={x.shape[-1] if x.dim() else 1}).")
+    finite = torch.isfinite(x)
+    if not bool(finite.all()):
+        bad_rows = (~finite.reshape(-1, n_features).all(-1)).nonzero()[:, 0]
+        first = int(bad_rows[0])
+        index = np.unravel_index(first, tuple(x.shape[:-1])) if x.dim() > 1 else ()
+        raise ValueError(
+            f"{name} contains NaN or inf in {bad_rows.numel()} row(s); the first one is at index "
+            f"{tuple(int(i) for i in index)}. Remove or impute these rows before using the "
+            f"Gaussian mixture.")
+
+
+def _check_indices(in_idx, out_idx, n_features: int) -> tuple[list[int], list[int]]:
+    def as_list(idx, what):
+        if isinstance(idx, Tensor):
+            idx = idx.tolist()
+        if isinstance(idx, (int, np.integer)):
+            idx = [int(idx)]
+        idx = [int(i) for i in idx]
+        if not idx:
+            raise ValueError(f"{what} is empty: give at least one feature index.")
+        bad = [i for i in idx if not 0 <= i < n_features]
+        if bad:
+            raise ValueError(
+                f"{what} contains {bad}, out of range for n_features={n_features}: indices must "
+                f"be in 0..{n_features - 1} (negative indices are not accepted).")
+        if len(set(idx)) != len(idx):
+            raise ValueError(f"{what}={idx} repeats an index: list each feature once.")
+        return idx
+
+    ins, outs = as_list(in_idx, "in_idx"), as_list(out_idx, "out_idx")
+    overlap = sorted(set(ins) & set(outs))
+    if overlap:
+        raise ValueError(
+            f"in_idx={ins} and out_idx={outs} overlap in {overlap}: a feature is either an input "
+            f"(conditioned on) or an output (predicted), not both.")
+    return ins, outs
+
+
+def _cholesky(cov: Tensor) -> Tensor:
+    """Lower Cholesky factors of (..., D, D), with a helpful error when one fails."""
+    chol, info = torch.linalg.cholesky_ex(cov)
+    if bool((info != 0).any()):
+        bad = (info != 0).reshape(-1).nonzero()[:, 0].tolist()
+        raise ValueError(f"Cholesky decomposition failed for component(s) {bad[:10]}. "
+                         + _CHOLESKY_HINT)
+    return chol
+
+
+# --------------------------------------------------------------------------------------------
+# pure tensor functions
+# --------------------------------------------------------------------------------------------
+
+
+def component_log_prob(x: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+    """Log-density of every component at every point.
+
+    Parameters
+    ----------
+    x : Tensor, shape (..., D)
+    means : Tensor, shape (K, D)
+    scale_tril : Tensor, shape (K, D, D)
+        Lower Cholesky factors of the component covariances.
+
+    Returns
+    -------
+    Tensor, shape (..., K)
+        ``log N(x | mu_k, L_k L_k^T)``, by a batched triangular solve (no explicit inverse).
+    """
+    n_components, n_features = means.shape
+    batch_shape = x.shape[:-1]
+    flat = x.reshape(-1, n_features)
+    diff = (flat.unsqueeze(0) - means.unsqueeze(1)).transpose(1, 2)  # (K, D, M)
+    z = torch.linalg.solve_triangular(scale_tril, diff, upper=False)  # (K, D, M)
+    mahalanobis = z.square().sum(1)  # (K, M)
+    half_log_det = scale_tril.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (K,)
+    log_prob = -0.5 * (n_features * _LOG_2PI + mahalanobis) - half_log_det.unsqueeze(-1)
+    return log_prob.transpose(0, 1).reshape(*batch_shape, n_components)
+
+
+def mixture_log_prob(x: Tensor, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> Tensor:
+    """Log-density of the mixture, eq. 1, in log space.
+
+    Parameters
+    ----------
+    x : Tensor, shape (..., D)
+    log_weights : Tensor, shape (K,)
+    means : Tensor, shape (K, D)
+    scale_tril : Tensor, shape (K, D, D)
+
+    Returns
+    -------
+    Tensor, shape (...)
+    """
+    return torch.logsumexp(component_log_prob(x, means, scale_tril) + log_weights, dim=-1)  # eq. 1
+
+
+# --------------------------------------------------------------------------------------------
+# batched EM (no autograd)
+# --------------------------------------------------------------------------------------------
+
+
+class _EMState:
+    """Parameters of B mixtures of at most K components, in data coordinates shifted by
+    ``center``. ``valid`` (B, K) marks real (unpadded) components."""
+
+    def __init__(self, log_weights: Tensor, means: Tensor, covariances: Tensor, valid: Tensor):
+        self.log_weights = log_weights  # (B, K)
+        self.means = means  # (B, K, D)
+        self.covariances = covariances  # (B, K, D, D)
+        self.valid = valid  # (B, K)
+        self.refresh()
+
+    def refresh(self) -> None:
+        b, k, d = self.means.shape
+        cov = self.covariances.reshape(b * k, d, d)
+        chol = _cholesky(cov)
+        eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
+        inv_chol = torch.linalg.solve_triangular(chol, eye.expand(b * k, d, d), upper=False)
+        self.inv_chol = inv_chol  # (BK, D, D), L^-1
+        self.precisions = inv_chol.mT @ inv_chol  # (BK, D, D)
+        self.log_det_prec_chol = -chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (BK,)
+
+    def select(self, rows: Tensor) -> _EMState:
+        s = object.__new__(_EMState)
+        b, k, d = self.means.shape
+        s.log_weights = self.log_weights[rows]
+        s.means = self.means[rows]
+        s.covariances = self.covariances[rows]
+        s.valid = self.valid[rows]
+        s.inv_chol = self.inv_chol.view(b, k, d, d)[rows].reshape(-1, d, d)
+        s.precisions = self.precisions.view(b, k, d, d)[rows].reshape(-1, d, d)
+        s.log_det_prec_chol = self.log_det_prec_chol.view(b, k)[rows].reshape(-1)
+        return s
+
+
+def _estimate_log_prob(x: Tensor, xx: Tensor, state: _EMState) -> Tensor:
+    """Weighted component log-densities ``log w_k + log N(x_n | k)``, shape (N, B, K).
+
+    The Mahalanobis term is expanded as ``x'Px - 2x'P mu + mu'P mu``: two small GEMMs against
+    the precomputed outer products ``xx`` (N, D*D) instead of an (N, K, D) tensor. Components
+    for which that expansion would lose more than ~1e-9 (absolute) to cancellation are
+    recomputed from differences ``(x - mu_k)`` with the inverse Cholesky factor.
+    """
+    n, d = x.shape
+    b, k, _ = state.means.shape
+    mu = state.means.reshape(b * k, d)
+    prec = state.precisions
+    prec_mu = (prec @ mu.unsqueeze(-1)).squeeze(-1)  # (BK, D)
+    const = (state.log_weights.reshape(-1) + state.log_det_prec_chol
+             - 0.5 * (d * _LOG_2PI + (prec_mu * mu).sum(-1)))  # (BK,)
+    log_prob = torch.addmm(const, xx, prec.reshape(b * k, d * d).T, alpha=-0.5)
+    log_prob.addmm_(x, prec_mu.T)  # (N, BK)
+    # cancellation guard: |x| <~ |mu| + 5 sigma for the points this component explains
+    eps = torch.finfo(x.dtype).eps
+    sigma = state.covariances.reshape(b * k, d, d).diagonal(dim1=-2, dim2=-1).sqrt()
+    magnitude = mu.abs() + 5.0 * sigma  # (BK, D)
+    bound = ((magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1)))
+    risky = (bound * eps > 1e-9) & state.valid.reshape(-1)
+    if bool(risky.any()):
+        idx = risky.nonzero()[:, 0]
+        diff = x.unsqueeze(1) - mu[idx]  # (N, R, D)
+        z = torch.einsum("nrd,red->nre", diff, state.inv_chol[idx])
+        exact = (state.log_weights.reshape(-1)[idx] + state.log_det_prec_chol[idx]
+                 - 0.5 * (d * _LOG_2PI + z.square().sum(-1)))
+        log_prob[:, idx] = exact
+    return log_prob.view(n, b, k)
+
+
+def _normalize(log_prob: Tensor) -> tuple[Tensor, Tensor]:
+    """Return (log_norm (N, B), responsibilities (N, B, K)) from log_prob (N, B, K)."""
+    top = log_prob.amax(-1, keepdim=True)  # (N, B, 1)
+    resp = (log_prob - top).exp_()
+    total = resp.sum(-1, keepdim=True)
+    resp.div_(total)
+    log_norm = (top + total.log()).squeeze(-1)
+    return log_norm, resp
+
+
+def _m_step(x: Tensor, xx: Tensor, resp: Tensor, valid: Tensor, reg_covar: float,
+            sample_weight: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+    """scikit-learn's ``_estimate_gaussian_parameters`` for B mixtures.
+
+    Returns log_weights (B, K), means (B, K, D), covariances (B, K, D, D) with ``reg_covar``
+    added to the diagonal.
+    """
+    n, d = x.shape
+    _, b, k = resp.shape
+    if sample_weight is not None:
+        resp = resp * sample_weight.view(n, 1, 1)
+    flat = resp.reshape(n, b * k)
+    eps = torch.finfo(x.dtype).eps
+    nk = flat.sum(0) + 10 * eps  # (BK,)  as scikit-learn
+    means = (flat.T @ x) / nk.unsqueeze(-1)  # (BK, D)
+    second = (flat.T @ xx).view(b * k, d, d) / nk.view(-1, 1, 1)
+    cov = second - means.unsqueeze(-1) * means.unsqueeze(-2)  # (BK, D, D)
+    # cancellation guard: recompute from centred differences where mu^2 >> variance
+    var = cov.diagonal(dim1=-2, dim2=-1)
+    risky = ((means.square() * eps > 1e-10 * (var.clamp_min(0) + reg_covar)).any(-1)
+             & valid.reshape(-1))
+    if bool(risky.any()):
+        idx = risky.nonzero()[:, 0]
+        diff = x.unsqueeze(0) - means[idx].unsqueeze(1)  # (R, N, D)
+        weighted = diff * flat.T[idx].unsqueeze(-1)
+        cov[idx] = (weighted.mT @ diff) / nk[idx].view(-1, 1, 1)
+    cov.diagonal(dim1=-2, dim2=-1).add_(reg_covar)
+    nk = nk.view(b, k).masked_fill(~valid, 0.0)
+    log_weights = (nk / nk.sum(-1, keepdim=True)).log().masked_fill(~valid, -math.inf)
+    return log_weights, means.view(b, k, d), cov.view(b, k, d, d)
+
+
+def _weighted_mean_loglik(log_norm: Tensor, sample_weight: Tensor | None) -> Tensor:
+    """Mean log-likelihood per model, (B,), from log_norm (N, B)."""
+    if sample_weight is None:
+        return log_norm.mean(0)
+    return (sample_weight @ log_norm) / sample_weight.sum()
+
+
+def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol: float,
+            sample_weight: Tensor | None, progress: bool = False, desc: str = "EM") -> dict:
+    """EM for a batch of mixtures with scikit-learn's iteration and convergence semantics.
+
+    Each model stops on its own when its mean log-likelihood changes by less than ``tol``;
+    its parameters are then those after that iteration's M-step and its ``lower_bound`` the
+    log-likelihood computed in that iteration's E-step (as scikit-learn records them).
+    ``x`` must already be centred (the state is in the same coordinates).
+    """
+    b = state.means.shape[0]
+    n, d = x.shape
+    xx = (x.unsqueeze(-1) * x.unsqueeze(-2)).reshape(n, d * d)
+    out_lw = state.log_weights.clone()
+    out_mu = state.means.clone()
+    out_cov = state.covariances.clone()
+    lower_bound = torch.full((b,), -math.inf, dtype=x.dtype)
+    n_iter = torch.zeros(b, dtype=torch.long)
+    converged = torch.zeros(b, dtype=torch.bool)
+    history: list[list[float]] = [[] for _ in range(b)]
+    active = torch.arange(b)
+    prev = torch.full((b,), -math.inf, dtype=x.dtype, device=x.device)
+    pbar = bar(max_iter, enabled=progress, desc=desc)
+    try:
+        for it in range(1, max_iter + 1):
+            log_norm, resp = _normalize(_estimate_log_prob(x, xx, state))
+            lb = _weighted_mean_loglik(log_norm, sample_weight)  # (A,)
+            lw, mu, cov = _m_step(x, xx, resp, state.valid, reg_covar, sample_weight)
+            del resp, log_norm
+            state = _EMState(lw, mu, cov, state.valid)
+            change = lb - prev
+            prev = lb
+            lb_cpu = lb.cpu()
+            for j, m in enumerate(active.tolist()):
+                history[m].append(float(lb_cpu[j]))
+            done = (change.abs() < tol).cpu()
+            finish = done | (it == max_iter)
+            if bool(finish.any()):
+                rows = finish.nonzero()[:, 0]
+                models = active[rows]
+                dev_rows = rows.to(x.device)
+                out_lw[models.to(x.device)] = lw[dev_rows]
+                out_mu[models.to(x.device)] = mu[dev_rows]
+                out_cov[models.to(x.device)] = cov[dev_rows]
+                lower_bound[models] = lb_cpu[rows]
+                n_iter[models] = it
+                converged[models] = done[rows]
+                keep = (~finish).nonzero()[:, 0]
+                if keep.numel() == 0:
+                    break
+                active = active[keep]
+                keep_dev = keep.to(x.device)
+                state = state.select(keep_dev)
+                prev = prev[keep_dev]
+            pbar.update(1)
+            pbar.set_postfix(loglik=f"{float(lb_cpu.max()):.5g}", models=int(active.numel()))
+    finally:
+        pbar.close()
+    return {"log_weights": out_lw, "means": out_mu, "covariances": out_cov,
+            "lower_bound": lower_bound, "n_iter": n_iter, "converged": converged,
+            "history": history}
+
+
+# --------------------------------------------------------------------------------------------
+# initialisation (batched)
+# --------------------------------------------------------------------------------------------
+
+
+def _sq_dist(x: Tensor, x_sq: Tensor, centers: Tensor) -> Tensor:
+    """Squared distances (N, C) between x (N, D) and centers (C, D)."""
+    c_sq = centers.square().sum(-1)
+    return torch.addmm(x_sq.unsqueeze(1) + c_sq, x, centers.T, alpha=-2.0).clamp_min_(0.0)
+
+
+def _kmeans_plusplus(x: Tensor, n_models: int, n_centers: int, generator: torch.Generator,
+                     sample_weight: Tensor | None) -> Tensor:
+    """k-means++ seeding (scikit-learn's greedy variant with 2 + log K local trials) for
+    ``n_models`` independent seedings at once. Returns centre indices (B, K)."""
+    n = x.shape[0]
+    x_sq = x.square().sum(-1)
+    sw = torch.ones(n, dtype=x.dtype, device=x.device) if sample_weight is None else sample_weight
+    n_trials = 2 + int(math.log(max(n_centers, 1)))
+    first = torch.multinomial(sw.expand(n_models, n), 1, generator=generator)  # (B, 1)
+    indices = [first[:, 0]]
+    closest = _sq_dist(x, x_sq, x[first[:, 0]]).T  # (B, N)
+    for _ in range(1, n_centers):
+        prob = closest * sw
+        empty = prob.sum(-1, keepdim=True) <= 0
+        prob = torch.where(empty, sw.expand_as(prob), prob)
+        cand = torch.multinomial(prob, n_trials, replacement=True, generator=generator)  # (B, T)
+        dist = _sq_dist(x, x_sq, x[cand.reshape(-1)]).T.view(n_models, n_trials, n)
+        dist = torch.minimum(dist, closest.unsqueeze(1))  # (B, T, N)
+        pot = (dist * sw).sum(-1)  # (B, T)
+        best = pot.argmin(-1)  # (B,)
+        rows = torch.arange(n_models, device=x.device)
+        indices.append(cand[rows, best])
+        closest = dist[rows, best]
+    return torch.stack(indices, 1)
+
+
+def _lloyd(x: Tensor, centers: Tensor, valid: Tensor, n_iter: int,
+           sample_weight: Tensor | None) -> Tensor:
+    """Hard assignment of x (N, D) to the nearest valid centre of each model, after ``n_iter``
+    Lloyd updates of centers (B, K, D). Returns labels (N, B)."""
+    n, d = x.shape
+    b, k, _ = centers.shape
+    x_sq = x.square().sum(-1)
+    sw = torch.ones(n, dtype=x.dtype, device=x.device) if sample_weight is None else sample_weight
+    offsets = (torch.arange(b, device=x.device) * k).unsqueeze(0)  # (1, B)
+    labels = None
+    for it in range(n_iter + 1):
+        dist = _sq_dist(x, x_sq, centers.reshape(b * k, d)).view(n, b, k)
+        dist.masked_fill_(~valid.unsqueeze(0), math.inf)
+        new_labels = dist.argmin(-1)  # (N, B)
+        if it == n_iter or (labels is not None and torch.equal(new_labels, labels)):
+            return new_labels
+        labels = new_labels
+        flat = (labels + offsets).reshape(-1)
+        sums = torch.zeros(b * k, d, dtype=x.dtype, device=x.device)
+        sums.index_add_(0, flat, (x * sw.unsqueeze(-1)).repeat_interleave(b, 0))
+        counts = torch.zeros(b * k, dtype=x.dtype, device=x.device)
+        counts.index_add_(0, flat, sw.repeat_interleave(b))
+        filled = counts > 0
+        new_centers = centers.reshape(b * k, d).clone()
+        new_centers[filled] = sums[filled] / counts[filled].unsqueeze(-1)
+        centers = new_centers.view(b, k, d)
+    return labels
+
+
+def _init_state(x: Tensor, n_components: Sequence[int], init: str, generator: torch.Generator,
+                reg_covar: float, sample_weight: Tensor | None) -> _EMState:
+    """Initial parameters for one model per entry of ``n_components`` (padded to the largest)."""
+    n, d = x.shape
+    b, k = len(n_components), max(n_components)
+    sizes = torch.as_tensor(list(n_components), device=x.device)
+    valid = torch.arange(k, device=x.device).unsqueeze(0) < sizes.unsqueeze(1)  # (B, K)
+    if init == "random":
+        u = torch.rand(n, b, k, dtype=x.dtype, device=x.device, generator=generator)
+        u = u * valid
+        resp = u / u.sum(-1, keepdim=True)
+    elif init in ("kmeans++", "kmeans"):
+        idx = _kmeans_plusplus(x, b, k, generator, sample_weight)  # (B, K)
+        centers = x[idx]  # (B, K, D)
+        labels = _lloyd(x, centers, valid, 20 if init == "kmeans" else 0, sample_weight)
+        resp = torch.zeros(n, b, k, dtype=x.dtype, device=x.device)
+        resp.scatter_(2, labels.unsqueeze(-1), 1.0)
+    else:
+        raise ValueError(f"init={init!r} is not known: use 'kmeans++', 'kmeans', 'random' or "
+                         f"'params'.")
+    xx = (x.unsqueeze(-1) * x.unsqueeze(-2)).reshape(n, d * d)
+    log_weights, means, cov = _m_step(x, xx, resp, valid, reg_covar, sample_weight)
+    if init in ("kmeans++", "kmeans"):
+        # a centre that won no point (duplicate data) keeps its seed point and the data spread
+        counts = resp.sum(0)  # (B, K)
+        empty = (counts == 0) & valid
+        if bool(empty.any()):
+            spread = torch.diag_embed(x.var(0, unbiased=False) + reg_covar)
+            means[empty] = centers[empty]
+            cov[empty] = spread
+            log_weights = torch.where(empty, torch.full_like(log_weights, math.log(1.0 / n)),
+                                      log_weights)
+            log_weights = log_weights - torch.logsumexp(log_weights, -1, keepdim=True)
+    return _EMState(log_weights, means, cov, valid)
+
+
+# --------------------------------------------------------------------------------------------
+# the module
+# --------------------------------------------------------------------------------------------
+
+
+class GaussianMixture(nn.Module):
+    """Full-covariance Gaussian mixture over D features with K components (eqs. 1-2).
+
+    Parameters
+    ----------
+    n_components : int
+        K, the number of Gaussian components.
+    n_features : int
+        D, the dimension of a data point.
+    reg_covar : float
+        Added to the diagonal of every covariance in each M-step, as in scikit-learn.
+    dtype, device
+        Where the parameters live. Data passed to any method is moved there.
+
+    Attributes
+    ----------
+    raw_logits : Parameter, shape (K,)
+        Unconstrained mixing logits; ``weights = softmax(raw_logits)``.
+    raw_means : Parameter, shape (K, D)
+    raw_scale_tril : Parameter, shape (K, D, D)
+        Strict lower triangle of the covariance Cholesky factor, with the log of its diagonal on
+        the diagonal; the upper triangle is ignored.
+    n_iter_, converged_, lower_bound_, lower_bounds_
+        Set by `fit`: EM iterations, whether ``tol`` was met, the final mean log-likelihood
+        (from the last E-step, as scikit-learn) and its history.
+    """
+
+    def __init__(self, n_components: int, n_features: int, *, reg_covar: float = 1e-6,
+                 dtype: torch.dtype = torch.float64, device=None):
+        super().__init__()
+        if int(n_components) < 1 or int(n_features) < 1:
+            raise ValueError(f"n_components ({n_components}) and n_features ({n_features}) must "
+                             f"be positive integers.")
+        if not reg_covar >= 0:
+            raise ValueError(f"reg_covar must be >= 0; got {reg_covar}.")
+        self.n_components = int(n_components)
+        self.n_features = int(n_features)
+        self.reg_covar = float(reg_covar)
+        k, d = self.n_components, self.n_features
+        self.raw_logits = nn.Parameter(torch.zeros(k, dtype=dtype, device=device))
+        self.raw_means = nn.Parameter(torch.zeros(k, d, dtype=dtype, device=device))
+        self.raw_scale_tril = nn.Parameter(torch.zeros(k, d, d, dtype=dtype, device=device))
+        self._has_params = False
+        self.n_iter_ = 0
+        self.converged_ = False
+        self.lower_bound_ = -math.inf
+        self.lower_bounds_: list[float] = []
+
+    # ---- construction -------------------------------------------------------------------
+
+    @classmethod
+    def from_parameters(cls, weights, means, covariances, *, reg_covar: float = 1e-6
+                        ) -> GaussianMixture:
+        """Build a mixture from weights (K,), means (K, D) and covariances (K, D, D).
+
+        The dtype and device are those of ``means`` when it is a floating tensor, else float64
+        on the CPU. Raises ValueError for wrong shapes, weights that are not positive or do not
+        sum to 1, and covariances that are not symmetric positive definite.
+        """
+        if isinstance(means, Tensor) and means.is_floating_point():
+            dtype, device = means.dtype, means.device
+        else:
+            dtype, device = torch.float64, torch.device("cpu")
+        w = _as_tensor(weights, dtype, device, "weights")
+        mu = _as_tensor(means, dtype, device, "means")
+        cov = _as_tensor(covariances, dtype, device, "covariances")
+        if mu.dim() != 2:
+            raise ValueError(f"means must have shape (K, D); got {tuple(mu.shape)}.")
+        k, d = mu.shape
+        if w.shape != (k,):
+            raise ValueError(f"weights must have shape (K,) = ({k},) to match means {(k, d)}; "
+                             f"got {tuple(w.shape)}.")
+        if cov.shape != (k, d, d):
+            raise ValueError(f"covariances must have shape (K, D, D) = {(k, d, d)} to match "
+                             f"means; got {tuple(cov.shape)}.")
+        for name, t in (("weights", w), ("means", mu), ("covariances", cov)):
+            if not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{name} contains NaN or inf.")
+        if bool((w <= 0).any()):
+            raise ValueError(f"weights must all be positive; got {w.tolist()}. Drop the "
+                             f"components with zero weight.")
+        tol = 1e-6 if dtype == torch.float64 else 1e-4
+        total = float(w.sum())
+        if abs(total - 1.0) > tol:
+            raise ValueError(f"weights sum to {total:.10g}, not 1: normalise them "
+                             f"(weights / weights.sum()).")
+        scale = cov.abs().amax((-2, -1), keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+        asym = ((cov - cov.mT).abs() / scale).amax()
+        if float(asym) > 1e3 * torch.finfo(dtype).eps:
+            raise ValueError(f"covariances are not symmetric (max relative asymmetry "
+                             f"{float(asym):.3g}): pass (C + C^T) / 2.")
+        chol, info = torch.linalg.cholesky_ex(cov)
+        if bool((info != 0).any()):
+            bad = (info != 0).nonzero()[:, 0].tolist()
+            raise ValueError(f"covariances of component(s) {bad[:10]} are not positive definite."
+                             f" Each covariance must be symmetric positive definite: add a small"
+                             f" multiple of the identity (reg_covar) or use float64.")
+        model = cls(k, d, reg_covar=reg_covar, dtype=dtype, device=device)
+        model._set_parameters(w.log(), mu, chol)
+        return model
+
+    def _set_parameters(self, log_weights: Tensor, means: Tensor, scale_tril: Tensor) -> None:
+        with torch.no_grad():
+            self.raw_logits.copy_(log_weights)
+            self.raw_means.copy_(means)
+            raw = torch.tril(scale_tril, -1) + torch.diag_embed(
+                scale_tril.diagonal(dim1=-2, dim2=-1).log())
+            self.raw_scale_tril.copy_(raw)
+        self._has_params = True
+
+    # ---- parameters ---------------------------------------------------------------------
+
+    @property
+    def weights(self) -> Tensor:
+        """Mixing weights p_n, shape (K,)."""
+        return torch.softmax(self.raw_logits, -1)
+
+    @property
+    def log_weights(self) -> Tensor:
+        """Log mixing weights, shape (K,)."""
+        return torch.log_softmax(self.raw_logits, -1)
+
+    @property
+    def means(self) -> Tensor:
+        """Component means mu_n, shape (K, D)."""
+        return self.raw_means
+
+    @property
+    def scale_tril(self) -> Tensor:
+        """Lower Cholesky factors L_n of the covariances, shape (K, D, D)."""
+        raw = self.raw_scale_tril
+        return torch.tril(raw, -1) + torch.diag_embed(raw.diagonal(dim1=-2, dim2=-1).exp())
+
+    @property
+    def covariances(self) -> Tensor:
+        """Component covariances Sigma_n = L_n L_n^T, shape (K, D, D)."""
+        chol = self.scale_tril
+        return chol @ chol.mT
+
+    def n_parameters(self) -> int:
+        """Free parameters of a full-covariance mixture: (K-1) + K*D + K*D*(D+1)/2."""
+        k, d = self.n_components, self.n_features
+        return (k - 1) + k * d + k * d * (d + 1) // 2
+
+    def extra_repr(self) -> str:
+        return (f"n_components={self.n_components}, n_features={self.n_features}, "
+                f"reg_covar={self.reg_covar:g}")
+
+    # ---- densities ------------------------------------------------------------------------
+
+    def _data(self, x, name: str = "x") -> Tensor:
+        p = self.raw_means
+        x = _as_tensor(x, p.dtype, p.device, name)
+        _check_data(x, self.n_features, name)
+        return x
+
+    def component_log_prob(self, x) -> Tensor:
+        """log N(x | mu_k, Sigma_k) for every component, (..., D) -> (..., K)."""
+        return component_log_prob(self._data(x), self.means, self.scale_tril)
+
+    def log_prob(self, x) -> Tensor:
+        """Log-density of the mixture (eq. 1), differentiable.
+
+        Parameters
+        ----------
+        x : Tensor, shape (..., D)
+
+        Returns
+        -------
+        Tensor, shape (...)
+        """
+        return mixture_log_prob(self._data(x), self.log_weights, self.means, self.scale_tril)
+
+    def forward(self, x) -> Tensor:
+        """Same as `log_prob`."""
+        return self.log_prob(x)
+
+    def responsibilities(self, x) -> Tensor:
+        """Posterior probability of each component, (..., D) -> (..., K)."""
+        joint = self.component_log_prob(x) + self.log_weights
+        return torch.softmax(joint, -1)
+
+    def score(self, x) -> float:
+        """Mean log-likelihood of x (N, D)."""
+        with torch.no_grad():
+            return float(self.log_prob(x).mean())
+
+    def bic(self, x) -> float:
+        """Bayesian information criterion on x (N, D): -2 log L + p log N (lower is better)."""
+        x = self._data(x)
+        n = x.reshape(-1, self.n_features).shape[0]
+        with torch.no_grad():
+            total = float(self.log_prob(x).sum())
+        return -2.0 * total + self.n_parameters() * math.log(n)
+
+    def aic(self, x) -> float:
+        """Akaike information criterion on x (N, D): -2 log L + 2 p (lower is better)."""
+        with torch.no_grad():
+            total = float(self.log_prob(x).sum())
+        return -2.0 * total + 2.0 * self.n_parameters()
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> Tensor:
+        """Draw n points, shape (n, D)."""
+        with torch.no_grad():
+            p = self.raw_means
+            comp = torch.multinomial(self.weights, int(n), replacement=True, generator=generator)
+            z = torch.randn(int(n), self.n_features, 1, dtype=p.dtype, device=p.device,
+                            generator=generator)
+            return self.means[comp] + (self.scale_tril[comp] @ z).squeeze(-1)
+
+    # ---- EM -------------------------------------------------------------------------------
+
+    def _prepare_fit(self, x, sample_weight) -> tuple[Tensor, Tensor, Tensor | None]:
+        x = self._data(x)
+        if x.dim() != 2:
+            raise ValueError(f"x must have shape (N, D); got {tuple(x.shape)}.")
+        n = x.shape[0]
+        if n < self.n_components:
+            raise ValueError(f"x has {n} samples but the model has n_components="
+                             f"{self.n_components}: EM needs at least as many samples as "
+                             f"components (use fewer components or more data).")
+        sw = None
+        if sample_weight is not None:
+            sw = _as_tensor(sample_weight, x.dtype, x.device, "sample_weight")
+            if sw.shape != (n,):
+                raise ValueError(f"sample_weight must have shape (N,) = ({n},); got "
+                                 f"{tuple(sw.shape)}.")
+            if not bool(torch.isfinite(sw).all()) or bool((sw < 0).any()) or float(sw.sum()) <= 0:
+                raise ValueError("sample_weight must be finite, non-negative and not all zero.")
+            sw = sw * (n / sw.sum())
+        center = x.mean(0) if sw is None else (sw @ x) / sw.sum()
+        return x - center, center, sw
+
+    def fit(self, x, *, max_iter: int = 200, tol: float = 1e-4, init: str = "kmeans++",
+            n_init: int = 1, seed: int = 0, sample_weight=None, progress: bool = False
+            ) -> GaussianMixture:
+        """Fit by expectation-maximisation (scikit-learn's semantics).
+
+        Parameters
+        ----------
+        x : Tensor, shape (N, D)
+        max_iter : int
+            Maximum EM iterations per initialisation.
+        tol : float
+            Stop when the mean log-likelihood changes by less than this.
+        init : {"kmeans++", "kmeans", "random", "params"}
+            "kmeans++": k-means++ seeds, then one hard assignment; "kmeans": k-means++ then up to
+            20 Lloyd iterations; "random": random responsibilities; "params": start from the
+            module's current parameters (then ``n_init`` must be 1).
+        n_init : int
+            Independent initialisations, run as one batch; the best final likelihood wins.
+        seed : int
+        sample_weight : Tensor, shape (N,), optional
+            Non-negative weights of the samples.
+        progress : bool
+            Show a progress bar.
+
+        Returns
+        -------
+        self
+        """
+        xc, center, sw = self._prepare_fit(x, sample_weight)
+        if int(max_iter) < 0 or int(n_init) < 1:
+            raise ValueError(f"max_iter must be >= 0 and n_init >= 1; got {max_iter}, {n_init}.")
+        if init == "params":
+            if n_init != 1:
+                raise ValueError("init='params' starts from the current parameters: use "
+                                 "n_init=1.")
+            with torch.no_grad():
+                mu = (self.means - center).unsqueeze(0)
+                state = _EMState(self.log_weights.detach().unsqueeze(0), mu.detach(),
+                                 self.covariances.detach().unsqueeze(0),
+                                 torch.ones(1, self.n_components, dtype=torch.bool,
+                                            device=xc.device))
+        else:
+            gen = torch.Generator(device=xc.device).manual_seed(int(seed))
+            with torch.no_grad():
+                state = _init_state(xc, [self.n_components] * int(n_init), init, gen,
+                                    self.reg_covar, sw)
+        with torch.no_grad():
+            if int(max_iter) == 0:
+                self._set_from_state(state.log_weights[0], state.means[0] + center,
+                                     state.covariances[0])
+                self.n_iter_, self.converged_ = 0, False
+                return self
+            result = _run_em(xc, state, reg_covar=self.reg_covar, max_iter=int(max_iter),
+                             tol=float(tol), sample_weight=sw, progress=progress)
+            best = int(torch.argmax(result["lower_bound"]))
+            self._set_from_state(result["log_weights"][best], result["means"][best] + center,
+                                 result["covariances"][best])
+        self.n_iter_ = int(result["n_iter"][best])
+        self.converged_ = bool(result["converged"][best])
+        self.lower_bound_ = float(result["lower_bound"][best])
+        self.lower_bounds_ = result["history"][best]
+        return self
+
+    def _set_from_state(self, log_weights: Tensor, means: Tensor, covariances: Tensor) -> None:
+        self._set_parameters(log_weights, means, _cholesky(covariances))
+
+    # ---- gradient ---------------------------------------------------------------------------
+
+    def fit_gradient(self, x, *, steps: int, lr: float, optimizer: str = "adam",
+                     batch_size: int | None = None, seed: int = 0, init: str = "auto",
+                     progress: bool = False) -> GaussianMixture:
+        """Maximise the mean log-likelihood by gradient descent on the raw parameters.
+
+        Parameters
+        ----------
+        x : Tensor, shape (N, D)
+        steps : int
+            Optimiser steps.
+        lr : float
+            Learning rate.
+        optimizer : {"adam", "sgd", "lbfgs"}
+        batch_size : int, optional
+            Mini-batch size (random rows each step); full batch when None.
+        seed : int
+        init : {"auto", "params", "kmeans++", "kmeans", "random"}
+            Starting point; "auto" keeps the current parameters when the module has any (from
+            `fit`, `from_parameters` or a loaded state dict) and uses "kmeans++" otherwise.
+
+        Returns
+        -------
+        self
+        """
+        xc, center, _ = self._prepare_fit(x, None)
+        data = xc + center
+        if init == "auto":
+            init = "params" if self._has_params else "kmeans++"
+        if init != "params":
+            self.fit(data, max_iter=0, init=init, seed=seed)
+        names = {"adam": torch.optim.Adam, "sgd": torch.optim.SGD, "lbfgs": torch.optim.LBFGS}
+        if optimizer not in names:
+            raise ValueError(f"optimizer={optimizer!r} is not known: use one of {list(names)}.")
+        params = [self.raw_logits, self.raw_means, self.raw_scale_tril]
+        opt = names[optimizer](params, lr=lr)
+        gen = torch.Generator(device=data.device).manual_seed(int(seed))
+        n = data.shape[0]
+        pbar = bar(int(steps), enabled=progress, desc="gradient fit")
+        try:
+            for _ in range(int(steps)):
+                if batch_size is not None and batch_size < n:
+                    rows = torch.randint(0, n, (int(batch_size),), generator=gen,
+                                         device=data.device)
+                    batch = data[rows]
+                else:
+                    batch = data
+
+                def closure(batch=batch):
+                    opt.zero_grad()
+                    loss = -mixture_log_prob(batch, self.log_weights, self.means,
+                                             self.scale_tril).mean()
+                    loss.backward()
+                    return loss
+
+                loss = opt.step(closure)
+                pbar.update(1)
+                pbar.set_postfix(loglik=f"{-float(loss):.5g}")
+        finally:
+            pbar.close()
+        self._has_params = True
+        with torch.no_grad():
+            self.lower_bound_ = float(self.log_prob(data).mean())
+        return self
+
+    # ---- regression -----------------------------------------------------------------------
+
+    def condition(self, in_idx, out_idx, *, covariance: str = "total"
+                  ) -> GaussianMixtureRegression:
+        """Gaussian mixture regression of ``x[out_idx]`` given ``x[in_idx]`` (eqs. 6-12)."""
+        return GaussianMixtureRegression(self, in_idx, out_idx, covariance=covariance)
+
+    def regress(self, x_in, in_idx, out_idx, *, covariance: str = "total"
+                ) -> tuple[Tensor, Tensor]:
+        """Conditional mean (N, Dout) (eq. 10) and covariance (N, Dout, Dout) given x_in."""
+        result = self.condition(in_idx, out_idx, covariance=covariance)(x_in)
+        return result.mean, result.covariance
+
+    # ---- state dict -------------------------------------------------------------------------
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs):
+        expected = {"raw_logits": (self.n_components,),
+                    "raw_means": (self.n_components, self.n_features),
+                    "raw_scale_tril": (self.n_components, self.n_features, self.n_features)}
+        for name, shape in expected.items():
+            key = prefix + name
+            if key in state_dict and tuple(state_dict[key].shape) != shape:
+                got_means = state_dict.get(prefix + "raw_means")
+                hint = ""
+                if got_means is not None and got_means.dim() == 2:
+                    hint = (f" The checkpoint holds n_components={got_means.shape[0]}, "
+                            f"n_features={got_means.shape[1]}.")
+                raise ValueError(
+                    f"Cannot load GaussianMixture state: '{key}' has shape "
+                    f"{tuple(state_dict[key].shape)} but this module expects {shape} "
+                    f"(n_components={self.n_components}, n_features={self.n_features})."
+                    f"{hint} Construct GaussianMixture with matching n_components and "
+                    f"n_features before loading.")
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+        self._has_params = True
+
+
+# --------------------------------------------------------------------------------------------
+# Gaussian mixture regression
+# --------------------------------------------------------------------------------------------
+
+
+class ConditionalMixture:
+    """The conditional mixture p(x_out | x_in) for N queries, returned by
+    `GaussianMixtureRegression`.
+
+    Attributes
+    ----------
+    weights : Tensor, shape (N, K)
+        beta_n(q), eq. 12.
+    means : Tensor, shape (N, K, Dout)
+        Conditional component means, eq. 8.
+    covariances : Tensor, shape (K, Dout, Dout)
+        Conditional component covariances, eq. 9 (independent of the query).
+    mean : Tensor, shape (N, Dout)
+        Mixture mean, eq. 10.
+    covariance : Tensor, shape (N, Dout, Dout)
+        "total": the exact covariance of the conditional mixture (law of total variance,
+        sum beta (Sigma_k + (m_k - m)(m_k - m)^T)); "paper": eq. 11, sum beta^2 Sigma_k.
+    """
+
+    __slots__ = ("weights", "means", "covariances", "mean", "covariance")
+
+    def __init__(self, weights, means, covariances, mean, covariance):
+        self.weights = weights
+        self.means = means
+        self.covariances = covariances
+        self.mean = mean
+        self.covariance = covariance
+
+    def __iter__(self):
+        return iter((self.mean, self.covariance))
+
+    def __repr__(self) -> str:
+        n, k = self.weights.shape
+        return f"ConditionalMixture(N={n}, K={k}, Dout={self.mean.shape[-1]})"
+
+
+class GaussianMixtureRegression(nn.Module):
+    """Gaussian mixture regression (GMR, eqs. 6-12) of ``out_idx`` features given ``in_idx``.
+
+    Built by `GaussianMixture.condition`. Everything that does not depend on the query (the
+    Cholesky factors of Sigma_qq, the regression matrices Sigma_sq Sigma_qq^-1 and the
+    conditional covariances, eq. 9) is computed once and cached until the parent's parameters
+    change. When gradients are needed (autograd enabled and the parent's parameters require
+    grad), it is recomputed from the parent in the graph so the result is differentiable in
+    both the query and the parent's parameters. Call under ``torch.no_grad()`` (or with the
+    parent's parameters frozen) for the cached fast path.
+
+    Parameters
+    ----------
+    gmm : GaussianMixture
+    in_idx, out_idx : sequence of int
+        Disjoint feature indices of the inputs q and the outputs.
+    covariance : {"total", "paper"}
+        Which mixture covariance `forward` reports (see `ConditionalMixture`).
+    """
+
+    def __init__(self, gmm: GaussianMixture, in_idx, out_idx, *, covariance: str = "total"):
+        super().__init__()
+        if covariance not in ("total", "paper"):
+            raise ValueError(f"covariance={covariance!r} is not known: use 'total' (law of total "
+                             f"variance) or 'paper' (eq. 11).")
+        ins, outs = _check_indices(in_idx, out_idx, gmm.n_features)
+        self.gmm = gmm
+        self.in_idx = ins
+        self.out_idx = outs
+        self.covariance_mode = covariance
+        self._cache: dict | None = None
+        self._cache_key = None
+
+    @property
+    def n_inputs(self) -> int:
+        return len(self.in_idx)
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.out_idx)
+
+    def extra_repr(self) -> str:
+        return f"in_idx={self.in_idx}, out_idx={self.out_idx}, covariance={self.covariance_mode!r}"
+
+    def _precompute(self) -> dict:
+        """Query-independent terms from the parent's current parameters (differentiable)."""
+        gmm = self.gmm
+        dev = gmm.raw_means.device
+        ins = torch.as_tensor(self.in_idx, device=dev)
+        outs = torch.as_tensor(self.out_idx, device=dev)
+        cov = gmm.covariances  # (K, D, D)
+        mu = gmm.means
+        cov_qq = cov[:, ins][:, :, ins]  # eq. 7, (K, Din, Din)
+        cov_sq = cov[:, outs][:, :, ins]  # (K, Dout, Din)
+        cov_ss = cov[:, outs][:, :, outs]  # (K, Dout, Dout)
+        chol_qq = _cholesky(cov_qq)
+        eye = torch.eye(len(self.in_idx), dtype=cov.dtype, device=dev)
+        inv_chol = torch.linalg.solve_triangular(chol_qq, eye.expand_as(cov_qq), upper=False)
+        # regression matrices Sigma_sq Sigma_qq^-1, (K, Dout, Din)
+        regression = torch.cholesky_solve(cov_sq.mT, chol_qq).mT
+        cond_cov = cov_ss - regression @ cov_sq.mT  # eq. 9
+        cond_cov = 0.5 * (cond_cov + cond_cov.mT)
+        log_norm = (gmm.log_weights - chol_qq.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+                    - 0.5 * len(self.in_idx) * _LOG_2PI)  # (K,)
+        return {"mu_q": mu[:, ins], "mu_s": mu[:, outs], "inv_chol": inv_chol,
+                "regression": regression, "cond_cov": cond_cov, "log_norm": log_norm}
+
+    def _key(self):
+        g = self.gmm
+        return tuple((p.data_ptr(), p._version, p.dtype, p.device)
+                     for p in (g.raw_logits, g.raw_means, g.raw_scale_tril))
+
+    def _cached(self) -> dict:
+        key = self._key()
+        if self._cache is None or self._cache_key != key:
+            with torch.no_grad():
+                terms = self._precompute()
+            if terms["mu_q"].device.type == "cpu":
+                q = terms["inv_chol"].mT  # (K, Din, Din): z = d @ inv_chol^T
+                r = terms["regression"].mT  # (K, Din, Dout)
+                terms["np"] = {
+                    "mu_q": terms["mu_q"].numpy(), "mu_s": terms["mu_s"].numpy(),
+                    "proj": torch.cat([q, r], -1).contiguous().numpy(),
+                    "log_norm": terms["log_norm"].numpy(),
+                    "cond_cov": terms["cond_cov"].numpy(),
+                }
+            self._cache, self._cache_key = terms, key
+        return self._cache
+
+    def forward(self, x_in) -> ConditionalMixture:
+        """Condition on N queries.
+
+        Parameters
+        ----------
+        x_in : Tensor, shape (N, Din)
+            Query points q (eq. 6 ordering: the features listed in ``in_idx``).
+
+        Returns
+        -------
+        ConditionalMixture
+            weights (N, K), means (N, K, Dout), covariances (K, Dout, Dout), mean (N, Dout),
+            covariance (N, Dout, Dout).
+        """
+        g = self.gmm
+        p = g.raw_means
+        needs_graph = torch.is_grad_enabled() and any(
+            t.requires_grad for t in (g.raw_logits, g.raw_means, g.raw_scale_tril))
+        x_is_tensor = isinstance(x_in, Tensor)
+        if (not needs_graph and x_is_tensor and x_in.dim() == 2 and x_in.shape[0] == 1
+                and p.device.type == "cpu" and x_in.device.type == "cpu"
+                and not (x_in.requires_grad and torch.is_grad_enabled())):
+            return self._single_query(x_in)
+        x = _as_tensor(x_in, p.dtype, p.device, "x_in")
+        if x.dim() != 2:
+            raise ValueError(f"x_in must have shape (N, Din) = (N, {self.n_inputs}); got "
+                             f"{tuple(x.shape)}.")
+        _check_data(x, self.n_inputs, "x_in")
+        terms = self._precompute() if needs_graph else self._cached()
+        return self._evaluate(x, terms)
+
+    def _evaluate(self, x: Tensor, t: dict) -> ConditionalMixture:
+        diff = x.unsqueeze(1) - t["mu_q"]  # (N, K, Din)
+        z = torch.einsum("nki,kji->nkj", diff, t["inv_chol"])  # (N, K, Din)
+        log_beta = torch.log_softmax(t["log_norm"] - 0.5 * z.square().sum(-1), -1)  # eq. 12
+        beta = log_beta.exp()  # (N, K)
+        means = t["mu_s"] + torch.einsum("nki,koi->nko", diff, t["regression"])  # eq. 8
+        mean = torch.einsum("nk,nko->no", beta, means)  # eq. 10
+        cond_cov = t["cond_cov"]
+        if self.covariance_mode == "paper":
+            cov = torch.einsum("nk,kij->nij", beta.square(), cond_cov)  # eq. 11
+        else:
+            # law of total variance: sum_k beta_k (Sigma_k + (m_k - m)(m_k - m)^T)
+            dev = means - mean.unsqueeze(1)  # (N, K, Dout)
+            cov = (torch.einsum("nk,kij->nij", beta, cond_cov)
+                   + torch.einsum("nk,nki,nkj->nij", beta, dev, dev))
+        return ConditionalMixture(beta, means, cond_cov, mean, cov)
+
+    def _single_query(self, x_in: Tensor) -> ConditionalMixture:
+        """The same computation for one CPU query in numpy (per-op overhead dominates)."""
+        t = self._cached()
+        c = t["np"]
+        q = x_in.detach().numpy()
+        if q.shape[1] != self.n_inputs:
+            _check_data(x_in, self.n_inputs, "x_in")
+        q = q.astype(c["mu_q"].dtype, copy=False)
+        diff = q - c["mu_q"]  # (K, Din)
+        if not np.isfinite(diff).all():
+            _check_data(x_in, self.n_inputs, "x_in")
+        proj = (diff[:, None, :] @ c["proj"])[:, 0, :]  # (K, Din + Dout)
+        din = self.n_inputs
+        z = proj[:, :din]
+        log_beta = c["log_norm"] - 0.5 * np.einsum("ki,ki->k", z, z)  # eq. 12
+        log_beta -= log_beta.max()
+        beta = np.exp(log_beta)
+        beta /= beta.sum()
+        means = c["mu_s"] + proj[:, din:]  # eq. 8, (K, Dout)
+        mean = beta @ means  # eq. 10
+        cond_cov = c["cond_cov"]
+        if self.covariance_mode == "paper":
+            cov = np.tensordot(beta * beta, cond_cov, 1)  # eq. 11
+        else:
+            dev = means - mean
+            cov = np.tensordot(beta, cond_cov, 1) + (dev.T * beta) @ dev
+        return ConditionalMixture(torch.from_numpy(beta[None]), torch.from_numpy(means[None]),
+                                  t["cond_cov"], torch.from_numpy(mean[None]),
+                                  torch.from_numpy(cov[None]))
+
+
+# --------------------------------------------------------------------------------------------
+# model selection
+# --------------------------------------------------------------------------------------------
+
+
+def _buckets(candidates: list[int], max_columns: int) -> list[list[int]]:
+    """Group candidate sizes (sorted descending) so that each batch's padded width
+    len(bucket) * max(bucket) stays under ``max_columns`` and wastes little padding."""
+    order = sorted(candidates, reverse=True)
+    groups: list[list[int]] = []
+    for k in order:
+        if groups:
+            g = groups[-1]
+            width = (len(g) + 1) * g[0]
+            if width <= max(max_columns, g[0]) and width <= 1.3 * (sum(g) + k):
+                g.append(k)
+                continue
+        groups.append([k])
+    return groups
+
+
+def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
+                        reg_covar: float = 1e-6, max_iter: int = 200, tol: float = 1e-4,
+                        init: str = "kmeans++", n_init: int = 1, seed: int = 0,
+                        sample_weight=None, progress: bool = False, batched: bool = True,
+                        dtype: torch.dtype | None = None, device=None
+                        ) -> tuple[GaussianMixture, dict[int, float]]:
+    """Choose the number of components by BIC or AIC (the paper's Fig. 9).
+
+    All candidates are fitted by EM in a few padded batches (several K at once), each model
+    with its own convergence test.
+
+    Parameters
+    ----------
+    x : Tensor, shape (N, D)
+    candidates : iterable of int
+        Numbers of components to try.
+    criterion : {"bic", "aic"}
+    reg_covar, max_iter, tol, init, n_init, seed, sample_weight, progress
+        As in `GaussianMixture.fit` (``init="params"`` is not available here).
+    batched : bool
+        Fit several candidates per EM batch (default) or one at a time.
+    dtype, device
+        Where to fit; default: those of ``x`` if it is a floating tensor, else float64 CPU.
+
+    Returns
+    -------
+    best : GaussianMixture
+        The fitted model with the lowest criterion.
+    scores : dict int -> float
+        The criterion for each candidate.
+    """
+    if criterion not in ("bic", "aic"):
+        raise ValueError(f"criterion={criterion!r} is not known: use 'bic' or 'aic'.")
+    if init == "params":
+        raise ValueError("init='params' is not available in select_n_components: use "
+                         "'kmeans++', 'kmeans' or 'random'.")
+    cands = sorted({int(k) for k in candidates})
+    if not cands or cands[0] < 1:
+        raise ValueError(f"candidates must be positive integers; got {list(candidates)}.")
+    if dtype is None:
+        dtype = x.dtype if isinstance(x, Tensor) and x.is_floating_point() else torch.float64
+    if device is None:
+        device = x.device if isinstance(x, Tensor) else torch.device("cpu")
+    probe = GaussianMixture(cands[-1], int(np.shape(x)[-1]) if np.ndim(x) >= 1 else 1,
+                            reg_covar=reg_covar, dtype=dtype, device=device)
+    xc, center, sw = probe._prepare_fit(x, sample_weight)
+    n, d = xc.shape
+    groups = _buckets(cands, 512 if batched else 0) if batched else [[k] for k in cands]
+    gen = torch.Generator(device=xc.device).manual_seed(int(seed))
+    models: dict[int, GaussianMixture] = {}
+    scores: dict[int, float] = {}
+    for group in groups:
+        sizes = [k for k in group for _ in range(int(n_init))]
+        with torch.no_grad():
+            state = _init_state(xc, sizes, init, gen, reg_covar, sw)
+            result = _run_em(xc, state, reg_covar=reg_covar, max_iter=int(max_iter),
+                             tol=float(tol), sample_weight=sw, progress=progress,
+                             desc=f"EM K={group[-1]}..{group[0]}")
+        for gi, k in enumerate(group):
+            rows = list(range(gi * int(n_init), (gi + 1) * int(n_init)))
+            lbs = result["lower_bound"][rows]
+            best = rows[int(torch.argmax(lbs))]
+            model = GaussianMixture(k, d, reg_covar=reg_covar, dtype=dtype, device=device)
+            with torch.no_grad():
+                model._set_from_state(result["log_weights"][best, :k],
+                                      result["means"][best, :k] + center,
+                                      result["covariances"][best, :k])
+            model.n_iter_ = int(result["n_iter"][best])
+            model.converged_ = bool(result["converged"][best])
+            model.lower_bound_ = float(result["lower_bound"][best])
+            model.lower_bounds_ = result["history"][best]
+            data = xc + center
+            scores[k] = model.bic(data) if criterion == "bic" else model.aic(data)
+            models[k] = model
+    best_k = min(scores, key=scores.get)
+    return models[best_k], {k: scores[k] for k in cands}
