@@ -1,0 +1,9 @@
+# Module discovery (paper sec. 3.2.2, 4.3.1): pairwise soft-DTW divergence, Algorithm 1
+method: divergence
+gamma: 0.1
+normalize: path
+band: null
+margin: 0.10            # the paper's 10 % over the largest same-group distance
+threshold: null         # a fixed threshold instead of the rule
+barycenter_gamma: 0.1
+barycenter_max_iter: 30

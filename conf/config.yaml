@@ -1,0 +1,20 @@
+# torchmosaic training app: python -m torchmosaic.train +exp=b4
+# Schema: torchmosaic/config.py (registered as "config_schema" by torchmosaic/train.py).
+defaults:
+  - config_schema
+  - data: default
+  - cluster: default
+  - model: default
+  - mixer: default
+  - robot: default
+  - bottle: b4
+  - logger: default
+  - hydra: default
+  - _self_
+  - hparams_search: null   # e.g. hparams_search=mosaic_optuna
+
+seed: 0
+checkpoint: null        # a checkpoint to evaluate instead of training
+episodes: 20            # robot episodes per controller
+render: false
+objective: heldout_rmse.mosaic   # the metrics.json value returned to sweepers

@@ -1,0 +1,12 @@
+# Demonstrations (paper sec. 4.1-4.2). source: synthetic | folder
+source: synthetic
+folder: null
+setups: [b1c3, b2c1, b2c2, b2c3, b2c4, b3c3, b4c3]
+repetitions: 3
+seed: 0
+rate: 100.0
+cutoff_hz: null         # null: the preprocessing's default
+n_cycles: 4
+heldout_repetitions: [3]   # train on repetitions 1-2, evaluate on 3
+cache_dir: outputs/.cache  # synthesized sets, keyed by the hash of this group
+on_error: raise

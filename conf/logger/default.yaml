@@ -1,0 +1,3 @@
+tensorboard: true
+figures: true
+progress: true

@@ -1,0 +1,13 @@
+# Forward/inverse GMMs per module (paper sec. 3.2.3, 4.3.2); BIC picks the number of Gaussians
+forward_candidates: [2, 4, 6, 8, 12, 16, 20, 25]
+inverse_candidates: [2, 4, 6, 8, 12, 16, 20, 25]
+single_candidates: [2, 4, 6, 8, 12, 16, 20, 25]
+max_iter: 100
+tol: 1.0e-4
+n_init: 1
+reg_covar: 1.0e-6
+differences: true
+training: em            # em | gradient (EM, then joint fine-tuning through the mixer)
+gradient_steps: 100
+gradient_lr: 3.0e-3
+gradient_batch: 16

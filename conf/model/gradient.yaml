@@ -1,0 +1,4 @@
+# EM, then joint gradient fine-tuning of every GMM through the mixer (model=gradient)
+defaults:
+  - default
+training: gradient

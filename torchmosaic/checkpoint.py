@@ -1,0 +1,161 @@
+"""Checkpoints: state dicts, config and versions only, loadable with ``weights_only=True``.
+
+A checkpoint is a plain dict::
+
+    {"format": "torchmosaic-checkpoint", "format_version": 1,
+     "versions": {"torchmosaic": ..., "torch": ...},
+     "config": {...},                  # the resolved run config (plain containers)
+     "controllers": {"mosaic": {"spec": {...}, "state_dict": {...}},
+                     "single": {...}},  # hard_switch reuses the mosaic models
+     "cycle_angle": float,              # mean demonstrated turning angle per cycle (rad)
+     ...}                               # anything else plain (metrics, cluster labels)
+
+It holds no pickled classes, so :func:`load_checkpoint` can use ``torch.load(...,
+weights_only=True)``, which never executes code from the file.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from torchmosaic import __version__
+from torchmosaic._io import atomic_open
+from torchmosaic.mosaic import MosaicMixer
+
+__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "load_controllers",
+           "mixer_to_dict", "mixer_from_dict", "FORMAT", "FORMAT_VERSION"]
+
+FORMAT = "torchmosaic-checkpoint"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message names the file and the fix."""
+
+
+def mixer_to_dict(mixer: MosaicMixer) -> dict:
+    """``{"spec": plain dict, "state_dict": tensors}`` of a mixer."""
+    state = {k: v.detach().cpu().clone() for k, v in mixer.state_dict().items()}
+    return {"spec": mixer.spec(), "state_dict": state}
+
+
+def mixer_from_dict(entry: dict, **overrides) -> MosaicMixer:
+    """Rebuild a mixer saved by :func:`mixer_to_dict` (``overrides`` change its options)."""
+    mixer = MosaicMixer.from_spec(entry["spec"], **overrides)
+    mixer.load_state_dict(entry["state_dict"])
+    return mixer
+
+
+def save_checkpoint(path: str | os.PathLike, *, mosaic: MosaicMixer, single: MosaicMixer,
+                    config: dict | None = None, cycle_angle: float | None = None,
+                    **extra: Any) -> Path:
+    """Write a checkpoint atomically (a crash never leaves a half-written file).
+
+    Parameters
+    ----------
+    path : path-like
+    mosaic : MosaicMixer
+        The modular controller (``hard_switch`` is rebuilt from it in argmax mode).
+    single : MosaicMixer
+        The one-module baseline trained on all data.
+    config : dict, optional
+        The resolved run config as plain containers.
+    cycle_angle : float, optional
+        Mean demonstrated turning angle per cycle (rad), for the robot controller.
+    **extra
+        Further plain values (str, numbers, lists, dicts, tensors).
+    """
+    checkpoint = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "versions": {"torchmosaic": __version__, "torch": torch.__version__},
+        "config": config or {},
+        "controllers": {"mosaic": mixer_to_dict(mosaic), "single": mixer_to_dict(single)},
+        "cycle_angle": None if cycle_angle is None else float(cycle_angle),
+        **extra,
+    }
+    path = Path(path)
+    with atomic_open(path, "wb") as handle:
+        torch.save(checkpoint, handle)
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict:
+    """Load a checkpoint with ``torch.load(weights_only=True)`` and check its format.
+
+    Raises
+    ------
+    FileNotFoundError
+        No file at ``path``.
+    CheckpointError
+        The file is truncated, corrupt, not a torchmosaic checkpoint, or from an
+        incompatible format version; the message names the file and the fix.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}; train one with "
+                                "`python -m torchmosaic.train +exp=b4` (it writes "
+                                "<run dir>/checkpoint.pt)")
+    fix = "retrain with `python -m torchmosaic.train` or copy the file again"
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        raise CheckpointError(
+            f"{path} holds objects other than tensors and plain values, so it cannot be "
+            f"loaded safely with weights_only=True ({str(error).splitlines()[0]}); it is not "
+            f"a torchmosaic checkpoint: {fix}") from error
+    except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as error:
+        raise CheckpointError(f"{path} is truncated or corrupt ({type(error).__name__}: "
+                              f"{str(error).splitlines()[0] if str(error) else ''}); {fix}"
+                              ) from error
+    if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a torchmosaic checkpoint (no format tag "
+                              f"{FORMAT!r}); {fix}")
+    version = checkpoint.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path} has checkpoint format version {version}, this torchmosaic "
+            f"({__version__}) reads version {FORMAT_VERSION}; retrain with this version or "
+            f"install the torchmosaic version that wrote it "
+            f"({checkpoint.get('versions', {}).get('torchmosaic', 'unknown')})")
+    missing = [k for k in ("controllers", "config") if k not in checkpoint]
+    if missing or not {"mosaic", "single"} <= set(checkpoint.get("controllers", {})):
+        raise CheckpointError(f"{path} lacks {missing or 'the mosaic/single controllers'}; "
+                              f"{fix}")
+    return checkpoint
+
+
+def load_controllers(path_or_checkpoint: str | os.PathLike | dict) -> dict[str, MosaicMixer]:
+    """The three controllers of a checkpoint.
+
+    Returns
+    -------
+    dict
+        ``"mosaic"``: the modular controller; ``"single"``: one module trained on all data;
+        ``"hard_switch"``: the mosaic models with argmax responsibilities. All in eval mode
+        and ``reset()``.
+    """
+    checkpoint = (path_or_checkpoint if isinstance(path_or_checkpoint, dict)
+                  else load_checkpoint(path_or_checkpoint))
+    where = "the given checkpoint" if isinstance(path_or_checkpoint, dict) else path_or_checkpoint
+    try:
+        controllers = {
+            "mosaic": mixer_from_dict(checkpoint["controllers"]["mosaic"]),
+            "single": mixer_from_dict(checkpoint["controllers"]["single"]),
+            "hard_switch": mixer_from_dict(checkpoint["controllers"]["mosaic"],
+                                           hard_switch=True),
+        }
+    except (KeyError, RuntimeError, TypeError) as error:
+        raise CheckpointError(f"{where}: the saved models do not match this torchmosaic "
+                              f"version ({type(error).__name__}: {error}); retrain with "
+                              "`python -m torchmosaic.train`") from error
+    for mixer in controllers.values():
+        mixer.eval()
+        mixer.reset()
+    return controllers

@@ -1,0 +1,417 @@
+"""Config schemas of the training app: plain dataclasses, one per config group.
+
+Nothing here imports Hydra. The entry point (:mod:`torchmosaic.train`) registers these
+schemas in Hydra's ConfigStore, so a typo in a key fails at composition, and calls
+:func:`validate` first thing, so a bad value (``cluster.gamma <= 0``, ``cluster.margin < 0``,
+``mixer.smoothing`` outside ``[0, 1)``, ...) fails at start-up with a message naming the key.
+
+Groups (``conf/<group>/*.yaml``): ``data``, ``cluster``, ``model``, ``mixer``, ``robot``
+(schema :class:`torchmosaic.robot.config.RobotConfig`), ``bottle``, ``logger``, ``exp``
+(experiments, ``# @package _global_``) and ``hydra``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
+
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "ClusterConfig",
+    "ModelConfig",
+    "MixerConfig",
+    "BottleConfig",
+    "LoggerConfig",
+    "Config",
+    "RobotConfig",
+    "validate",
+    "GROUP_SCHEMAS",
+]
+
+_SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
+
+
+class ConfigError(ValueError):
+    """An invalid config value; the message names the key, the value and the fix."""
+
+
+@dataclass
+class DataConfig:
+    """Where the demonstrations come from and how they are preprocessed (paper sec. 4.1-4.2).
+
+    Parameters
+    ----------
+    source : str
+        ``"synthetic"``: run the synthetic demonstrator (cached under ``cache_dir``, keyed by
+        the hash of this config); ``"folder"``: read recordings from ``folder``.
+    folder : str or None
+        Folder of recordings (one sub-folder per demonstration) when ``source="folder"``.
+    setups : list of str
+        Setups to synthesize (bottle + cap, e.g. ``"b4c3"``).
+    repetitions : int
+        Repetitions per setup.
+    seed : int
+        Seed of the synthetic demonstrator.
+    rate : float
+        Resampling rate (Hz) of the preprocessing.
+    cutoff_hz : float or None
+        Low-pass cutoff (Hz); ``None`` keeps the preprocessing's default.
+    n_cycles : int
+        Turning cycles kept per demonstration.
+    heldout_repetitions : list of int
+        Repetitions held out for evaluation; the models train on the others. The clustering
+        (module discovery) uses every repetition, as the paper does.
+    cache_dir : str
+        Cache of synthesized data sets (relative paths are relative to the working directory).
+    on_error : str
+        ``"raise"`` (fail listing every bad recording) or ``"skip"`` (skip them with a warning).
+    """
+
+    source: str = "synthetic"
+    folder: str | None = None
+    setups: list[str] = field(default_factory=lambda: list(_SETUPS))
+    repetitions: int = 3
+    seed: int = 0
+    rate: float = 100.0
+    cutoff_hz: float | None = None
+    n_cycles: int = 4
+    heldout_repetitions: list[int] = field(default_factory=lambda: [3])
+    cache_dir: str = "outputs/.cache"
+    on_error: str = "raise"
+
+
+@dataclass
+class ClusterConfig:
+    """Module discovery: pairwise DTW distances and Algorithm 1 (paper sec. 3.2.2, 4.3.1).
+
+    Parameters
+    ----------
+    method : str
+        Pairwise distance: ``"divergence"`` (soft-DTW divergence), ``"soft"`` or ``"dtw"``.
+    gamma : float
+        Soft-DTW smoothing (> 0).
+    normalize : str
+        ``"path"`` divides by the (soft) alignment path length, the paper's "average
+        distance between corresponding points"; ``"none"`` keeps the raw cost.
+    band : int or None
+        Sakoe-Chiba radius (samples), ``None`` for no band.
+    margin : float
+        Threshold margin over the largest same-group distance (the paper's 10 %), >= 0.
+    threshold : float or None
+        A fixed clustering threshold (> 0) instead of the rule above.
+    barycenter_gamma : float
+        Soft-DTW smoothing of each cluster's barycenter (the module's reference trajectory).
+    barycenter_max_iter : int
+        Optimizer iterations of the barycenter.
+    """
+
+    method: str = "divergence"
+    gamma: float = 0.1
+    normalize: str = "path"
+    band: int | None = None
+    margin: float = 0.10
+    threshold: float | None = None
+    barycenter_gamma: float = 0.1
+    barycenter_max_iter: int = 30
+
+
+@dataclass
+class ModelConfig:
+    """Forward/inverse GMMs per module (paper sec. 3.2.3, 4.3.2).
+
+    Parameters
+    ----------
+    forward_candidates : list of int
+        Numbers of Gaussians tried by BIC for each forward model (paper Fig. 9).
+    inverse_candidates : list of int
+        The same for each inverse model.
+    single_candidates : list of int
+        The same for the single-module baseline trained on all data.
+    max_iter : int
+        EM iterations per fit.
+    tol : float
+        EM convergence tolerance on the mean log-likelihood.
+    n_init : int
+        EM restarts per candidate.
+    reg_covar : float
+        Added to every covariance diagonal (in the models' standardized features), > 0.
+    differences : bool
+        Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
+        reparametrization with unit Jacobian that keeps the covariances well conditioned.
+    training : str
+        ``"em"`` (EM per module, the default) or ``"gradient"`` (EM, then joint gradient
+        fine-tuning of every GMM through the mixer on the action-prediction loss).
+    gradient_steps : int
+        Optimizer steps of the fine-tuning.
+    gradient_lr : float
+        Adam learning rate of the fine-tuning (> 0).
+    gradient_batch : int
+        Segments per fine-tuning step.
+    """
+
+    forward_candidates: list[int] = field(default_factory=lambda: [2, 4, 6, 8, 12, 16, 20, 25])
+    inverse_candidates: list[int] = field(default_factory=lambda: [2, 4, 6, 8, 12, 16, 20, 25])
+    single_candidates: list[int] = field(default_factory=lambda: [2, 4, 6, 8, 12, 16, 20, 25])
+    max_iter: int = 100
+    tol: float = 1e-4
+    n_init: int = 1
+    reg_covar: float = 1e-6
+    differences: bool = True
+    training: str = "em"
+    gradient_steps: int = 100
+    gradient_lr: float = 3e-3
+    gradient_batch: int = 16
+
+
+@dataclass
+class MixerConfig:
+    """The MOSAIC mixer (paper sec. 3.3, 4.4).
+
+    Parameters
+    ----------
+    smoothing : float
+        Coefficient ``alpha`` of the first-order low-pass filter on the responsibilities,
+        ``lambda_bar_t = alpha * lambda_bar_{t-1} + (1 - alpha) * lambda_t``, in ``[0, 1)``;
+        0 disables the filter.
+    responsibility : str
+        ``"joint"``: eq. 13, the joint likelihood ``p(s_t, s_{t-1}, a_{t-1})``;
+        ``"conditional"``: ``p(s_t | s_{t-1}, a_{t-1})`` as in the original MOSAIC.
+    compensation_torque : float
+        Constant torque (N·m) added to the blended command (Algorithm 2, line 16).
+    desired : str
+        Source of ``s*_{t+1}`` when the caller gives none: ``"reference"`` (follow the
+        responsibility-weighted velocity of the modules' barycenters, indexed by time since
+        ``reset()``) or ``"constant"`` (``s_t + desired_velocity * dt``).
+    desired_velocity : float
+        Cap velocity (rad/s) of ``desired="constant"``.
+    dt : float
+        Control period (s) used by ``desired="constant"``.
+    """
+
+    smoothing: float = 0.8
+    responsibility: str = "joint"
+    compensation_torque: float = 0.0
+    desired: str = "reference"
+    desired_velocity: float = 1.0
+    dt: float = 0.01
+
+
+@dataclass
+class BottleConfig:
+    """The evaluation bottle (``conf/bottle/*.yaml``; see :class:`torchmosaic.bottle.Bottle`)."""
+
+    name: str = "b4"
+    seal_torque: float = 3.0
+    kinetic_torque: float = 1.0
+    restiction_torque: float = 1.3
+    open_angle: float = 8.7
+    kinetic_slope: float = -0.03
+    thread_pitch: float = 0.0027
+    description: str = ""
+
+
+@dataclass
+class LoggerConfig:
+    """What the run writes besides checkpoint.pt and metrics.json.
+
+    Parameters
+    ----------
+    tensorboard : bool
+        Write TensorBoard logs under ``<run dir>/tensorboard``.
+    figures : bool
+        Write the PNG figures and the Table 2 markdown.
+    progress : bool
+        Show progress bars on stderr.
+    """
+
+    tensorboard: bool = True
+    figures: bool = True
+    progress: bool = True
+
+
+@dataclass
+class Config:
+    """The training app's whole config (``conf/config.yaml``).
+
+    Parameters
+    ----------
+    seed : int
+        Seed of the EM initializations and the fine-tuning.
+    checkpoint : str or None
+        A checkpoint to evaluate instead of training (used by ``torchmosaic.evaluate``).
+    episodes : int
+        Robot episodes per controller.
+    render : bool
+        Render an episode to MP4 (robot evaluation).
+    objective : str
+        Dotted key of metrics.json that the app returns (for sweepers), e.g.
+        ``"heldout_rmse.mosaic"``.
+    """
+
+    seed: int = 0
+    checkpoint: str | None = None
+    episodes: int = 20
+    render: bool = False
+    objective: str = "heldout_rmse.mosaic"
+    data: DataConfig = field(default_factory=DataConfig)
+    cluster: ClusterConfig = field(default_factory=ClusterConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    mixer: MixerConfig = field(default_factory=MixerConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    bottle: BottleConfig = field(default_factory=BottleConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+#: group name -> schema, for the ConfigStore
+GROUP_SCHEMAS = {
+    "data": DataConfig,
+    "cluster": ClusterConfig,
+    "model": ModelConfig,
+    "mixer": MixerConfig,
+    "robot": RobotConfig,
+    "bottle": BottleConfig,
+    "logger": LoggerConfig,
+}
+
+
+def _get(cfg: Any, dotted: str) -> Any:
+    node = cfg
+    for part in dotted.split("."):
+        node = node[part] if isinstance(node, Mapping) else getattr(node, part)
+    return node
+
+
+def validate(cfg: Any) -> Any:
+    """Check the values of a composed config; raise :class:`ConfigError` naming the key.
+
+    Parameters
+    ----------
+    cfg : Config, DictConfig or mapping
+        The composed config.
+
+    Returns
+    -------
+    cfg, unchanged.
+    """
+    def fail(key: str, problem: str, fix: str) -> None:
+        raise ConfigError(f"config key {key!r}: {problem} (got {_get(cfg, key)!r}); {fix}")
+
+    def number(key: str) -> float:
+        value = _get(cfg, key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            fail(key, "must be a finite number", "set it to a number")
+        return float(value)
+
+    def positive(key: str) -> None:
+        if number(key) <= 0:
+            fail(key, "must be > 0", f"set {key}=<a positive value>")
+
+    def integer(key: str, low: int) -> None:
+        value = _get(cfg, key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            fail(key, f"must be an integer >= {low}", f"set {key}=<an integer >= {low}>")
+
+    def choice(key: str, options: tuple[str, ...]) -> None:
+        if _get(cfg, key) not in options:
+            fail(key, f"must be one of {list(options)}", f"set {key}={options[0]}")
+
+    def candidates(key: str) -> None:
+        value = list(_get(cfg, key))
+        if not value or any(isinstance(k, bool) or not isinstance(k, int) or k < 1 for k in value):
+            fail(key, "must be a non-empty list of integers >= 1", f"set {key}=[2,4,8]")
+
+    # data
+    choice("data.source", ("synthetic", "folder"))
+    if _get(cfg, "data.source") == "folder" and not _get(cfg, "data.folder"):
+        fail("data.folder", "is required when data.source=folder",
+             "set data.folder=<folder of recordings>")
+    if not list(_get(cfg, "data.setups")):
+        fail("data.setups", "must name at least one setup", "set data.setups=[b1c3,b4c3]")
+    integer("data.repetitions", 2)
+    integer("data.n_cycles", 1)
+    positive("data.rate")
+    if _get(cfg, "data.cutoff_hz") is not None:
+        positive("data.cutoff_hz")
+        if number("data.cutoff_hz") >= number("data.rate") / 2:
+            fail("data.cutoff_hz", "must be below the Nyquist frequency data.rate / 2",
+                 "lower data.cutoff_hz")
+    held = list(_get(cfg, "data.heldout_repetitions"))
+    reps = _get(cfg, "data.repetitions")
+    if not held or any(not isinstance(r, int) or r < 1 or r > reps for r in held) \
+            or len(set(held)) >= reps:
+        fail("data.heldout_repetitions",
+             f"must be a non-empty list of repetitions in 1..{reps} that leaves at least one "
+             "for training", "set data.heldout_repetitions=[3]")
+    choice("data.on_error", ("raise", "skip"))
+    # cluster
+    choice("cluster.method", ("divergence", "soft", "dtw"))
+    positive("cluster.gamma")
+    choice("cluster.normalize", ("path", "none"))
+    if _get(cfg, "cluster.band") is not None:
+        integer("cluster.band", 1)
+    if number("cluster.margin") < 0:
+        fail("cluster.margin", "must be >= 0", "set cluster.margin=0.10")
+    if _get(cfg, "cluster.threshold") is not None:
+        positive("cluster.threshold")
+    positive("cluster.barycenter_gamma")
+    integer("cluster.barycenter_max_iter", 1)
+    # model
+    for key in ("model.forward_candidates", "model.inverse_candidates", "model.single_candidates"):
+        candidates(key)
+    integer("model.max_iter", 1)
+    if number("model.tol") < 0:
+        fail("model.tol", "must be >= 0", "set model.tol=1e-4")
+    integer("model.n_init", 1)
+    positive("model.reg_covar")
+    choice("model.training", ("em", "gradient"))
+    integer("model.gradient_steps", 1)
+    positive("model.gradient_lr")
+    integer("model.gradient_batch", 1)
+    # mixer
+    smoothing = number("mixer.smoothing")
+    if not 0.0 <= smoothing < 1.0:
+        fail("mixer.smoothing", "the low-pass filter coefficient must lie in [0, 1)",
+             "set mixer.smoothing=0.8 (0 disables the filter)")
+    choice("mixer.responsibility", ("joint", "conditional"))
+    number("mixer.compensation_torque")
+    choice("mixer.desired", ("reference", "constant"))
+    number("mixer.desired_velocity")
+    positive("mixer.dt")
+    # top level
+    integer("episodes", 0)
+    if not isinstance(_get(cfg, "objective"), str) or not _get(cfg, "objective"):
+        fail("objective", "must be a dotted metrics.json key", "set objective=heldout_rmse.mosaic")
+    # bottle (the same checks as torchmosaic.bottle.Bottle)
+    for key in ("bottle.seal_torque", "bottle.kinetic_torque", "bottle.restiction_torque",
+                "bottle.open_angle"):
+        positive(key)
+    # robot: RobotConfig validates itself
+    robot = _get(cfg, "robot")
+    try:
+        robot_config_from_dict(robot if isinstance(robot, RobotConfig) else dict(robot))
+    except ValueError as error:
+        raise ConfigError(f"config group 'robot': {error}") from error
+    return cfg
+
+
+def to_dataclass(cfg: Any, schema: type = Config) -> Any:
+    """Build the dataclass ``schema`` from a (validated) mapping, recursively."""
+    if isinstance(cfg, schema):
+        return cfg
+    kwargs = {}
+    for f in dataclasses.fields(schema):
+        value = cfg[f.name] if isinstance(cfg, Mapping) else getattr(cfg, f.name)
+        if dataclasses.is_dataclass(f.default_factory() if f.default_factory is not
+                                    dataclasses.MISSING else None):
+            sub = f.default_factory().__class__
+            value = to_dataclass(value, sub)
+        elif isinstance(value, (list, tuple)) or type(value).__name__ == "ListConfig":
+            value = list(value)
+        kwargs[f.name] = value
+    return schema(**kwargs)
