@@ -1,0 +1,322 @@
+"""Module discovery: the paper's agglomerative clustering (sec. 3.2.2, Algorithm 1).
+
+``agglomerative(distances, threshold)`` runs Algorithm 1 as written:
+
+1. every series starts as its own cluster;
+2. one *pass* (one "hierarchy" of the paper) visits the clusters that exist at the start of
+   the pass, in order of their smallest member index (series order). A visited cluster A that
+   has not been absorbed earlier in the pass finds its nearest neighbour B among all current
+   clusters (average linkage: the mean distance over all cross pairs; ties go to the cluster
+   with the smaller smallest member). If that distance is below the threshold (strictly),
+   B is merged into A;
+3. passes repeat until one merges nothing.
+
+Distances are updated *immediately after every merge*: the merged cluster's average linkage
+to every other cluster is recomputed exactly (running sums of the cross-pair distances), so
+every decision uses the true average distances of the clusters as they are at that moment.
+Consequently the *stop property* holds: after the last pass no pair of clusters has an
+average distance below the threshold (each cluster's nearest neighbour is at or above it).
+
+``method="average"`` is the reference: scipy's average linkage (UPGMA, which always merges
+the globally closest pair) cut at the same threshold. On well-separated data both agree; they
+can differ where clusters chain, because Algorithm 1 lets the visited cluster merge with its
+own nearest neighbour even when another pair elsewhere is closer, and the visiting order then
+decides which merges happen first.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "Clustering",
+    "Merge",
+    "agglomerative",
+    "threshold_from_groups",
+    "adjusted_rand_index",
+]
+
+
+@dataclass(frozen=True)
+class Merge:
+    """One merge: clusters ``a`` and ``b`` (scipy linkage ids: 0..N-1 are series, N+k is the
+    k-th merge) joined at average distance ``distance`` into ``size`` series, id ``new_id``."""
+
+    a: int
+    b: int
+    distance: float
+    size: int
+    new_id: int
+
+
+@dataclass
+class Clustering:
+    """Result of :func:`agglomerative`.
+
+    Attributes
+    ----------
+    labels : LongTensor, shape (N,)
+        Cluster of each series, numbered 0..n_clusters-1 in order of the smallest member.
+    n_clusters : int
+    history : list of list of Merge
+        The merge history, one level per pass (passes that merged nothing are not listed).
+    levels : list of LongTensor, each shape (N,)
+        Labels after each pass (same length as ``history``).
+    threshold : float
+    method : str
+    distances : Tensor, shape (N, N)
+        The input distance matrix (float64, CPU), kept to complete the dendrogram.
+    """
+
+    labels: Tensor
+    n_clusters: int
+    history: list = field(default_factory=list)
+    levels: list = field(default_factory=list)
+    threshold: float = float("nan")
+    method: str = "algorithm1"
+    distances: Tensor | None = None
+
+    @property
+    def n_passes(self) -> int:
+        """Number of passes that merged something (the paper's "times of merging")."""
+        return len(self.history)
+
+    def to_linkage(self) -> np.ndarray:
+        """The merge tree in scipy's linkage format, shape (N-1, 4), for ``dendrogram``.
+
+        Rows ``[id_a, id_b, distance, size]`` in merge order: first Algorithm 1's merges
+        (distances below the threshold; in Algorithm 1's order they need not be monotonic),
+        then the final clusters joined by plain average linkage above the threshold so the
+        tree is complete. ``labels`` (not an ``fcluster`` cut) is the clustering result.
+        """
+        merges = [m for level in self.history for m in level]
+        n = self.labels.numel()
+        rows = [[m.a, m.b, m.distance, m.size] for m in merges]
+        if self.distances is not None and self.n_clusters > 1:
+            # join the final clusters with average linkage (distances >= threshold)
+            dist = self.distances.to(torch.float64)
+            members = {i: [i] for i in range(n)}
+            alive = set(range(n))
+            for m in merges:
+                members[m.new_id] = members[m.a] + members[m.b]
+                alive.difference_update((m.a, m.b))
+                alive.add(m.new_id)
+            alive = sorted(alive)
+            next_id = n + len(merges)
+            while len(alive) > 1:
+                best = None
+                for p in range(len(alive)):
+                    for q in range(p + 1, len(alive)):
+                        ma, mb = members[alive[p]], members[alive[q]]
+                        d = float(dist[ma][:, mb].mean())
+                        if best is None or d < best[0]:
+                            best = (d, p, q)
+                d, p, q = best
+                a, b = alive[p], alive[q]
+                members[next_id] = members[a] + members[b]
+                rows.append([a, b, d, len(members[next_id])])
+                alive = [x for x in alive if x not in (a, b)] + [next_id]
+                next_id += 1
+        return np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+
+
+def _check_distances(distances) -> Tensor:
+    d = torch.as_tensor(distances)
+    if d.dim() != 2 or d.shape[0] != d.shape[1]:
+        raise ValueError(f"distances must be a square (N, N) matrix, got shape {tuple(d.shape)}")
+    if not d.dtype.is_floating_point:
+        d = d.to(torch.float64)
+    d = d.detach().to("cpu", torch.float64)
+    if not bool(torch.isfinite(d).all()):
+        raise ValueError("distances contain NaN or inf; recompute the distance matrix")
+    if d.numel() and bool((d < 0).any()):
+        raise ValueError(
+            f"distances must be non-negative, found {float(d.min()):.3g}; use "
+            "pairwise(method='divergence' or 'dtw'), not the raw soft-DTW values"
+        )
+    scale = float(d.abs().max()) if d.numel() else 0.0
+    if d.numel() and not torch.allclose(d, d.T, rtol=0.0, atol=1e-9 * max(scale, 1e-300)):
+        raise ValueError(
+            f"distances must be symmetric, max |D - D.T| = {float((d - d.T).abs().max()):.3g}; "
+            "symmetrize it with (D + D.T) / 2"
+        )
+    return d
+
+
+def _check_threshold(threshold) -> float:
+    try:
+        t = float(threshold)
+    except (TypeError, ValueError):
+        raise ValueError(f"threshold must be a positive number, got {threshold!r}") from None
+    if not math.isfinite(t) or t <= 0:
+        raise ValueError(f"threshold must be a positive finite number, got {threshold!r}")
+    return t
+
+
+def _relabel(groups_of_points: list[list[int]], n: int) -> Tensor:
+    labels = torch.empty(n, dtype=torch.long)
+    for k, members in enumerate(sorted(groups_of_points, key=min)):
+        labels[members] = k
+    return labels
+
+
+def _algorithm1(d: Tensor, threshold: float):
+    n = d.shape[0]
+    clusters = [[i] for i in range(n)]  # members, in list order = order of smallest member
+    ids = list(range(n))  # linkage id of each cluster
+    sums = d.clone()  # sums[p, q] = sum of cross-pair distances of clusters p and q
+    sizes = torch.ones(n, dtype=torch.float64)
+    next_id = n
+    history, levels = [], []
+    mergeable = True
+    while mergeable:  # one pass = one hierarchy level
+        mergeable = False
+        level = []
+        visit = [ids[p] for p in range(len(clusters))]
+        for cid in visit:
+            if cid not in ids:  # absorbed into another cluster earlier in this pass
+                continue
+            a = ids.index(cid)
+            if len(clusters) < 2:
+                break
+            avg = sums[a] / (sizes[a] * sizes)  # average linkage to every cluster
+            avg[a] = math.inf
+            b = int(torch.argmin(avg))  # first minimum: smallest member order
+            dist = float(avg[b])
+            if dist < threshold:
+                # merge B into A: A keeps its place in the visiting order
+                clusters[a] = clusters[a] + clusters[b]
+                sums[a] += sums[b]
+                sums[:, a] += sums[:, b]
+                sums[a, a] = 0.0
+                sizes[a] += sizes[b]
+                level.append(Merge(ids[a], ids[b], dist, len(clusters[a]), next_id))
+                ids[a] = next_id
+                next_id += 1
+                keep = [p for p in range(len(clusters)) if p != b]
+                sums = sums[keep][:, keep]
+                sizes = sizes[keep]
+                del clusters[b], ids[b]
+                mergeable = True
+        if level:
+            history.append(level)
+            levels.append(_relabel(clusters, n))
+    return clusters, history, levels
+
+
+def _scipy_average(d: Tensor, threshold: float):
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+
+    n = d.shape[0]
+    if n == 1:
+        return [[0]], []
+    z = linkage(squareform(d.numpy(), checks=False), method="average")
+    cut = np.nextafter(threshold, -np.inf)  # fcluster keeps heights <= t; we need < threshold
+    flat = fcluster(z, t=cut, criterion="distance")
+    groups = [np.flatnonzero(flat == c).tolist() for c in np.unique(flat)]
+    merges = [Merge(int(r[0]), int(r[1]), float(r[2]), int(r[3]), n + k)
+              for k, r in enumerate(z) if r[2] < threshold]
+    return groups, [merges] if merges else []
+
+
+def agglomerative(distances, threshold: float, *, method: str = "algorithm1") -> Clustering:
+    """Cluster series from their distance matrix: the paper's Algorithm 1 (sec. 3.2.2).
+
+    Parameters
+    ----------
+    distances : Tensor or array, shape (N, N)
+        Symmetric, non-negative, finite (e.g. :func:`torchmosaic.dtw.pairwise`).
+    threshold : float
+        Clusters merge while their average distance is strictly below it (> 0).
+    method : {"algorithm1", "average"}
+        ``"algorithm1"``: the paper's greedy passes (see the module docstring for the
+        visiting order and distance updates). ``"average"``: scipy's average linkage cut at
+        the threshold, as a reference (its history has a single level).
+
+    Returns
+    -------
+    Clustering
+    """
+    d = _check_distances(distances)
+    threshold = _check_threshold(threshold)
+    n = d.shape[0]
+    if n == 0:
+        raise ValueError("distances is empty; need at least one series")
+    if method == "algorithm1":
+        groups, history, levels = _algorithm1(d, threshold)
+    elif method == "average":
+        groups, history = _scipy_average(d, threshold)
+        levels = [_relabel(groups, n)] if history else []
+    else:
+        raise ValueError(f"method must be 'algorithm1' or 'average', got {method!r}")
+    labels = _relabel(groups, n)
+    return Clustering(labels=labels, n_clusters=len(groups), history=history, levels=levels,
+                      threshold=threshold, method=method, distances=d)
+
+
+def threshold_from_groups(distances, groups, margin: float = 0.10) -> float:
+    """The paper's threshold rule (sec. 4.3.1): the largest distance between two series of
+    the same group (same setup and same cycle), times ``1 + margin`` (0.04 -> 0.044).
+
+    Parameters
+    ----------
+    distances : Tensor or array, shape (N, N)
+    groups : Tensor or sequence of int, shape (N,)
+    margin : float
+        Relative margin, >= 0.
+
+    Returns
+    -------
+    float
+    """
+    d = _check_distances(distances)
+    g = torch.as_tensor(groups).reshape(-1)
+    if g.numel() != d.shape[0]:
+        raise ValueError(f"groups has {g.numel()} entries but distances is "
+                         f"{d.shape[0]}x{d.shape[0]}; pass one group id per series")
+    if g.dtype.is_floating_point or g.dtype == torch.bool:
+        raise ValueError(f"groups must hold integer ids, got dtype {g.dtype}")
+    margin = float(margin)
+    if not math.isfinite(margin) or margin < 0:
+        raise ValueError(f"margin must be a finite number >= 0, got {margin!r}")
+    same = (g[:, None] == g[None, :]) & ~torch.eye(g.numel(), dtype=torch.bool)
+    if not bool(same.any()):
+        raise ValueError("no group has two or more series; cannot derive a threshold")
+    return float(d[same].max()) * (1.0 + margin)
+
+
+def adjusted_rand_index(a, b) -> float:
+    """Adjusted Rand index (Hubert & Arabie, 1985) between two labelings of N items.
+
+    a, b : Tensor or sequence of int, shape (N,). Returns a float, 1 for identical partitions.
+    """
+    a = torch.as_tensor(a).reshape(-1).long()
+    b = torch.as_tensor(b).reshape(-1).long()
+    if a.numel() != b.numel():
+        raise ValueError(f"labelings have different lengths: {a.numel()} and {b.numel()}")
+    n = a.numel()
+    if n < 2:
+        return 1.0
+    _, ai = torch.unique(a, return_inverse=True)
+    _, bi = torch.unique(b, return_inverse=True)
+    table = torch.zeros(int(ai.max()) + 1, int(bi.max()) + 1, dtype=torch.float64)
+    table.index_put_((ai, bi), torch.ones(n, dtype=torch.float64), accumulate=True)
+
+    def comb2(t):
+        return (t * (t - 1) / 2).sum()
+
+    sum_ij = comb2(table)
+    sum_a = comb2(table.sum(1))
+    sum_b = comb2(table.sum(0))
+    total = n * (n - 1) / 2
+    expected = sum_a * sum_b / total
+    max_index = (sum_a + sum_b) / 2
+    if float(max_index - expected) == 0.0:  # both trivial partitions (all one / all singletons)
+        return 1.0
+    return float((sum_ij - expected) / (max_index - expected))
