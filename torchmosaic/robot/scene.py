@@ -1,0 +1,313 @@
+"""The MuJoCo cap-opening scene: model building, cap hinge friction, sensors, grasp IK.
+
+The arm and hand come from ``assets/iiwa14.xml`` (or ``RobotConfig.model_path``); the table,
+bottle and cap from ``assets/scene_bottle.xml``, which includes the arm file. The cap-bottle
+friction is the one model of :class:`torchmosaic.bottle.CapFriction`, applied on the cap
+hinge every physics step by :class:`CapHinge`:
+
+- stuck (sealed, or re-stuck after a stop): the equality ``seal_lock`` holds the hinge at its
+  angle, and the lock's constraint force is the torque the hand transmits;
+- sliding: the hinge's ``frictionloss`` is set to the kinetic torque (a constraint, so the
+  cap stops without chattering); the transmitted torque is the contacts' generalized force;
+- open (thread travel past ``open_angle``): the thread equality and all friction switch off,
+  and the cap can be lifted off along its slide joint.
+
+Finger-cap friction is MuJoCo's own contact friction (condim 4, elliptic cones, impratio 100: at 10, soft friction let a held cap creep 0.08 rad/s at a third of the slip torque).
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from torchmosaic.bottle import Bottle, Cap, CapFriction
+
+__all__ = [
+    "ASSET_DIR",
+    "ARM_FILE",
+    "SCENE_FILE",
+    "ARM_JOINTS",
+    "TORQUE_LIMITS",
+    "scene_xml",
+    "build_model",
+    "CapHinge",
+    "Scene",
+]
+
+ASSET_DIR = Path(__file__).resolve().parents[2] / "assets"
+ARM_FILE = ASSET_DIR / "iiwa14.xml"
+SCENE_FILE = ASSET_DIR / "scene_bottle.xml"
+ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
+#: iiwa 14 R820 joint torque limits (N·m), Drake iiwa_description (KUKA brochure p. 30).
+TORQUE_LIMITS = np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0])
+
+
+def scene_xml(bottle: Bottle, cap: Cap, *, arm_path: str | Path | None = None,
+              bottle_offset: tuple[float, float] = (0.0, 0.0)) -> str:
+    """MJCF text of the scene for one bottle and cap.
+
+    Parameters
+    ----------
+    bottle : Bottle
+        Sets the thread pitch (rise per radian).
+    cap : Cap
+        Sets the cap radius, mass and finger-cap friction.
+    arm_path : path, optional
+        Arm + hand MJCF to include (default ``assets/iiwa14.xml``).
+    bottle_offset : (float, float)
+        Shift (m) of the bottle on the table in x, y (the grasp offset of an episode).
+    """
+    arm_path = Path(arm_path) if arm_path is not None else ARM_FILE
+    if not arm_path.is_file():
+        raise FileNotFoundError(f"robot.model_path: no MJCF file at {arm_path}")
+    root = ET.parse(SCENE_FILE).getroot()
+    root.find("include").set("file", str(arm_path.resolve()))
+    bottle_body = root.find(".//body[@name='bottle']")
+    bottle_body.set("pos", f"{bottle_offset[0]:.6g} {bottle_offset[1]:.6g} 0.05")
+    cap_geom = root.find(".//geom[@name='cap_geom']")
+    cap_geom.set("size", f"{cap.radius:.6g} 0.011")
+    cap_geom.set("mass", f"{cap.mass:.6g}")
+    cap_geom.set("friction", f"{cap.finger_friction:.6g} 0.02 0.0001")
+    thread = root.find(".//equality/joint[@name='thread']")
+    thread.set("polycoef", f"0 {bottle.thread_pitch / (2 * math.pi):.8g} 0 0 0")
+    return ET.tostring(root, encoding="unicode")
+
+
+def build_model(bottle: Bottle, cap: Cap, *, physics_dt: float = 0.002,
+                arm_path: str | Path | None = None,
+                bottle_offset: tuple[float, float] = (0.0, 0.0)) -> mujoco.MjModel:
+    """Compile the scene (see :func:`scene_xml`) with timestep ``physics_dt`` (s)."""
+    model = mujoco.MjModel.from_xml_string(
+        scene_xml(bottle, cap, arm_path=arm_path, bottle_offset=bottle_offset))
+    model.opt.timestep = physics_dt
+    # the pads' skin friction equals the cap's finger friction (MuJoCo takes the max)
+    for name in ("pad_left", "pad_right"):
+        model.geom(name).friction[0] = cap.finger_friction
+    for name in ARM_JOINTS:
+        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
+            raise ValueError(f"robot.model_path: the arm MJCF has no joint {name!r}; the scene "
+                             f"needs joints joint1..joint7, a 'grasp_site' and the two fingers")
+    return model
+
+
+_CONTACT_TYPES = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
+                  int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
+                  int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC))
+_EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+
+
+class CapHinge:
+    """Applies :class:`CapFriction` on the cap hinge of a compiled scene, every physics step.
+
+    Parameters
+    ----------
+    model, data : mujoco.MjModel, mujoco.MjData
+    friction : CapFriction
+        The stick-slip state (reset here).
+    """
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData,
+                 friction: CapFriction) -> None:
+        self.model, self.data, self.friction = model, data, friction
+        hinge = model.joint("cap_hinge")
+        self.qadr = int(hinge.qposadr[0])
+        self.dof = int(hinge.dofadr[0])
+        self.lock_id = int(model.equality("seal_lock").id)
+        self.thread_id = int(model.equality("thread").id)
+        self.reset()
+
+    def reset(self) -> None:
+        """A sealed, stuck cap at its current angle."""
+        self.friction.reset()
+        self.transmitted = 0.0
+        self._lock(float(self.data.qpos[self.qadr]))
+        self.data.eq_active[self.thread_id] = 1
+        self.opened = False
+
+    @property
+    def angle(self) -> float:
+        """Thread travel (rad), + opening."""
+        return float(self.data.qpos[self.qadr])
+
+    def _lock(self, angle: float) -> None:
+        self.model.eq_data[self.lock_id, 0] = angle
+        self.data.eq_active[self.lock_id] = 1
+        self.model.dof_frictionloss[self.dof] = 0.0
+
+    def transmitted_torque(self) -> float:
+        """Torque (N·m) the hand transmits to the cap about its axis, from the last solve.
+
+        While locked, it is minus the lock's constraint torque (the lock cancels everything
+        else acting on the hinge); while sliding, the contacts' generalized force.
+        """
+        d = self.data
+        if d.nefc == 0:
+            return 0.0
+        types = d.efc_type
+        ids = d.efc_id
+        jac = d.efc_J.reshape(d.nefc, self.model.nv)[:, self.dof]
+        force = d.efc_force
+        if self.data.eq_active[self.lock_id]:
+            rows = (types == _EQUALITY) & (ids == self.lock_id)
+            return float(-(jac[rows] * force[rows]).sum())
+        rows = np.isin(types, _CONTACT_TYPES)
+        return float((jac[rows] * force[rows]).sum())
+
+    def update(self) -> None:
+        """Advance the stick-slip state; call once before every ``mj_step``."""
+        d = self.data
+        angle = self.angle
+        velocity = float(d.qvel[self.dof])
+        applied = self.transmitted_torque()
+        self.transmitted = applied
+        was_stuck = self.friction.stuck
+        friction = self.friction.friction_torque(applied, velocity, angle)
+        if self.friction.is_open(angle):
+            if not self.opened:
+                self.opened = True
+                d.eq_active[self.lock_id] = 0
+                d.eq_active[self.thread_id] = 0
+                self.model.dof_frictionloss[self.dof] = 0.0
+            return
+        if self.friction.stuck:
+            if not was_stuck or not d.eq_active[self.lock_id]:
+                self._lock(angle)
+                d.qvel[self.dof] = 0.0
+        else:
+            d.eq_active[self.lock_id] = 0
+            self.model.dof_frictionloss[self.dof] = abs(friction)
+
+
+@dataclass
+class Sensors:
+    """One reading of the robot's sensors (true values; the controller adds noise)."""
+
+    q: np.ndarray          # (7,) arm joint angles (rad)
+    qd: np.ndarray         # (7,) joint velocities (rad/s)
+    pad_forces: np.ndarray  # (2,) fingertip normal forces (N)
+    bottle_torque: float   # torque (N·m) about the bottle axis at the F/T sensor, + opening
+    cap_angle: float       # true thread travel (rad)
+    cap_rise: float        # cap height on its slide (m)
+
+
+class Scene:
+    """A compiled scene with its data, the cap hinge and index helpers.
+
+    Parameters
+    ----------
+    bottle : Bottle
+    cap : Cap
+    physics_dt : float
+        Timestep (s).
+    arm_path : path, optional
+        Arm MJCF (default ``assets/iiwa14.xml``).
+    bottle_offset : (float, float)
+        Bottle shift on the table (m).
+    """
+
+    def __init__(self, bottle: Bottle, cap: Cap, *, physics_dt: float = 0.002,
+                 arm_path: str | Path | None = None,
+                 bottle_offset: tuple[float, float] = (0.0, 0.0)) -> None:
+        self.bottle, self.cap = bottle, cap
+        self.model = build_model(bottle, cap, physics_dt=physics_dt, arm_path=arm_path,
+                                 bottle_offset=bottle_offset)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.arm_qadr = np.array([m.joint(n).qposadr[0] for n in ARM_JOINTS])
+        self.arm_dof = np.array([m.joint(n).dofadr[0] for n in ARM_JOINTS])
+        self.finger_qadr = np.array([m.joint(n).qposadr[0] for n in ("finger_left",
+                                                                      "finger_right")])
+        self.arm_act = np.array([m.actuator(n).id for n in ARM_JOINTS])
+        self.finger_act = np.array([m.actuator(n).id for n in ("finger_left", "finger_right")])
+        self.joint_range = np.array([m.joint(n).range for n in ARM_JOINTS])  # (7, 2)
+        self.torque_limits = np.array([m.actuator(n).forcerange[1] for n in ARM_JOINTS])
+        self.finger_max = float(m.actuator("finger_left").ctrlrange[1])
+        self.grasp_site = int(m.site("grasp_site").id)
+        self.cap_body = int(m.body("cap").id)
+        self.cap_geom = int(m.geom("cap_geom").id)
+        self.pad_geoms = (int(m.geom("pad_left").id), int(m.geom("pad_right").id))
+        self.cap_rise_qadr = int(m.joint("cap_rise").qposadr[0])
+        self._touch_adr = [int(m.sensor(n).adr[0]) for n in ("pad_left", "pad_right")]
+        self._torque_adr = int(m.sensor("bottle_torque").adr[0])
+        self.cap_hinge = CapHinge(m, self.data, CapFriction(bottle))
+        mujoco.mj_forward(m, self.data)
+        self.cap_center = self.data.geom_xpos[self.cap_geom].copy()
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def set_arm(self, q: np.ndarray, fingers: tuple[float, float] = (0.0, 0.0)) -> None:
+        """Put the arm at joint angles ``q`` (7,) at rest and the fingers at their openings."""
+        self.data.qpos[self.arm_qadr] = q
+        self.data.qvel[:] = 0.0
+        self.data.qpos[self.finger_qadr] = fingers
+        mujoco.mj_forward(self.model, self.data)
+
+    def bias(self) -> np.ndarray:
+        """Gravity + Coriolis torques (7,) of the arm joints, MuJoCo's ``qfrc_bias``."""
+        return self.data.qfrc_bias[self.arm_dof].copy()
+
+    def read(self) -> Sensors:
+        """True sensor values now."""
+        d = self.data
+        return Sensors(
+            q=d.qpos[self.arm_qadr].copy(),
+            qd=d.qvel[self.arm_dof].copy(),
+            pad_forces=np.array([d.sensordata[a] for a in self._touch_adr]),
+            bottle_torque=float(-d.sensordata[self._torque_adr + 2]),
+            cap_angle=self.cap_hinge.angle,
+            cap_rise=float(d.qpos[self.cap_rise_qadr]),
+        )
+
+    def step(self, arm_torque: np.ndarray, finger_force: tuple[float, float]) -> None:
+        """One physics step with arm joint torques (7,) and finger forces (N each)."""
+        self.data.ctrl[self.arm_act] = arm_torque
+        self.data.ctrl[self.finger_act] = finger_force
+        self.cap_hinge.update()
+        mujoco.mj_step(self.model, self.data)
+
+    def site_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """World position (3,) and rotation matrix (3, 3) of ``grasp_site``."""
+        return (self.data.site_xpos[self.grasp_site].copy(),
+                self.data.site_xmat[self.grasp_site].reshape(3, 3).copy())
+
+    def solve_grasp(self, target: np.ndarray, q7: float, q_init: np.ndarray | None = None,
+                    *, iterations: int = 300, tol: float = 1e-7) -> np.ndarray:
+        """Joint angles (7,) that put ``grasp_site`` at ``target`` (3,), hand axis down.
+
+        Damped least squares on joints 1-6 with MuJoCo's site Jacobian; joint 7 stays at
+        ``q7`` (it sets the finger direction about the cap axis).
+        """
+        m, d = self.model, self.data
+        saved_q, saved_v = d.qpos.copy(), d.qvel.copy()
+        q = (np.array([0.0, 0.6, 0.0, -1.6, 0.0, 0.9, q7]) if q_init is None
+             else np.array(q_init, dtype=float))
+        q[6] = q7
+        down = np.array([0.0, 0.0, -1.0])
+        jacp = np.zeros((3, m.nv))
+        jacr = np.zeros((3, m.nv))
+        for _ in range(iterations):
+            d.qpos[self.arm_qadr] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            pos = d.site_xpos[self.grasp_site]
+            z_axis = d.site_xmat[self.grasp_site].reshape(3, 3)[:, 2]
+            err = np.concatenate([target - pos, np.cross(z_axis, down)])
+            if np.linalg.norm(err) < tol:
+                break
+            mujoco.mj_jacSite(m, d, jacp, jacr, self.grasp_site)
+            jac = np.vstack([jacp, jacr])[:, self.arm_dof[:6]]
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-6 * np.eye(6), err)
+            q[:6] = np.clip(q[:6] + dq, self.joint_range[:6, 0], self.joint_range[:6, 1])
+        else:
+            raise RuntimeError(f"grasp IK did not converge (error {np.linalg.norm(err):.2e} "
+                               f"at target {target}); move the bottle within reach")
+        d.qpos[:], d.qvel[:] = saved_q, saved_v
+        mujoco.mj_forward(m, d)
+        return q
