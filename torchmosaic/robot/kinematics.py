@@ -13,7 +13,6 @@ from types import SimpleNamespace
 
 import mujoco
 import numpy as np
-import pytorch_kinematics as pk
 import pytorch_kinematics.mjcf as pk_mjcf
 import torch
 
