@@ -101,6 +101,9 @@ class ClusterConfig:
         distance between corresponding points"; ``"none"`` keeps the raw cost.
     band : int or None
         Sakoe-Chiba radius (samples), ``None`` for no band.
+    algorithm : str
+        ``"algorithm1"`` (the paper's greedy passes) or ``"average"`` (scipy's average
+        linkage cut at the same threshold, a reference).
     margin : float
         Threshold margin over the largest same-group distance (the paper's 10 %), >= 0.
     threshold : float or None
@@ -115,6 +118,7 @@ class ClusterConfig:
     gamma: float = 0.1
     normalize: str = "path"
     band: int | None = None
+    algorithm: str = "algorithm1"
     margin: float = 0.10
     threshold: float | None = None
     barycenter_gamma: float = 0.1
@@ -355,6 +359,7 @@ def validate(cfg: Any) -> Any:
     choice("cluster.normalize", ("path", "none"))
     if _get(cfg, "cluster.band") is not None:
         integer("cluster.band", 1)
+    choice("cluster.algorithm", ("algorithm1", "average"))
     if number("cluster.margin") < 0:
         fail("cluster.margin", "must be >= 0", "set cluster.margin=0.10")
     if _get(cfg, "cluster.threshold") is not None:

@@ -3,6 +3,7 @@ method: divergence
 gamma: 0.1
 normalize: path
 band: null
+algorithm: algorithm1   # algorithm1 (paper) | average (scipy reference)
 margin: 0.10            # the paper's 10 % over the largest same-group distance
 threshold: null         # a fixed threshold instead of the rule
 barycenter_gamma: 0.1

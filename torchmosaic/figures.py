@@ -1,0 +1,228 @@
+"""The paper's figures from results: matplotlib (Agg), pure functions, no state.
+
+Each ``*_figure`` function returns a new :class:`matplotlib.figure.Figure` (the caller saves
+it, logs it to TensorBoard, and closes it); :func:`table2_markdown` returns text.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, defaultdict
+from collections.abc import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+__all__ = [
+    "dtw_heatmap_figure",
+    "dendrogram_figure",
+    "bic_figure",
+    "profiles_figure",
+    "responsibility_figure",
+    "table2_markdown",
+    "save_figure",
+]
+
+
+def _np(x) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+def save_figure(fig: Figure, path) -> None:
+    """Save ``fig`` as a PNG atomically."""
+    from torchmosaic._io import atomic_open
+
+    with atomic_open(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=110, bbox_inches="tight")
+
+
+def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: float | None = None
+                       ) -> Figure:
+    """Pairwise distances ordered by cluster (paper Fig. 8).
+
+    Parameters
+    ----------
+    distances : Tensor or array, shape (N, N)
+    labels : Tensor or array, shape (N,)
+        Cluster of each series.
+    names : sequence of str, length N
+        Series labels (e.g. ``"b4c3_1 r2"``).
+    """
+    d = _np(distances)
+    lab = _np(labels).astype(int)
+    order = np.lexsort((np.arange(len(lab)), lab))
+    fig = Figure(figsize=(9, 8))
+    ax = fig.subplots()
+    image = ax.imshow(d[np.ix_(order, order)], cmap="viridis", interpolation="nearest")
+    fig.colorbar(image, ax=ax, label="distance (path-normalized)")
+    bounds = np.flatnonzero(np.diff(lab[order])) + 0.5
+    for b in bounds:
+        ax.axhline(b, color="white", lw=1.2)
+        ax.axvline(b, color="white", lw=1.2)
+    step = max(1, len(order) // 42)
+    ticks = np.arange(0, len(order), step)
+    ax.set_xticks(ticks, [names[order[i]] for i in ticks], rotation=90, fontsize=5)
+    ax.set_yticks(ticks, [names[order[i]] for i in ticks], fontsize=5)
+    title = "Pairwise soft-DTW distances, ordered by cluster"
+    if threshold is not None:
+        title += f" (threshold {threshold:.3g})"
+    ax.set_title(title)
+    return fig
+
+
+def dendrogram_figure(linkage, names: Sequence[str], *, threshold: float | None = None) -> Figure:
+    """The merge tree of the clustering (scipy linkage format, shape (N-1, 4))."""
+    from scipy.cluster.hierarchy import dendrogram
+
+    z = _np(linkage).astype(float)
+    fig = Figure(figsize=(12, 5))
+    ax = fig.subplots()
+    if len(z):
+        # Algorithm 1 merges need not be monotonic; dendrogram draws them as given
+        dendrogram(z, labels=list(names), ax=ax, leaf_font_size=5, color_threshold=threshold)
+    if threshold is not None:
+        ax.axhline(threshold, color="red", ls="--", lw=1, label=f"threshold {threshold:.3g}")
+        ax.legend(loc="upper right")
+    ax.set_ylabel("average distance")
+    ax.set_title("Dendrogram (Algorithm 1 merges, then average linkage above the threshold)")
+    return fig
+
+
+def bic_figure(curves: Sequence[Mapping[str, Mapping[int, float]]],
+               names: Sequence[str] | None = None) -> Figure:
+    """BIC against the number of Gaussians per module (paper Fig. 9).
+
+    Parameters
+    ----------
+    curves : sequence of {"forward": {K: bic}, "inverse": {K: bic}}
+    names : sequence of str, optional
+    """
+    n = len(curves)
+    fig = Figure(figsize=(4.2 * n, 3.4))
+    axes = np.atleast_1d(fig.subplots(1, n))
+    for j, (ax, curve) in enumerate(zip(axes, curves)):
+        for kind, marker in (("forward", "o"), ("inverse", "s")):
+            if kind not in curve:
+                continue
+            ks = sorted(int(k) for k in curve[kind])
+            values = [curve[kind][k] if k in curve[kind] else curve[kind][str(k)] for k in ks]
+            best = ks[int(np.argmin(values))]
+            ax.plot(ks, values, marker=marker, ms=3, label=f"{kind} (best K={best})")
+            ax.axvline(best, color=ax.lines[-1].get_color(), ls=":", lw=1)
+        ax.set_xlabel("number of Gaussians")
+        ax.set_ylabel("BIC")
+        ax.set_title(names[j] if names else f"cluster {j + 1}")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig
+
+
+def profiles_figure(segments: Sequence, labels, *, rate: float = 100.0) -> Figure:
+    """Torque, grip and angle against time, one column per cluster (paper Figs. 4 and 7).
+
+    Parameters
+    ----------
+    segments : sequence of objects with 1-D ``angle``, ``torque``, ``grip``
+    labels : shape (N,), cluster of each segment
+    """
+    lab = _np(labels).astype(int)
+    clusters = sorted(set(lab.tolist()))
+    fig = Figure(figsize=(4.2 * len(clusters), 7.5))
+    axes = np.asarray(fig.subplots(3, len(clusters), sharex="col", squeeze=False))
+    rows = (("torque", "torque (N·m)"), ("grip", "grip force (N)"), ("angle", "angle (rad)"))
+    for c_idx, c in enumerate(clusters):
+        members = [i for i in range(len(lab)) if lab[i] == c]
+        for r_idx, (attr, ylabel) in enumerate(rows):
+            ax = axes[r_idx, c_idx]
+            for i in members:
+                y = _np(getattr(segments[i], attr))
+                ax.plot(np.arange(len(y)) / rate, y, lw=0.6, alpha=0.6)
+            if c_idx == 0:
+                ax.set_ylabel(ylabel)
+            if r_idx == 0:
+                ax.set_title(f"cluster {c + 1} ({len(members)} series)")
+            if r_idx == 2:
+                ax.set_xlabel("time (s)")
+    fig.tight_layout()
+    return fig
+
+
+def responsibility_figure(responsibilities: Sequence, names: Sequence[str],
+                          module_names: Sequence[str], *, rate: float = 100.0,
+                          max_panels: int = 12) -> Figure:
+    """Held-out responsibility traces, one panel per segment.
+
+    Parameters
+    ----------
+    responsibilities : sequence of arrays, each shape (T_i, K)
+    names : sequence of str, one per trace (e.g. the segment label and its cluster)
+    module_names : sequence of str, length K
+    """
+    count = min(len(responsibilities), max_panels)
+    cols = 3
+    rows = max(1, int(np.ceil(count / cols)))
+    fig = Figure(figsize=(4.3 * cols, 2.2 * rows))
+    axes = np.asarray(fig.subplots(rows, cols, squeeze=False)).ravel()
+    for ax, resp, name in zip(axes, responsibilities[:count], names[:count]):
+        r = _np(resp)
+        t = np.arange(r.shape[0]) / rate
+        for k in range(r.shape[1]):
+            ax.plot(t, r[:, k], lw=1, label=module_names[k])
+        ax.set_ylim(-0.05, 1.05)
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("time (s)", fontsize=7)
+    for ax in axes[count:]:
+        ax.set_visible(False)
+    axes[0].legend(fontsize=6, loc="center right")
+    fig.suptitle("Held-out responsibilities (filtered)")
+    fig.tight_layout()
+    return fig
+
+
+def table2_markdown(segments: Sequence, labels) -> str:
+    """The clustering in the layout of the paper's Table 2, as markdown.
+
+    Rows: bottle x phase; columns: caps c1-c4. A cell names the cluster of that setup and
+    phase (the majority over its repetitions and cycles, with the split when mixed). The
+    setup name is shown in the phase I row, as in the paper.
+
+    Parameters
+    ----------
+    segments : sequence of objects with ``bottle``, ``cap``, ``phase``, ``setup``
+    labels : shape (N,)
+    """
+    lab = _np(labels).astype(int)
+    cells: dict[tuple[str, int, str], Counter] = defaultdict(Counter)
+    for seg, c in zip(segments, lab):
+        cells[(seg.bottle, int(seg.phase), seg.cap)][int(c) + 1] += 1
+    bottles = sorted({seg.bottle for seg in segments})
+    caps = sorted({seg.cap for seg in segments} | {"c1", "c2", "c3", "c4"})
+    lines = ["| Bottle | Phase | " + " | ".join(f"Cap {c[1:]}" for c in caps) + " |",
+             "|---|---|" + "---|" * len(caps)]
+    for bottle in bottles:
+        for phase in (1, 2):
+            row = []
+            for cap in caps:
+                count = cells.get((bottle, phase, cap))
+                if not count:
+                    row.append("")
+                    continue
+                ranked = count.most_common()
+                text = f"Cluster {ranked[0][0]}"
+                if len(ranked) > 1:
+                    text += " (" + ", ".join(f"{k}: {n}" for k, n in ranked) + ")"
+                if phase == 1:
+                    text = f"({bottle}{cap}) " + text
+                row.append(text)
+            lines.append(f"| {bottle if phase == 1 else ''} | {'I' if phase == 1 else 'II'} | "
+                         + " | ".join(row) + " |")
+    sizes = Counter(int(c) + 1 for c in lab)
+    lines.append("")
+    lines.append("Cluster sizes: " + ", ".join(f"cluster {k}: {sizes[k]} series"
+                                               for k in sorted(sizes)))
+    return "\n".join(lines) + "\n"

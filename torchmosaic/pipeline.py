@@ -1,0 +1,415 @@
+"""The learning half as plain functions (no Hydra): what ``torchmosaic.train.train`` calls.
+
+Stages (paper sec. 4.2-4.3):
+
+1. :func:`load_demonstrations`: synthesize (cached by the data config's hash) or read a
+   recorded folder, then preprocess into a :class:`~torchmosaic.data.DemoSet`;
+2. :func:`discover_modules`: pairwise soft-DTW matrix, the threshold rule, Algorithm 1;
+3. :func:`fit_modules` / :func:`fit_single`: one forward and one inverse GMM per module by
+   EM, the number of Gaussians by BIC, plus each cluster's soft-DTW barycenter;
+4. :func:`evaluate_heldout`: teacher-forced action RMSE on the held-out repetitions for the
+   MOSAIC mixer, the single GMM and hard switching.
+
+:func:`learn` runs them in order and times each stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from torchmosaic import __version__
+from torchmosaic.cluster import Clustering, agglomerative, threshold_from_groups
+from torchmosaic.config import ClusterConfig, Config, DataConfig, MixerConfig, ModelConfig
+from torchmosaic.dtw import barycenter, pairwise
+from torchmosaic.mosaic import (
+    InternalModel,
+    MosaicMixer,
+    Sequences,
+    action_rmse,
+    fine_tune,
+    fit_internal_model,
+)
+
+__all__ = [
+    "data_hash",
+    "load_demonstrations",
+    "discover_modules",
+    "fit_modules",
+    "fit_single",
+    "make_mixer",
+    "evaluate_heldout",
+    "cycle_angle",
+    "learn",
+    "LearningResult",
+]
+
+log = logging.getLogger("torchmosaic")
+
+_SYNTH_FILES = ("data/synthesize.py", "data/recording.py", "bottle.py")
+
+
+# ----------------------------------------------------------------------------------------
+# stage 1: data
+# ----------------------------------------------------------------------------------------
+
+def data_hash(data: DataConfig) -> str:
+    """Hash of everything the synthesized recordings depend on.
+
+    The synthesis settings (setups, repetitions, seed) plus the source of the demonstrator
+    and of the bottle definitions, so editing the generator invalidates the cache.
+    """
+    root = Path(__file__).resolve().parent
+    payload = {"setups": list(data.setups), "repetitions": int(data.repetitions),
+               "seed": int(data.seed), "version": __version__}
+    digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
+    for name in _SYNTH_FILES:
+        path = root / name
+        if path.exists():
+            digest.update(path.read_bytes())
+    for path in sorted((root.parent / "conf" / "bottle").glob("*.yaml")):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def _synthesize_cached(data: DataConfig, *, progress: bool) -> tuple[list, Path]:
+    from torchmosaic.data import read_dataset, synthesize, write_dataset
+
+    cache = Path(os.path.expanduser(data.cache_dir)) / f"synthetic-{data_hash(data)}"
+    if cache.is_dir():
+        log.info("data: reading cached synthetic recordings from %s", cache)
+        return read_dataset(cache, progress=progress), cache
+    log.info("data: synthesizing %d setups x %d repetitions (seed %d) into %s",
+             len(data.setups), data.repetitions, data.seed, cache)
+    recordings = synthesize(list(data.setups), repetitions=data.repetitions, seed=data.seed,
+                            progress=progress)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{cache.name}.", dir=cache.parent))
+    try:
+        write_dataset(recordings, tmp, progress=False)
+        try:
+            os.replace(tmp, cache)        # atomic; another process may have won the race
+        except OSError:
+            if not cache.is_dir():
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return recordings, cache
+
+
+def load_demonstrations(data: DataConfig, *, progress: bool = False):
+    """Get the recordings and preprocess them (paper sec. 4.1-4.2).
+
+    Returns
+    -------
+    demos : DemoSet
+    source : str
+        The folder the recordings came from (the cache folder when synthesized).
+    """
+    from torchmosaic.data import preprocess, read_dataset
+
+    if data.source == "folder":
+        folder = Path(os.path.expanduser(str(data.folder)))
+        if not folder.is_dir():
+            raise FileNotFoundError(f"data.folder={folder} is not a folder of recordings; "
+                                    "point data.folder at one or use data.source=synthetic")
+        recordings = read_dataset(folder, on_error=data.on_error, progress=progress)
+        source = folder
+    else:
+        recordings, source = _synthesize_cached(data, progress=progress)
+    kwargs = {"rate": data.rate, "n_cycles": data.n_cycles, "on_error": data.on_error}
+    if data.cutoff_hz is not None:
+        kwargs["cutoff_hz"] = data.cutoff_hz
+    demos = preprocess(recordings, **kwargs)
+    return demos, str(source)
+
+
+def split_repetitions(demos, heldout: Sequence[int]) -> tuple[list[int], list[int]]:
+    """Indices of the training and held-out segments."""
+    heldout = {int(r) for r in heldout}
+    train = [i for i, s in enumerate(demos.segments) if int(s.repetition) not in heldout]
+    test = [i for i, s in enumerate(demos.segments) if int(s.repetition) in heldout]
+    if not train or not test:
+        raise ValueError(f"data.heldout_repetitions={sorted(heldout)} leaves "
+                         f"{len(train)} training and {len(test)} held-out segments; "
+                         "both must be non-empty")
+    return train, test
+
+
+# ----------------------------------------------------------------------------------------
+# stage 2: module discovery
+# ----------------------------------------------------------------------------------------
+
+def discover_modules(demos, cluster: ClusterConfig, *, progress: bool = False
+                     ) -> tuple[Tensor, float, Clustering]:
+    """Pairwise DTW distances, the paper's threshold rule and Algorithm 1 (sec. 4.3.1).
+
+    Returns
+    -------
+    distances : Tensor, shape (N, N)
+    threshold : float
+    clustering : Clustering
+    """
+    series = demos.series()
+    distances = pairwise(series, method=cluster.method, gamma=cluster.gamma,
+                         normalize=None if cluster.normalize == "none" else cluster.normalize,
+                         band=cluster.band, progress=progress)
+    if cluster.threshold is not None:
+        threshold = float(cluster.threshold)
+    else:
+        threshold = threshold_from_groups(distances, demos.groups(), margin=cluster.margin)
+    clustering = agglomerative(distances, threshold, method=cluster.algorithm)
+    return distances, threshold, clustering
+
+
+# ----------------------------------------------------------------------------------------
+# stage 3: models
+# ----------------------------------------------------------------------------------------
+
+def _reference(demos, indices: Sequence[int], cluster: ClusterConfig) -> Tensor:
+    """The soft-DTW barycenter of the segments ``indices`` in physical units, (T, 3)."""
+    series = demos.series(list(indices))
+    center = barycenter(series, gamma=cluster.barycenter_gamma,
+                        max_iter=cluster.barycenter_max_iter)
+    return (center * demos.feature_scale.to(center)).to(torch.float64)
+
+
+def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
+    return {"differences": model.differences, "reg_covar": model.reg_covar,
+            "max_iter": model.max_iter, "tol": model.tol, "n_init": model.n_init,
+            "seed": seed, "progress": progress}
+
+
+def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: ModelConfig,
+                cluster: ClusterConfig, *, seed: int = 0, progress: bool = False
+                ) -> tuple[list[InternalModel], list[dict]]:
+    """One forward/inverse pair per cluster, on the training segments of that cluster.
+
+    Returns
+    -------
+    modules : list of InternalModel
+    fits : list of dict
+        Per module: ``bic`` curves (forward/inverse, K -> BIC), ``em`` log-likelihood
+        histories of the selected models, ``n_components``, ``segments`` used.
+    """
+    labels = torch.as_tensor(labels).long()
+    n_clusters = int(labels.max()) + 1
+    modules, fits = [], []
+    for j in range(n_clusters):
+        members = [i for i in train_indices if int(labels[i]) == j]
+        if not members:
+            raise ValueError(f"cluster {j + 1} has no training segment (all its segments are "
+                             "held out); change data.heldout_repetitions")
+        log.info("model: module %d/%d on %d segments", j + 1, n_clusters, len(members))
+        module, info = _fit_one(demos, members, model, cluster, seed=seed, progress=progress,
+                                name=f"cluster {j + 1}")
+        modules.append(module)
+        fits.append(info)
+    return modules, fits
+
+
+def _fit_one(demos, members, model, cluster, *, seed, progress, name):
+    module, bic = fit_internal_model(
+        demos.forward_data(members), demos.inverse_data(members),
+        forward_candidates=model.forward_candidates,
+        inverse_candidates=model.inverse_candidates if name != "single"
+        else model.single_candidates,
+        reference=_reference(demos, members, cluster), name=name,
+        **_fit_kwargs(model, seed, progress))
+    info = {
+        "bic": bic,
+        "em": {"forward": list(module.forward_model.gmm.lower_bounds_),
+               "inverse": list(module.inverse_model.gmm.lower_bounds_)},
+        "n_components": {"forward": module.forward_model.n_components,
+                         "inverse": module.inverse_model.n_components},
+        "segments": len(members),
+    }
+    return module, info
+
+
+def fit_single(demos, train_indices: Sequence[int], model: ModelConfig, cluster: ClusterConfig,
+               *, seed: int = 0, progress: bool = False) -> tuple[InternalModel, dict]:
+    """The single-module baseline: one forward/inverse pair on all training segments."""
+    single_model = dataclasses.replace(model, forward_candidates=list(model.single_candidates))
+    return _fit_one(demos, list(train_indices), single_model, cluster, seed=seed,
+                    progress=progress, name="single")
+
+
+def action_scale(demos, indices: Sequence[int]) -> Tensor:
+    """Standard deviation of (torque, grip) over the segments ``indices``, shape (2,)."""
+    torque = torch.cat([torch.as_tensor(demos[i].torque) for i in indices])
+    grip = torch.cat([torch.as_tensor(demos[i].grip) for i in indices])
+    return torch.stack([torque.std(), grip.std()]).to(torch.float64)
+
+
+def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
+               action_scale: Tensor | None = None, hard_switch: bool = False) -> MosaicMixer:
+    """A :class:`MosaicMixer` with the options of ``mixer``."""
+    return MosaicMixer(list(modules), smoothing=mixer.smoothing,
+                       responsibility=mixer.responsibility,
+                       compensation_torque=mixer.compensation_torque, hard_switch=hard_switch,
+                       desired=mixer.desired, desired_velocity=mixer.desired_velocity,
+                       dt=mixer.dt, action_scale=action_scale)
+
+
+# ----------------------------------------------------------------------------------------
+# stage 4: evaluation
+# ----------------------------------------------------------------------------------------
+
+def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
+                     labels: Tensor | None = None) -> dict:
+    """Teacher-forced action RMSE of each controller on the held-out sequences.
+
+    Parameters
+    ----------
+    controllers : dict name -> MosaicMixer
+    sequences : Sequences
+    labels : Tensor, shape (B,), optional
+        Cluster of each held-out sequence; adds how often the time-averaged
+        responsibilities pick the segment's own cluster.
+
+    Returns
+    -------
+    dict with ``rmse`` (name -> pooled RMSE of the actions, each channel divided by the
+    training standard deviation), ``rmse_torque`` and ``rmse_grip`` (physical units) and,
+    with labels, ``module_accuracy`` of the multi-module controllers.
+    """
+    result = {"rmse": {}, "rmse_torque": {}, "rmse_grip": {}, "module_accuracy": {}}
+    for name, mixer in controllers.items():
+        pooled, (torque, grip) = action_rmse(mixer, sequences)
+        result["rmse"][name] = pooled
+        result["rmse_torque"][name] = torque
+        result["rmse_grip"][name] = grip
+        if labels is not None and mixer.n_modules > 1:
+            with torch.no_grad():
+                out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
+            mask = sequences.mask.unsqueeze(-1).to(out.responsibilities)
+            mean = (out.responsibilities * mask).sum(1) / mask.sum(1)
+            result["module_accuracy"][name] = float(
+                (mean.argmax(-1) == torch.as_tensor(labels)).double().mean())
+    return result
+
+
+def cycle_angle(demos, indices: Sequence[int] | None = None) -> float:
+    """Mean demonstrated turning angle per cycle (rad): final minus initial angle."""
+    indices = range(len(demos)) if indices is None else indices
+    angles = [float(demos[i].angle[-1] - demos[i].angle[0]) for i in indices]
+    return sum(angles) / len(angles)
+
+
+# ----------------------------------------------------------------------------------------
+# the whole learning half
+# ----------------------------------------------------------------------------------------
+
+@dataclass
+class LearningResult:
+    """Everything the learning half produces (the app writes it out)."""
+
+    demos: object
+    data_source: str
+    distances: Tensor
+    threshold: float
+    clustering: Clustering
+    train_indices: list[int]
+    heldout_indices: list[int]
+    mosaic: MosaicMixer
+    single: MosaicMixer
+    hard_switch: MosaicMixer
+    module_fits: list[dict]
+    single_fit: dict
+    heldout: dict
+    heldout_sequences: Sequences
+    cycle_angle: float
+    gradient: dict | None = None
+    stage_seconds: dict = field(default_factory=dict)
+
+
+def learn(cfg: Config, *, progress: bool = True,
+          on_stage: Callable[[str, float], None] | None = None) -> LearningResult:
+    """Run the learning half: data, clustering, models, held-out evaluation.
+
+    Parameters
+    ----------
+    cfg : Config
+        A validated config (dataclasses).
+    progress : bool
+        Progress bars for the long steps.
+    on_stage : callable(name, seconds), optional
+        Called after each stage.
+    """
+    torch.manual_seed(cfg.seed)
+    seconds: dict[str, float] = {}
+
+    def done(name: str, start: float) -> None:
+        seconds[name] = time.perf_counter() - start
+        log.info("stage %-8s %.2f s", name, seconds[name])
+        if on_stage is not None:
+            on_stage(name, seconds[name])
+
+    start = time.perf_counter()
+    demos, source = load_demonstrations(cfg.data, progress=progress)
+    train_idx, test_idx = split_repetitions(demos, cfg.data.heldout_repetitions)
+    log.info("data: %d segments (%d train, %d held out)", len(demos), len(train_idx),
+             len(test_idx))
+    done("data", start)
+
+    start = time.perf_counter()
+    distances, threshold, clustering = discover_modules(demos, cfg.cluster, progress=progress)
+    log.info("cluster: threshold %.4g -> %d modules after %d passes", threshold,
+             clustering.n_clusters, clustering.n_passes)
+    done("cluster", start)
+
+    start = time.perf_counter()
+    modules, fits = fit_modules(demos, clustering.labels, train_idx, cfg.model, cfg.cluster,
+                                seed=cfg.seed, progress=progress)
+    single_module, single_fit = fit_single(demos, train_idx, cfg.model, cfg.cluster,
+                                           seed=cfg.seed, progress=progress)
+    scale = action_scale(demos, train_idx)
+    mosaic = make_mixer(modules, cfg.mixer, action_scale=scale)
+    single = make_mixer([single_module], cfg.mixer, action_scale=scale)
+    done("model", start)
+
+    heldout_seq = Sequences.from_segments([demos[i] for i in test_idx])
+    heldout_labels = clustering.labels[test_idx]
+    gradient = None
+    if cfg.model.training == "gradient":
+        start = time.perf_counter()
+        before = action_rmse(mosaic, heldout_seq)[0]
+        train_seq = Sequences.from_segments([demos[i] for i in train_idx])
+        losses = fine_tune(mosaic, train_seq, steps=cfg.model.gradient_steps,
+                           lr=cfg.model.gradient_lr, batch_size=cfg.model.gradient_batch,
+                           seed=cfg.seed, progress=progress)
+        after = action_rmse(mosaic, heldout_seq)[0]
+        gradient = {"heldout_rmse_before": before, "heldout_rmse_after": after,
+                    "improved": bool(after < before), "losses": losses}
+        log.info("gradient fine-tuning: held-out RMSE %.4f -> %.4f (%s)", before, after,
+                 "improved" if after < before else "not improved")
+        done("gradient", start)
+
+    start = time.perf_counter()
+    hard = mosaic.with_options(hard_switch=True)
+    controllers = {"mosaic": mosaic, "single": single, "hard_switch": hard}
+    heldout = evaluate_heldout(controllers, heldout_seq, heldout_labels)
+    log.info("held-out RMSE: %s", {k: round(v, 4) for k, v in heldout["rmse"].items()})
+    done("evaluate", start)
+    for mixer in controllers.values():
+        mixer.reset()
+    return LearningResult(
+        demos=demos, data_source=source, distances=distances, threshold=threshold,
+        clustering=clustering, train_indices=train_idx, heldout_indices=test_idx,
+        mosaic=mosaic, single=single, hard_switch=hard, module_fits=fits,
+        single_fit=single_fit, heldout=heldout, heldout_sequences=heldout_seq,
+        cycle_angle=cycle_angle(demos, train_idx), gradient=gradient, stage_seconds=seconds)

@@ -1,0 +1,267 @@
+"""The training app: ``python -m torchmosaic.train +exp=b4``.
+
+A thin Hydra wrapper around :func:`train`. It composes ``conf/config.yaml`` (schemas from
+:mod:`torchmosaic.config`, registered here in Hydra's ConfigStore), runs the learning half
+(:func:`torchmosaic.pipeline.learn`), and writes into the Hydra run folder:
+
+- ``checkpoint.pt`` (load with :func:`torchmosaic.checkpoint.load_checkpoint`);
+- ``metrics.json`` (``n_modules``, ``clusters``, ``n_components``, ``heldout_rmse``,
+  ``stage_seconds``, ``robot``, ...);
+- the figures as PNGs and ``table2.md``;
+- TensorBoard logs under ``tensorboard/``.
+
+If ``robot.evaluate`` is true it then calls
+``torchmosaic.evaluate.run_robot_evaluation(cfg, checkpoint_path, run_dir, writer)`` and
+stores the result under ``metrics["robot"]``. The app returns ``metrics[objective]`` so
+sweepers (``-m``, ``hparams_search=mosaic_optuna``) can optimize it.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+import math
+import time
+from datetime import datetime
+from pathlib import Path
+
+import hydra
+import torch
+from hydra.core.config_store import ConfigStore
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from torchmosaic import __version__, figures
+from torchmosaic._io import atomic_write_json, atomic_write_text
+from torchmosaic.checkpoint import save_checkpoint
+from torchmosaic.config import GROUP_SCHEMAS, Config, validate
+from torchmosaic.pipeline import LearningResult, learn
+from torchmosaic.progress import bar
+
+__all__ = ["train", "main", "register_configs", "metrics_from_result"]
+
+log = logging.getLogger("torchmosaic")
+
+
+def register_configs() -> None:
+    """Register the dataclass schemas: ``config_schema`` and ``<group>/<group>_schema``."""
+    store = ConfigStore.instance()
+    store.store(name="config_schema", node=Config)
+    for group, schema in GROUP_SCHEMAS.items():
+        store.store(group=group, name=f"{group}_schema", node=schema)
+
+
+register_configs()
+
+
+def _lookup(metrics: dict, dotted: str):
+    node = metrics
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise KeyError(f"objective={dotted!r} is not a key of metrics.json (top-level keys "
+                           f"{sorted(metrics)}); set objective=heldout_rmse.mosaic")
+        node = node[part]
+    return node
+
+
+def metrics_from_result(result: LearningResult) -> dict:
+    """The metrics.json content of a learning run (without ``robot``)."""
+    demos = result.demos
+    labels = result.clustering.labels.tolist()
+    clusters = []
+    for j in range(result.clustering.n_clusters):
+        members = [i for i, c in enumerate(labels) if c == j]
+        clusters.append({
+            "size": len(members),
+            "labels": sorted({demos[i].label for i in members}),
+            "segments": [f"{demos[i].label}_r{demos[i].repetition}" for i in members],
+        })
+    n_components = [{"forward": f["n_components"]["forward"],
+                     "inverse": f["n_components"]["inverse"]} for f in result.module_fits]
+    metrics = {
+        "n_modules": result.clustering.n_clusters,
+        "clusters": clusters,
+        "n_components": n_components,
+        "heldout_rmse": dict(result.heldout["rmse"]),
+        "stage_seconds": dict(result.stage_seconds),
+        "robot": None,
+        "heldout_rmse_torque": result.heldout["rmse_torque"],
+        "heldout_rmse_grip": result.heldout["rmse_grip"],
+        "heldout_module_accuracy": result.heldout["module_accuracy"],
+        "single_n_components": result.single_fit["n_components"],
+        "threshold": result.threshold,
+        "clustering_passes": result.clustering.n_passes,
+        "bic": [{kind: {str(k): v for k, v in curve.items()} for kind, curve in f["bic"].items()}
+                for f in result.module_fits],
+        "cycle_angle": result.cycle_angle,
+        "n_segments": {"total": len(demos), "train": len(result.train_indices),
+                       "heldout": len(result.heldout_indices)},
+        "data_source": result.data_source,
+    }
+    if result.gradient is not None:
+        metrics["gradient"] = {k: v for k, v in result.gradient.items() if k != "losses"}
+    return metrics
+
+
+def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
+    """PNG figures and table2.md; the same figures go to TensorBoard."""
+    demos = result.demos
+    labels = result.clustering.labels
+    names = [f"{s.label} r{s.repetition}" for s in demos.segments]
+    held = [demos[i] for i in result.heldout_indices]
+    with torch.no_grad():
+        seq = result.heldout_sequences
+        out = result.mosaic(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
+    lengths = seq.mask.sum(1).tolist()
+    traces = [out.responsibilities[b, :n].numpy() for b, n in enumerate(lengths)]
+    trace_names = [f"{s.label} r{s.repetition} (cluster {int(labels[i]) + 1})"
+                   for s, i in zip(held, result.heldout_indices)]
+    # spread the panels over the clusters
+    order = sorted(range(len(traces)), key=lambda b: (b % 4, b))
+    module_names = [m.name for m in result.mosaic.internal_models]
+    makers = {
+        "dtw_heatmap": lambda: figures.dtw_heatmap_figure(result.distances, labels, names,
+                                                          threshold=result.threshold),
+        "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), names,
+                                                        threshold=result.threshold),
+        "bic": lambda: figures.bic_figure([f["bic"] for f in result.module_fits],
+                                          module_names),
+        "profiles": lambda: figures.profiles_figure(demos.segments, labels),
+        "responsibilities": lambda: figures.responsibility_figure(
+            [traces[b] for b in order], [trace_names[b] for b in order], module_names),
+    }
+    written = []
+    for name, make in makers.items():
+        fig = make()
+        figures.save_figure(fig, run_dir / f"{name}.png")
+        if writer is not None:
+            writer.add_figure(f"figures/{name}", fig, close=False)
+        written.append(f"{name}.png")
+    table = figures.table2_markdown(demos.segments, labels)
+    atomic_write_text(run_dir / "table2.md", "# Clustering result (layout of the paper's "
+                      "Table 2)\n\n" + table)
+    if writer is not None:
+        writer.add_text("table2", table)
+    written.append("table2.md")
+    return written
+
+
+def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: dict) -> None:
+    for j, fit in enumerate(result.module_fits + [result.single_fit]):
+        name = f"module{j + 1}" if j < len(result.module_fits) else "single"
+        for kind in ("forward", "inverse"):
+            for it, value in enumerate(fit["em"][kind]):
+                writer.add_scalar(f"em_loglik/{name}/{kind}", value, it)
+            for k, value in sorted(fit["bic"][kind].items()):
+                writer.add_scalar(f"bic/{name}/{kind}", value, int(k))
+    if result.gradient is not None:
+        for step, loss in enumerate(result.gradient["losses"]):
+            writer.add_scalar("loss/fine_tune", loss, step)
+    for name, value in metrics["heldout_rmse"].items():
+        writer.add_scalar(f"heldout_rmse/{name}", value, 0)
+    writer.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg, resolve=True) + "```")
+    hparams = {
+        "mixer.smoothing": cfg.mixer.smoothing,
+        "mixer.responsibility": cfg.mixer.responsibility,
+        "mixer.compensation_torque": cfg.mixer.compensation_torque,
+        "model.training": cfg.model.training,
+        "model.reg_covar": cfg.model.reg_covar,
+        "model.max_iter": cfg.model.max_iter,
+        "cluster.gamma": cfg.cluster.gamma,
+        "cluster.margin": cfg.cluster.margin,
+        "data.seed": cfg.data.seed,
+        "seed": cfg.seed,
+        "bottle": cfg.bottle.name,
+    }
+    final = {f"hparam/heldout_rmse_{k}": v for k, v in metrics["heldout_rmse"].items()}
+    final["hparam/n_modules"] = metrics["n_modules"]
+    writer.add_hparams(hparams, final, run_name=".")
+
+
+def _run_dir(run_dir) -> Path:
+    if run_dir is not None:
+        return Path(run_dir)
+    if HydraConfig.initialized():
+        return Path(HydraConfig.get().runtime.output_dir)
+    return Path("outputs") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
+
+
+def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
+    """Run the training app on a composed config; return ``metrics[cfg.objective]``.
+
+    Parameters
+    ----------
+    cfg : DictConfig
+        A config composed from ``conf/config.yaml`` (or any mapping with its keys).
+    run_dir : path, optional
+        Where to write the outputs; default: the Hydra run folder.
+    """
+    if not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.structured(cfg) if not isinstance(cfg, dict) else OmegaConf.create(cfg)
+    validate(cfg)
+    plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
+    run_dir = _run_dir(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    progress = bool(cfg.logger.progress)
+    writer = None
+    if cfg.logger.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
+    stages = ["data", "cluster", "model"] + (["gradient"] if cfg.model.training == "gradient"
+                                             else []) + ["evaluate", "save"]
+    if cfg.robot.evaluate:
+        stages.append("robot")
+    overall = bar(len(stages), enabled=progress, desc="torchmosaic.train", unit="stage")
+    try:
+        result = learn(plain, progress=progress, on_stage=lambda name, s: overall.update(1))
+        start = time.perf_counter()
+        metrics = metrics_from_result(result)
+        config = OmegaConf.to_container(cfg, resolve=True)
+        checkpoint_path = save_checkpoint(
+            run_dir / "checkpoint.pt", mosaic=result.mosaic, single=result.single,
+            config=config, cycle_angle=result.cycle_angle,
+            cluster_labels=result.clustering.labels.clone(),
+            segment_labels=[f"{s.label}_r{s.repetition}" for s in result.demos.segments],
+            metrics={k: v for k, v in metrics.items() if k in ("n_modules", "heldout_rmse",
+                                                                 "n_components")})
+        if cfg.logger.figures:
+            metrics["figures"] = _write_figures(result, run_dir,
+                                                writer if cfg.logger.tensorboard else None)
+        metrics["stage_seconds"]["save"] = time.perf_counter() - start
+        overall.update(1)
+        atomic_write_json(run_dir / "metrics.json", metrics)   # the learning half is safe
+        if cfg.robot.evaluate:
+            start = time.perf_counter()
+            if importlib.util.find_spec("torchmosaic.evaluate") is None:
+                log.warning("robot.evaluate=true but torchmosaic.evaluate is not installed; "
+                            "skipping the robot evaluation")
+                metrics["robot"] = {"skipped": "torchmosaic.evaluate is not available"}
+            else:
+                from torchmosaic.evaluate import run_robot_evaluation
+
+                metrics["robot"] = run_robot_evaluation(cfg, checkpoint_path, run_dir, writer)
+            metrics["stage_seconds"]["robot"] = time.perf_counter() - start
+            overall.update(1)
+        metrics["versions"] = {"torchmosaic": __version__, "torch": torch.__version__}
+        atomic_write_json(run_dir / "metrics.json", metrics)
+        if writer is not None:
+            _log_tensorboard(writer, result, cfg, metrics)
+    finally:
+        overall.close()
+        if writer is not None:
+            writer.close()
+    objective = _lookup(metrics, cfg.objective)
+    log.info("wrote %s (objective %s = %s)", run_dir, cfg.objective, objective)
+    value = float(objective)
+    return value if math.isfinite(value) else float("inf")
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Entry point of ``python -m torchmosaic.train``."""
+    return train(cfg)
+
+
+if __name__ == "__main__":
+    main()
