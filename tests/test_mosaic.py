@@ -1,0 +1,379 @@
+"""MosaicMixer, ForwardModel, InverseModel against scipy/gmr references on hand-built GMMs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from gmr import GMM as RefGMM
+from scipy.stats import multivariate_normal
+
+from torchmosaic.gmm import GaussianMixture
+from torchmosaic.mosaic import (
+    ForwardModel,
+    InternalModel,
+    InverseModel,
+    MosaicMixer,
+    Sequences,
+    action_rmse,
+    fine_tune,
+    fit_forward_model,
+    fit_inverse_model,
+)
+
+torch.set_default_dtype(torch.float64)
+
+
+def random_gmm(k: int, d: int, seed: int, spread: float = 1.0) -> GaussianMixture:
+    g = torch.Generator().manual_seed(seed)
+    weights = torch.rand(k, generator=g) + 0.2
+    weights = weights / weights.sum()
+    means = torch.randn(k, d, generator=g) * spread
+    a = torch.randn(k, d, d, generator=g) * 0.4
+    cov = a @ a.mT + 0.3 * torch.eye(d)
+    return GaussianMixture.from_parameters(weights, means, cov)
+
+
+def scipy_mixture_pdf_log(model, x: np.ndarray) -> np.ndarray:
+    """log p(x) of a ForwardModel in physical units, by scipy."""
+    w, mu, cov = physical_gmm(model)
+    comps = np.stack([np.log(w[k]) + np.atleast_1d(multivariate_normal(mu[k], cov[k]).logpdf(x))
+                      for k in range(len(w))], axis=-1)
+    peak = comps.max(-1, keepdims=True)
+    return (np.log(np.exp(comps - peak).sum(-1, keepdims=True)) + peak)[..., 0]
+
+
+def physical_gmm(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The model's GMM mapped back to raw physical features: x = A^{-1} (z - b)."""
+    a, b = model.affine_parameters()
+    inv = np.linalg.inv(a)
+    w = model.gmm.weights.detach().numpy()
+    mu = (model.gmm.means.detach().numpy() - b) @ inv.T
+    cov = inv @ model.gmm.covariances.detach().numpy() @ inv.T
+    return w, mu, cov
+
+
+def random_models(seed: int, sizes=((3, 4), (5, 2), (2, 3)), differences: bool = True,
+                  reference: bool = True):
+    g = torch.Generator().manual_seed(seed + 100)
+    modules = []
+    for j, (kf, ki) in enumerate(sizes):
+        fwd = ForwardModel(random_gmm(kf, 4, seed + 10 * j), differences=differences,
+                           loc=torch.randn(4, generator=g) * 0.1,
+                           scale=torch.rand(4, generator=g) + 0.5)
+        inv = InverseModel(random_gmm(ki, 6, seed + 10 * j + 5), differences=differences,
+                           loc=torch.randn(6, generator=g) * 0.1,
+                           scale=torch.rand(6, generator=g) + 0.5)
+        ref = torch.randn(15 + 5 * j, 3, generator=g).cumsum(0) * 0.1 if reference else None
+        modules.append(InternalModel(fwd, inv, ref, name=f"m{j}"))
+    return modules
+
+
+# ---------------------------------------------------------------------------------------
+# hand-built two-module cases with known responsibilities
+# ---------------------------------------------------------------------------------------
+
+def two_module_mixer(**options) -> MosaicMixer:
+    """Module 0 anticipates 'cap stuck' (s_t = s_prev), module 1 'cap turns' (+0.5 rad)."""
+    cov = torch.eye(4) * 0.01
+    stuck = GaussianMixture.from_parameters(torch.ones(1), torch.tensor([[0.0, 0.0, 1.0, 5.0]]),
+                                            cov[None])
+    turning = GaussianMixture.from_parameters(
+        torch.tensor([0.5, 0.5]), torch.tensor([[0.5, 0.0, 1.0, 5.0], [0.6, 0.1, 1.0, 5.0]]),
+        torch.stack([cov, cov * 2]))
+    inverse = [GaussianMixture.from_parameters(torch.ones(1), torch.tensor([[0.0] * 4 + [a, g]]),
+                                               torch.eye(6)[None] * 0.1)
+               for a, g in ((2.0, 10.0), (0.5, 4.0))]
+    modules = [InternalModel(ForwardModel(f, differences=False), InverseModel(i, differences=False))
+               for f, i in zip((stuck, turning), inverse)]
+    return MosaicMixer(modules, **options)
+
+
+def expected_responsibilities(mixer: MosaicMixer, x: np.ndarray) -> np.ndarray:
+    logs = np.stack([scipy_mixture_pdf_log(m.forward_model, x)
+                     for m in mixer.internal_models], -1)
+    p = np.exp(logs - logs.max(-1, keepdims=True))
+    return p / p.sum(-1, keepdims=True)
+
+
+@pytest.mark.parametrize("query, winner", [((0.0, 0.0, 1.0, 5.0), 0), ((0.52, 0.02, 1.0, 5.0), 1)])
+def test_two_modules_known_responsibilities(query, winner):
+    mixer = two_module_mixer(smoothing=0.0)
+    x = np.array([query])
+    expected = expected_responsibilities(mixer, x)[0]
+    s, sp, tau, grip = (torch.tensor([[v]]) for v in query)
+    out = mixer(s, sp, torch.cat([tau, grip], -1)[..., None, :].reshape(1, 1, 2),
+                torch.tensor([[0.0]]))
+    got = out.raw_responsibilities[0, 0].detach().numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-14)
+    assert got.argmax() == winner and got[winner] > 0.99
+    assert abs(got.sum() - 1.0) < 1e-12
+    # the online step agrees
+    mixer.reset()
+    _, r = mixer.step(query[0], query[1], (query[2], query[3]), 0.0)
+    np.testing.assert_allclose(r.detach().numpy(), expected, rtol=1e-10, atol=1e-14)
+
+
+def test_responsibilities_sum_to_one_and_match_scipy():
+    modules = random_models(0, differences=False)
+    mixer = MosaicMixer(modules, smoothing=0.0)
+    x = np.random.default_rng(0).normal(size=(50, 4))
+    xt = torch.from_numpy(x)
+    out = mixer(xt[None, :, 0], xt[None, :, 1], xt[None, :, 2:], xt[None, :, 0])
+    resp = out.raw_responsibilities[0].detach().numpy()
+    np.testing.assert_allclose(resp.sum(-1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(resp, expected_responsibilities(mixer, x), rtol=1e-9, atol=1e-12)
+
+
+def test_conditional_responsibility_is_joint_over_input_marginal():
+    modules = random_models(1)
+    mixer = MosaicMixer(modules, smoothing=0.0, responsibility="conditional")
+    x = np.random.default_rng(1).normal(size=(20, 4))
+    logs = []
+    for m in modules:
+        w, mu, cov = physical_gmm(m.forward_model)
+        joint = np.log(sum(w[k] * multivariate_normal(mu[k], cov[k]).pdf(x)
+                           for k in range(len(w))))
+        marg = np.log(sum(w[k] * multivariate_normal(mu[k, 1:], cov[k, 1:, 1:]).pdf(x[:, 1:])
+                          for k in range(len(w))))
+        logs.append(joint - marg)
+    logs = np.stack(logs, -1)
+    expected = np.exp(logs - logs.max(-1, keepdims=True))
+    expected /= expected.sum(-1, keepdims=True)
+    xt = torch.from_numpy(x)
+    out = mixer(xt[None, :, 0], xt[None, :, 1], xt[None, :, 2:], xt[None, :, 0])
+    np.testing.assert_allclose(out.log_likelihoods[0].detach().numpy(), logs, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(out.raw_responsibilities[0].detach().numpy(), expected, rtol=1e-8,
+                               atol=1e-12)
+
+
+def test_low_pass_filter_is_first_order():
+    alpha = 0.8
+    mixer = two_module_mixer(smoothing=alpha)
+    stuck, turning = (0.0, 0.0, 1.0, 5.0), (0.52, 0.02, 1.0, 5.0)
+    queries = [stuck] * 5 + [turning] * 40
+    x = torch.tensor(queries)[None]
+    out = mixer(x[..., 0], x[..., 1], x[..., 2:], x[..., 0])
+    raw = expected_responsibilities(mixer, np.array(queries))
+    # y_0 = x_0, y_t = alpha y_{t-1} + (1 - alpha) x_t
+    y = [raw[0]]
+    for t in range(1, len(queries)):
+        y.append(alpha * y[-1] + (1 - alpha) * raw[t])
+    np.testing.assert_allclose(out.responsibilities[0].detach().numpy(), np.array(y), atol=1e-12)
+    # the step response of a first-order low-pass: the error decays as alpha^n
+    err = np.abs(out.responsibilities[0, 5:, 1].detach().numpy() - raw[-1, 1])
+    ratios = err[1:] / err[:-1]
+    np.testing.assert_allclose(ratios[:20], alpha, rtol=1e-6)
+    np.testing.assert_allclose(out.responsibilities[0].sum(-1).detach().numpy(), 1.0, atol=1e-12)
+
+
+def test_blended_command_is_eq14_with_gmr_and_compensation():
+    modules = random_models(2, differences=True)
+    mixer = MosaicMixer(modules, smoothing=0.0, compensation_torque=0.25)
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(7, 4))                       # s_t, s*_{t+1}, tau_prev, grip_prev
+    s_prev = rng.normal(size=7)
+    commands = []
+    for m in modules:
+        w, mu, cov = physical_gmm(m.inverse_model)
+        ref = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
+        commands.append(ref.predict(np.arange(4), q))
+        ours = m.inverse_model.command(*(torch.from_numpy(c) for c in (q[:, 0], q[:, 1])),
+                                       torch.from_numpy(q[:, 2:])).detach().numpy()
+        np.testing.assert_allclose(ours, commands[-1], rtol=1e-8, atol=1e-10)
+    commands = np.stack(commands, 1)                  # (N, K, 2)
+    x_fwd = np.stack([q[:, 0], s_prev, q[:, 2], q[:, 3]], -1)
+    logs = []
+    for m in modules:
+        w, mu, cov = physical_gmm(m.forward_model)
+        logs.append(np.log(sum(w[k] * multivariate_normal(mu[k], cov[k]).pdf(x_fwd)
+                               for k in range(len(w)))))
+    logs = np.stack(logs, -1)
+    lam = np.exp(logs - logs.max(-1, keepdims=True))
+    lam /= lam.sum(-1, keepdims=True)
+    expected = (lam[..., None] * commands).sum(1) + np.array([0.25, 0.0])
+    t = {k: torch.from_numpy(v) for k, v in
+         {"s": q[:, 0], "sp": s_prev, "a": q[:, 2:], "sn": q[:, 1]}.items()}
+    out = mixer(t["s"][None], t["sp"][None], t["a"][None], t["sn"][None])
+    np.testing.assert_allclose(out.actions[0].detach().numpy(), expected, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(out.module_actions[0].detach().numpy(), commands, rtol=1e-8,
+                               atol=1e-10)
+
+
+def test_forward_model_likelihood_and_prediction_against_references():
+    model = random_models(3)[0].forward_model
+    w, mu, cov = physical_gmm(model)
+    x = np.random.default_rng(3).normal(size=(30, 4))
+    ref = np.log(sum(w[k] * multivariate_normal(mu[k], cov[k]).pdf(x) for k in range(len(w))))
+    xt = torch.from_numpy(x)
+    ours = model.log_likelihood(xt[:, 0], xt[:, 1], xt[:, 2:]).detach().numpy()
+    np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-10)
+    gmr = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
+    mean, var = model.predict(xt[:, 1], xt[:, 2:])
+    np.testing.assert_allclose(mean.detach().numpy(), gmr.predict(np.array([1, 2, 3]),
+                                                                  x[:, 1:])[:, 0], rtol=1e-8,
+                               atol=1e-10)
+    assert (var > 0).all()
+
+
+# ---------------------------------------------------------------------------------------
+# online step == batched forward
+# ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("responsibility", ["joint", "conditional"])
+@pytest.mark.parametrize("hard_switch", [False, True])
+@pytest.mark.parametrize("desired_given", [True, False])
+def test_step_equals_batched_forward(responsibility, hard_switch, desired_given):
+    modules = random_models(4)
+    mixer = MosaicMixer(modules, smoothing=0.7, responsibility=responsibility,
+                        hard_switch=hard_switch, compensation_torque=0.1)
+    g = torch.Generator().manual_seed(4)
+    b, t = 3, 40                                       # longer than every reference
+    s = torch.randn(b, t, generator=g)
+    sp = s - 0.05 * torch.rand(b, t, generator=g)
+    ap = torch.randn(b, t, 2, generator=g)
+    sn = s + 0.05 if desired_given else None
+    with torch.no_grad():
+        out = mixer(s, sp, ap, sn)
+    for i in range(b):
+        mixer.reset()
+        for n in range(t):
+            action, resp = mixer.step(s[i, n], float(sp[i, n]), ap[i, n],
+                                      None if sn is None else sn[i, n])
+            np.testing.assert_allclose(action.detach().numpy(), out.actions[i, n].detach().numpy(), rtol=1e-9,
+                                       atol=1e-10)
+            np.testing.assert_allclose(resp.detach().numpy(), out.responsibilities[i, n].detach().numpy(),
+                                       atol=1e-11)
+    if hard_switch:
+        assert set(out.responsibilities.unique().tolist()) <= {0.0, 1.0}
+
+
+def test_default_desired_follows_reference_velocity():
+    modules = random_models(5)
+    mixer = MosaicMixer(modules, smoothing=0.0)
+    s = torch.zeros(1, 30)
+    a = torch.zeros(1, 30, 2)
+    out = mixer(s, s, a)
+    cols = []
+    for m in modules:
+        angle = m.reference[:, 0].numpy()
+        step = np.diff(angle)                       # increment from sample n to n + 1
+        cols.append([step[min(n, len(step) - 1)] for n in range(30)])
+    expected = (out.responsibilities[0].detach().numpy() * np.array(cols).T).sum(-1)
+    np.testing.assert_allclose(out.s_next_desired[0].detach().numpy(), expected, atol=1e-12)
+    mixer_constant = MosaicMixer(modules, desired="constant", desired_velocity=2.0, dt=0.01)
+    out = mixer_constant(s + 1.0, s, a)
+    torch.testing.assert_close(out.s_next_desired, s + 1.02)
+
+
+def test_missing_reference_needs_desired():
+    mixer = two_module_mixer()
+    with pytest.raises(ValueError, match="no reference trajectory"):
+        mixer(torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, 3, 2))
+
+
+# ---------------------------------------------------------------------------------------
+# numerics
+# ---------------------------------------------------------------------------------------
+
+def test_underflowing_likelihoods_give_no_nan():
+    mixer = two_module_mixer(smoothing=0.5)
+    far = torch.tensor([[[1e4, -1e4, 1e3, 5e3]] * 3])            # every density underflows
+    out = mixer(far[..., 0], far[..., 1], far[..., 2:], far[..., 0])
+    assert torch.isfinite(out.log_likelihoods).all()
+    assert (out.log_likelihoods < -1e6).all()
+    assert torch.isfinite(out.responsibilities).all()
+    torch.testing.assert_close(out.responsibilities.sum(-1), torch.ones(1, 3))
+    assert torch.isfinite(out.actions).all()
+    # pdfs themselves are exactly zero here: a plain eq. 13 would be 0/0
+    assert float(torch.exp(out.log_likelihoods.detach()).max()) == 0.0
+    mixer.reset()
+    for _ in range(3):
+        action, resp = mixer.step(1e4, -1e4, (1e3, 5e3), 1e4)
+        assert torch.isfinite(action).all() and torch.isfinite(resp).all()
+        assert abs(float(resp.sum()) - 1.0) < 1e-12
+
+
+def test_invalid_mixer_options():
+    modules = random_models(6)
+    with pytest.raises(ValueError, match=r"\[0, 1\)"):
+        MosaicMixer(modules, smoothing=1.0)
+    with pytest.raises(ValueError, match="responsibility"):
+        MosaicMixer(modules, responsibility="posterior")
+    with pytest.raises(ValueError, match="at least one"):
+        MosaicMixer([])
+
+
+# ---------------------------------------------------------------------------------------
+# training
+# ---------------------------------------------------------------------------------------
+
+def _segments(kind: str, n: int, seed: int):
+    """Toy cycles: 'stuck then slip' (high torque) or 'free turning' (low torque)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        t = np.arange(120) / 100.0
+        if kind == "stiff":
+            torque = np.minimum(3.0 * t, 2.0) + 0.01 * rng.normal(size=t.size)
+            angle = np.cumsum(np.where(torque > 1.9, 0.015, 0.0)) + 0.0005 * rng.normal(size=t.size)
+            grip = 20 * torque + 2 + 0.1 * rng.normal(size=t.size)
+        else:
+            torque = np.minimum(1.0 * t, 0.4) + 0.01 * rng.normal(size=t.size)
+            angle = np.cumsum(np.where(torque > 0.1, 0.02, 0.0)) + 0.0005 * rng.normal(size=t.size)
+            grip = 8 * torque + 2 + 0.1 * rng.normal(size=t.size)
+
+        class Seg:
+            pass
+
+        seg = Seg()
+        seg.angle, seg.torque, seg.grip = (torch.from_numpy(v) for v in (angle, torque, grip))
+        out.append(seg)
+    return out
+
+
+def _rows(segments):
+    fwd, inv = [], []
+    for seg in segments:
+        s, tau, f = seg.angle, seg.torque, seg.grip
+        fwd.append(torch.stack([s[1:], s[:-1], tau[:-1], f[:-1]], -1))
+        inv.append(torch.stack([s[1:-1], s[2:], tau[:-2], f[:-2], tau[1:-1], f[1:-1]], -1))
+    return torch.cat(fwd), torch.cat(inv)
+
+
+def test_bic_selects_planted_number_of_components():
+    g = torch.Generator().manual_seed(0)
+    centers = torch.tensor([[0.0, 0, 0, 0], [6, 6, 0, 0], [0, 6, 6, 6]])
+    x = torch.cat([c + 0.5 * torch.randn(400, 4, generator=g) for c in centers])
+    model, bic = fit_forward_model(x, [1, 2, 3, 4, 6], differences=False, max_iter=200)
+    assert model.n_components == 3
+    assert min(bic, key=bic.get) == 3 and set(bic) == {1, 2, 3, 4, 6}
+
+
+def test_modular_mixer_beats_single_and_fine_tuning_reduces_loss():
+    train = {k: _segments(k, 6, i) for i, k in enumerate(("stiff", "free"))}
+    test = {k: _segments(k, 3, 10 + i) for i, k in enumerate(("stiff", "free"))}
+    modules = []
+    for kind in ("stiff", "free"):
+        f, i = _rows(train[kind])
+        fm, _ = fit_forward_model(f, [2, 4], max_iter=60)
+        im, _ = fit_inverse_model(i, [2, 4], max_iter=60)
+        modules.append(InternalModel(fm, im))
+    f_all, i_all = _rows(train["stiff"] + train["free"])
+    single = InternalModel(fit_forward_model(f_all, [2, 4], max_iter=60)[0],
+                           fit_inverse_model(i_all, [2, 4], max_iter=60)[0])
+    scale = torch.tensor([1.0, 10.0])
+    mosaic = MosaicMixer(modules, smoothing=0.5, action_scale=scale)
+    one = MosaicMixer([single], smoothing=0.5, action_scale=scale)
+    seq = Sequences.from_segments(test["stiff"] + test["free"])
+    rmse_mosaic, _ = action_rmse(mosaic, seq)
+    rmse_single, _ = action_rmse(one, seq)
+    assert rmse_mosaic < rmse_single
+    with torch.no_grad():
+        out = mosaic(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
+    mean_resp = (out.responsibilities * seq.mask[..., None]).sum(1) / seq.mask.sum(1)[:, None]
+    assert (mean_resp.argmax(-1) == torch.tensor([0, 0, 0, 1, 1, 1])).all()
+    train_seq = Sequences.from_segments(train["stiff"] + train["free"])
+    losses = fine_tune(mosaic, train_seq, steps=15, lr=1e-3, batch_size=12)
+    assert all(np.isfinite(losses))
+    assert np.mean(losses[-3:]) < losses[0]
