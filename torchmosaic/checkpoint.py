@@ -74,16 +74,34 @@ def save_checkpoint(path: str | os.PathLike, *, mosaic: MosaicMixer, single: Mos
     checkpoint = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "versions": {"torchmosaic": __version__, "torch": torch.__version__},
+        "versions": {"torchmosaic": str(__version__), "torch": str(torch.__version__)},
         "config": config or {},
         "controllers": {"mosaic": mixer_to_dict(mosaic), "single": mixer_to_dict(single)},
         "cycle_angle": None if cycle_angle is None else float(cycle_angle),
         **extra,
     }
+    checkpoint = _plain(checkpoint, "checkpoint")
     path = Path(path)
     with atomic_open(path, "wb") as handle:
         torch.save(checkpoint, handle)
     return path
+
+
+def _plain(value: Any, where: str) -> Any:
+    """Convert to what ``torch.load(weights_only=True)`` accepts (tensors, plain containers)."""
+    if value is None or isinstance(value, (bool, int, float, str, torch.Tensor)):
+        return value
+    if isinstance(value, dict):
+        return {str(k) if not isinstance(k, int) else k: _plain(v, f"{where}[{k!r}]")
+                for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:   # numpy scalars
+        return value.item()
+    if hasattr(value, "tolist"):                                       # numpy arrays
+        return torch.as_tensor(value)
+    raise TypeError(f"{where} is a {type(value).__name__}; a checkpoint holds only tensors, "
+                    "numbers, strings, None, lists and dicts")
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:
@@ -103,17 +121,22 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
                                 "`python -m torchmosaic.train +exp=b4` (it writes "
                                 "<run dir>/checkpoint.pt)")
     fix = "retrain with `python -m torchmosaic.train` or copy the file again"
+    if not zipfile.is_zipfile(path):
+        raise CheckpointError(f"{path} is truncated, corrupt or not written by torch.save "
+                              f"(it is not a zip archive); {fix}")
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
+        lines = [ln.strip() for ln in str(error).splitlines() if "Unsupported global" in ln]
+        reason = lines[0] if lines else str(error).splitlines()[0]
         raise CheckpointError(
             f"{path} holds objects other than tensors and plain values, so it cannot be "
-            f"loaded safely with weights_only=True ({str(error).splitlines()[0]}); it is not "
-            f"a torchmosaic checkpoint: {fix}") from error
+            f"loaded safely with weights_only=True ({reason}); it is not a torchmosaic "
+            f"checkpoint: {fix}") from error
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as error:
+        message = str(error).splitlines()[0] if str(error) else ""
         raise CheckpointError(f"{path} is truncated or corrupt ({type(error).__name__}: "
-                              f"{str(error).splitlines()[0] if str(error) else ''}); {fix}"
-                              ) from error
+                              f"{message}); {fix}") from error
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a torchmosaic checkpoint (no format tag "
                               f"{FORMAT!r}); {fix}")
@@ -151,7 +174,7 @@ def load_controllers(path_or_checkpoint: str | os.PathLike | dict) -> dict[str, 
             "hard_switch": mixer_from_dict(checkpoint["controllers"]["mosaic"],
                                            hard_switch=True),
         }
-    except (KeyError, RuntimeError, TypeError) as error:
+    except (KeyError, RuntimeError, TypeError, ValueError) as error:
         raise CheckpointError(f"{where}: the saved models do not match this torchmosaic "
                               f"version ({type(error).__name__}: {error}); retrain with "
                               "`python -m torchmosaic.train`") from error
