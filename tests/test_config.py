@@ -1,0 +1,152 @@
+"""Compose and instantiate every config group; every invalid value fails naming its key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+import torchmosaic.train  # noqa: F401  (registers the schemas in the ConfigStore)
+from torchmosaic.bottle import load_bottle
+from torchmosaic.config import Config, ConfigError, RobotConfig, validate
+
+CONF = Path(__file__).resolve().parent.parent / "conf"
+
+
+def _compose(overrides=(), hydra=False):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("config", overrides=list(overrides), return_hydra_config=hydra)
+
+
+def _options(group: str) -> list[str]:
+    return sorted(p.stem for p in (CONF / group).glob("*.yaml"))
+
+
+GROUPS = ["data", "cluster", "model", "mixer", "robot", "bottle", "logger"]
+
+
+@pytest.mark.parametrize("group, option",
+                         [(g, o) for g in GROUPS for o in _options(g)])
+def test_every_group_option_composes_and_instantiates(group, option):
+    overrides = [f"{group}={option}"]
+    if (group, option) == ("data", "recorded"):
+        overrides.append("data.folder=/some/recordings")
+    cfg = _compose(overrides)
+    validate(cfg)
+    obj = OmegaConf.to_object(cfg)
+    assert isinstance(obj, Config)
+    assert isinstance(obj.robot, RobotConfig)
+    if group == "bottle":
+        # the bottle group is the same bottle torchmosaic.bottle loads without Hydra
+        bottle = load_bottle(option)
+        assert obj.bottle.name == bottle.name == option
+        assert obj.bottle.seal_torque == bottle.seal_torque
+
+
+def test_default_bottle_is_b4():
+    assert _compose().bottle.name == "b4"
+
+
+@pytest.mark.parametrize("exp", ["b1", "b4", "b5", "b6"])
+def test_experiments_select_the_evaluation_bottle(exp):
+    cfg = _compose([f"+exp={exp}"])
+    validate(cfg)
+    assert cfg.bottle.name == exp
+    assert cfg.bottle.seal_torque == load_bottle(exp).seal_torque
+
+
+def test_hparams_search_is_optuna_with_in_memory_storage():
+    cfg = _compose(["hparams_search=mosaic_optuna"], hydra=True)
+    sweeper = cfg.hydra.sweeper
+    assert "optuna" in sweeper._target_.lower()
+    assert sweeper.storage is None
+    assert sweeper.direction == "minimize"
+    assert "mixer.smoothing" in sweeper.params
+    assert cfg.objective == "heldout_rmse.mosaic"
+
+
+@pytest.mark.parametrize("launcher, target", [
+    ("slurm", "SlurmLauncher"), ("local", "LocalLauncher"), ("parallel", "JoblibLauncher"),
+    ("joblib", "JoblibLauncher")])
+def test_launcher_configs_compose(launcher, target):
+    cfg = _compose([f"hydra/launcher={launcher}"], hydra=True)
+    assert cfg.hydra.launcher._target_.endswith(target)
+
+
+def test_run_and_sweep_dirs_are_under_outputs():
+    cfg = _compose(hydra=True)
+    assert cfg.hydra.run.dir.startswith("outputs/")
+    assert cfg.hydra.sweep.dir.startswith("outputs/multirun")
+
+
+def test_typo_fails_at_composition():
+    with pytest.raises(ConfigCompositionException):
+        _compose(["mixer.smoothin=0.5"])
+    with pytest.raises(ConfigCompositionException):
+        _compose(["cluster.gamma=abc"])
+
+
+INVALID = [
+    ("cluster.gamma=0", "cluster.gamma", "> 0"),
+    ("cluster.gamma=-0.1", "cluster.gamma", "> 0"),
+    ("cluster.margin=-0.1", "cluster.margin", ">= 0"),
+    ("cluster.threshold=0", "cluster.threshold", "> 0"),
+    ("cluster.method=euclid", "cluster.method", "one of"),
+    ("cluster.normalize=length", "cluster.normalize", "one of"),
+    ("cluster.algorithm=ward", "cluster.algorithm", "one of"),
+    ("cluster.band=0", "cluster.band", "integer >= 1"),
+    ("cluster.barycenter_gamma=0", "cluster.barycenter_gamma", "> 0"),
+    ("cluster.barycenter_max_iter=0", "cluster.barycenter_max_iter", "integer >= 1"),
+    ("mixer.smoothing=1.0", "mixer.smoothing", "[0, 1)"),
+    ("mixer.smoothing=-0.1", "mixer.smoothing", "[0, 1)"),
+    ("mixer.responsibility=posterior", "mixer.responsibility", "one of"),
+    ("mixer.desired=oracle", "mixer.desired", "one of"),
+    ("mixer.dt=0", "mixer.dt", "> 0"),
+    ("model.reg_covar=0", "model.reg_covar", "> 0"),
+    ("model.forward_candidates=[]", "model.forward_candidates", "non-empty"),
+    ("model.inverse_candidates=[0,2]", "model.inverse_candidates", "integers >= 1"),
+    ("model.single_candidates=[]", "model.single_candidates", "non-empty"),
+    ("model.max_iter=0", "model.max_iter", "integer >= 1"),
+    ("model.tol=-1", "model.tol", ">= 0"),
+    ("model.n_init=0", "model.n_init", "integer >= 1"),
+    ("model.training=sgd", "model.training", "one of"),
+    ("model.gradient_steps=0", "model.gradient_steps", "integer >= 1"),
+    ("model.gradient_lr=0", "model.gradient_lr", "> 0"),
+    ("model.gradient_batch=0", "model.gradient_batch", "integer >= 1"),
+    ("data.source=cloud", "data.source", "one of"),
+    ("data.source=folder", "data.folder", "required"),
+    ("data.setups=[]", "data.setups", "at least one"),
+    ("data.repetitions=1", "data.repetitions", "integer >= 2"),
+    ("data.n_cycles=0", "data.n_cycles", "integer >= 1"),
+    ("data.rate=0", "data.rate", "> 0"),
+    ("data.cutoff_hz=60", "data.cutoff_hz", "Nyquist"),
+    ("data.heldout_repetitions=[4]", "data.heldout_repetitions", "repetitions in 1..3"),
+    ("data.heldout_repetitions=[1,2,3]", "data.heldout_repetitions", "at least one"),
+    ("data.on_error=ignore", "data.on_error", "one of"),
+    ("episodes=-1", "episodes", "integer >= 0"),
+    ("objective=''", "objective", "dotted"),
+    ("bottle.seal_torque=-1", "bottle.seal_torque", "> 0"),
+    ("bottle.open_angle=0", "bottle.open_angle", "> 0"),
+    ("robot.physics_dt=0.1", "robot", "physics_dt"),
+    ("robot.cap=c9", "robot", "robot.cap"),
+]
+
+
+@pytest.mark.parametrize("override, key, problem", INVALID, ids=[i[0] for i in INVALID])
+def test_invalid_value_names_its_key(override, key, problem):
+    cfg = _compose([override])
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    message = str(info.value)
+    assert repr(key) in message or key in message
+    assert problem in message
+
+
+def test_train_validates_before_doing_anything(tmp_path):
+    cfg = _compose(["mixer.smoothing=1.5", f"data.cache_dir={tmp_path}/cache"])
+    with pytest.raises(ConfigError, match="mixer.smoothing"):
+        torchmosaic.train.train(cfg, run_dir=tmp_path / "run")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
