@@ -16,6 +16,7 @@ max_cap_torque: 5.0       # N·m
 min_grip: 5.0
 joint_stiffness: 400.0
 joint_damping: 40.0
+jacobian_tolerance: 0.0  # rad; 0 = fresh pytorch-kinematics Jacobian every control step
 wrist_margin: 0.15
 turn_timeout: 4.0
 episode_timeout: 60.0

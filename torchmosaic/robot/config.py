@@ -59,6 +59,9 @@ class RobotConfig:
         Joint impedance stiffness (N·m/rad) holding the grasp pose's other directions.
     joint_damping : float
         Joint impedance damping (N·m·s/rad).
+    jacobian_tolerance : float
+        Reuse the last pytorch-kinematics Jacobian while joints 1-6 stay within this many rad
+        of where it was computed (0 = a fresh Jacobian at every control step).
     wrist_margin : float
         Stop turning this far (rad) before the wrist joint's limit.
     turn_timeout : float
@@ -102,6 +105,7 @@ class RobotConfig:
     min_grip: float = 5.0
     joint_stiffness: float = 400.0
     joint_damping: float = 40.0
+    jacobian_tolerance: float = 0.0
     wrist_margin: float = 0.15
     turn_timeout: float = 4.0
     episode_timeout: float = 60.0
@@ -137,7 +141,7 @@ class RobotConfig:
                     "ramp_grip_ratio", "ramp_max_torque"):
             positive(key)
         for key in ("angle_noise", "torque_noise", "grasp_offset_std", "min_grip",
-                    "joint_damping", "wrist_margin", "friction_randomization"):
+                    "joint_damping", "jacobian_tolerance", "wrist_margin", "friction_randomization"):
             non_negative(key)
         if self.physics_dt > 0.005:
             raise ValueError(f"robot.physics_dt must be <= 0.005 s (use 0.001 or 0.002), "

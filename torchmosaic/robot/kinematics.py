@@ -183,8 +183,9 @@ class CapTorqueMapper:
     def __call__(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, cap_torque: float,
                  bias: np.ndarray) -> np.ndarray:
         """Clamped joint torques (7,) for ``cap_torque`` (N·m) at joint state ``q``, ``qd``."""
-        jac = self.jacobian(q)
-        wrench = np.concatenate([np.zeros(3), cap_torque * self.axis])
-        tau = jac.T @ wrench                                     # tau = J^T w
+        tau = np.zeros(7)
+        if cap_torque != 0.0:
+            wrench = np.concatenate([np.zeros(3), cap_torque * self.axis])
+            tau = self.jacobian(q).T @ wrench                    # tau = J^T w
         tau = tau + self.stiffness * (q_ref - q) - self.damping * qd + bias
         return clamp_torques(tau, self.limits, self.counter)

@@ -1,0 +1,236 @@
+"""The MuJoCo robot loop: cap physics on the hinge, grasp, Algorithm 2 episodes, CLI."""
+
+import dataclasses
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from torchmosaic.bottle import CAPS, load_bottle
+from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# -- config ---------------------------------------------------------------------------------
+
+def test_default_yaml_mirrors_the_dataclass():
+    data = yaml.safe_load((ROOT / "conf/robot/default.yaml").read_text())
+    assert data == dataclasses.asdict(RobotConfig())
+    assert robot_config_from_dict(data) == RobotConfig()
+
+
+@pytest.mark.parametrize("key,value", [("physics_dt", -0.001), ("control_rate_hz", 300.0),
+                                        ("friction_randomization", 1.5), ("cycles", 0),
+                                        ("controllers", ["mosaic", "pid"]), ("cap", "c9"),
+                                        ("max_grip", float("nan"))])
+def test_bad_robot_config_names_the_key(key, value):
+    with pytest.raises(ValueError, match=key):
+        RobotConfig(**{key: value})
+
+
+def test_unknown_robot_key_is_named():
+    with pytest.raises(ValueError, match="unknown robot config key"):
+        robot_config_from_dict({"physics_dtt": 0.001})
+
+
+def test_robot_package_does_not_import_mujoco():
+    code = ("import sys, torchmosaic.robot, torchmosaic.robot.config; "
+            "assert 'mujoco' not in sys.modules and 'pytorch_kinematics' not in sys.modules")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+# -- scene physics --------------------------------------------------------------------------
+
+def _gripped_scene(bottle="b4", grip=200.0):
+    from torchmosaic.robot.controller import Q7_START
+    from torchmosaic.robot.kinematics import ArmKinematics, CapTorqueMapper
+    from torchmosaic.robot.scene import Scene
+
+    scene = Scene(load_bottle(bottle), CAPS["c3"])
+    q = scene.solve_grasp(scene.cap_center, Q7_START)
+    scene.set_arm(q)
+    mapper = CapTorqueMapper(ArmKinematics(), scene.torque_limits, stiffness=400.0,
+                             damping=40.0)
+    for i in range(400):  # close gently, then ramp the squeeze
+        s = scene.read()
+        force = 6.0 if i < 100 else min(grip / 2, 6.0 + 2.0 * (i - 100))
+        scene.step(mapper(s.q, s.qd, q, 0.0, scene.bias()), (force, force))
+    assert np.all(scene.read().pad_forces > 0.9 * grip / 2)
+    return scene, mapper, q
+
+
+def _turn(scene, mapper, q, torque, grip, seconds, substeps=5):
+    """Command a cap torque through J^T at 100 Hz (physics at 500 Hz) for ``seconds``."""
+    measured = []
+    for _ in range(int(seconds * 100)):
+        s = scene.read()
+        q_ref = q.copy()
+        q_ref[6] = s.q[6]
+        tau = mapper(s.q, s.qd, q_ref, torque, scene.bias())
+        for _ in range(substeps):
+            scene.step(tau, (grip / 2, grip / 2))
+        measured.append(scene.read().bottle_torque)
+    return np.array(measured)
+
+
+@pytest.fixture(scope="module")
+def held_b4():
+    return _gripped_scene("b4", grip=200.0)
+
+
+def test_static_hold_sensor_tracks_commanded_torque_and_cap_stays(held_b4):
+    scene, mapper, q = held_b4
+    angle0 = scene.read().cap_angle
+    for torque in (0.5, 1.0, 2.0, 2.6):  # all below b4's 3 N·m seal
+        measured = _turn(scene, mapper, q, torque, 200.0, 0.6)
+        settled = measured[-20:].mean()
+        assert abs(settled - torque) <= 0.05 * torque, (torque, settled)
+        # sub-breakaway: the cap does not move (a frictionloss-only seal would creep)
+        assert abs(scene.read().cap_angle - angle0) < 2e-3
+        assert scene.cap_hinge.friction.stuck and not scene.cap_hinge.friction.seal_broken
+
+
+def test_above_breakaway_the_cap_turns_and_kinetic_friction_acts():
+    scene, mapper, q = _gripped_scene("b4", grip=280.0)
+    _turn(scene, mapper, q, 3.4, 280.0, 0.6)
+    friction = scene.cap_hinge.friction
+    assert friction.seal_broken and friction.breaks >= 1
+    assert scene.read().cap_angle > 0.1
+    assert scene.read().cap_rise > 0.0  # the thread lifts the cap
+
+
+def test_too_little_grip_slips_and_enough_grip_holds():
+    # mu F r = 0.8 * 80 N * 0.019 m = 1.2 N·m < the 2 N·m command < b4's 3 N·m seal:
+    # the fingers slip around a cap that stays put
+    scene, mapper, q = _gripped_scene("b4", grip=80.0)
+    q7 = scene.read().q[6]
+    _turn(scene, mapper, q, 2.0, 80.0, 0.5)
+    wrist = q7 - scene.read().q[6]
+    assert wrist > 0.05 and abs(scene.read().cap_angle) < 2e-3  # 0.8 N·m net on 1.2 kg·m²
+    # 250 N gives 3.8 N·m of friction, well above 2 N·m: the wrist barely moves (creep only)
+    scene, mapper, q = _gripped_scene("b4", grip=250.0)
+    q7 = scene.read().q[6]
+    _turn(scene, mapper, q, 2.0, 250.0, 0.5)
+    assert q7 - scene.read().q[6] < 0.02
+
+
+# -- episodes -------------------------------------------------------------------------------
+
+def _cfg(**changes):
+    return dataclasses.replace(RobotConfig(progress=False, workers=1), **changes)
+
+
+def test_episodes_are_randomized_reproducibly_and_shared():
+    from torchmosaic.robot.episodes import make_episodes
+
+    bottle = load_bottle("b4")
+    a = make_episodes(bottle, _cfg(), 20, seed=3)
+    b = make_episodes(bottle, _cfg(), 5, seed=3)
+    assert a[:5] == b
+    scales = np.array([s.friction_scale for s in a])
+    assert scales.min() >= 0.85 and scales.max() <= 1.15 and scales.std() > 0.03
+    for spec in a:
+        assert math.isclose(spec.bottle.seal_torque, 3.0 * spec.friction_scale)
+        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.friction_scale)
+    assert len({s.grasp_offset for s in a}) == 20
+    assert make_episodes(bottle, _cfg(), 3, seed=4)[0] != a[0]
+
+
+def test_ramp_episode_opens_b1():
+    from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
+
+    cfg = _cfg()
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.6)
+    assert result.success, result.reason
+    assert result.cycles >= cfg.cycles
+    assert result.cap_angle >= spec.bottle.open_angle
+    trace = result.trace
+    turning = trace["phase"] == 1
+    # the wrist reading follows the true cap angle up to noise and slip
+    assert np.abs(trace["angle"][turning] - trace["true_angle"][turning]).max() < 0.1
+    assert result.sim_time > 0 and result.wall_time > 0
+
+
+def test_ramp_fails_on_b4_with_a_recorded_reason():
+    from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
+
+    cfg = _cfg(max_cycles=4, turn_timeout=1.0)
+    spec = make_episodes(load_bottle("b4"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.6, record=False)
+    assert not result.success and result.reason == "max_cycles"
+    assert result.cap_angle < 0.01  # 2 N·m never breaks the 3 N·m seal
+
+
+def test_nan_sensor_reading_stops_the_episode_safely():
+    from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
+
+    cfg = _cfg()
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.6, fault_time=0.8)
+    assert not result.success and result.reason == "nan_reading"
+    assert 0.8 <= result.sim_time < 0.9
+
+
+class _Exploding:
+    n_modules = 0
+
+    def reset(self):
+        pass
+
+    def step(self, *args):
+        raise FloatingPointError("boom")
+
+
+class _NaN(_Exploding):
+    def step(self, *args):
+        return np.array([math.nan, 10.0]), np.zeros(0)
+
+
+@pytest.mark.parametrize("policy,reason", [(_Exploding(), "policy_error"), (_NaN(), "nan_action")])
+def test_policy_failures_end_the_episode_not_the_run(policy, reason):
+    from torchmosaic.robot.episodes import make_episodes, run_episode
+
+    cfg = _cfg()
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=policy)
+    assert not result.success and result.reason.startswith(reason)
+
+
+def test_grip_and_cap_torque_clamps_are_counted():
+    from torchmosaic.robot.controller import RampPolicy
+    from torchmosaic.robot.episodes import make_episodes, run_episode
+
+    cfg = _cfg(max_grip=150.0, max_cap_torque=1.5, max_cycles=4)
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, record=False,
+                         policy=RampPolicy(rate=3.0, max_torque=2.0, grip_ratio=110.0))
+    assert result.clamps["grip"] > 0 and result.clamps["cap_torque"] > 0
+    assert result.peak_grip <= 150.0 and result.peak_cap_torque <= 1.5
+
+
+def test_evaluation_cli_writes_metrics(tmp_path):
+    run_dir = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "torchmosaic.evaluate", "+exp=b1", "episodes=2",
+                    "robot.controllers=[ramp]", "robot.workers=1", "logger.progress=false",
+                    "bottle.seal_torque=0.35", f"hydra.run.dir={run_dir}"],
+                   check=True, cwd=ROOT, capture_output=True, timeout=300)
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    robot = metrics["robot"]
+    assert robot["bottle"] == "b1" and robot["episodes"] == 2
+    entry = robot["controllers"]["ramp"]
+    for key in ("success_rate", "cycles_to_open", "time_to_open", "peak_joint_torques",
+                "peak_grip", "slip_events", "clamps", "failure_reasons"):
+        assert key in entry
+    assert entry["success_rate"] == 1.0
+    assert robot["real_time_factor"] > 0
+    episodes = json.loads((run_dir / "robot/episodes.json").read_text())
+    seals = [e["params"]["seal_torque"] / e["params"]["friction_scale"] for e in episodes["ramp"]]
+    assert np.allclose(seals, 0.35)  # the command-line bottle override reached the scene
+    assert (run_dir / "robot/trace_ramp_0.png").is_file()

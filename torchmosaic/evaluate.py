@@ -1,0 +1,340 @@
+"""Robot evaluation: ``python -m torchmosaic.evaluate checkpoint=PATH +exp=b4 episodes=20``.
+
+Runs MOSAIC and the baselines (single module, hard switching, a fixed torque ramp tuned on
+b2c3) on the same randomized episodes of the MuJoCo iiwa scene (paper sec. 4.4-4.5) and
+writes, into the run folder:
+
+- ``metrics.json`` with the ``robot`` key (see :func:`run_robot_evaluation`);
+- ``robot/episodes.json``: every episode's outcome and parameters;
+- ``robot/trace_<controller>_<i>.png``: angle, true angle, torque, grip and
+  responsibilities against time (the style of the paper's Figs. 10-13), and
+  ``robot/comparison.png``; the same figures go to TensorBoard;
+- ``robot/episode_<controller>_0.mp4`` when ``render=true`` (offscreen, ``MUJOCO_GL=egl``).
+
+Any bottle field can be overridden: ``bottle.seal_torque=2.0``.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import hydra  # noqa: E402
+import numpy as np  # noqa: E402
+from omegaconf import DictConfig, OmegaConf  # noqa: E402
+
+from torchmosaic._io import atomic_write_json  # noqa: E402
+from torchmosaic.bottle import bottle_from_dict  # noqa: E402
+from torchmosaic.robot.config import RobotConfig, robot_config_from_dict  # noqa: E402
+
+__all__ = ["run_robot_evaluation", "summarize", "evaluate", "main"]
+
+log = logging.getLogger("torchmosaic")
+
+#: Turning angle per cycle (rad) when neither the config nor the checkpoint gives one.
+DEFAULT_CYCLE_ANGLE = 1.6
+
+
+def _plain(node):
+    if isinstance(node, DictConfig):
+        return OmegaConf.to_container(node, resolve=True)
+    return dict(node) if not hasattr(node, "__dataclass_fields__") else node
+
+
+def _get(cfg, key, default=None):
+    if isinstance(cfg, dict):
+        return cfg.get(key, default)
+    return getattr(cfg, key, default) if not isinstance(cfg, DictConfig) else cfg.get(key,
+                                                                                     default)
+
+
+def summarize(results: list) -> dict:
+    """Aggregate the episodes of one controller into its metrics.json entry.
+
+    Parameters
+    ----------
+    results : list of EpisodeResult
+    """
+    n = len(results)
+    opened = [r for r in results if r.success]
+    reasons = collections.Counter(r.reason for r in results if not r.success)
+    peak_tau = np.array([r.peak_joint_torques for r in results]) if results else np.zeros((0, 7))
+    clamps = {"joints": [0] * 7, "grip": 0, "cap_torque": 0, "total": 0}
+    for r in results:
+        for key in ("grip", "cap_torque", "total"):
+            clamps[key] += int(r.clamps.get(key, 0))
+        for j, count in enumerate(r.clamps.get("joints", [0] * 7)):
+            clamps["joints"][j] += int(count)
+
+    def mean(values):
+        values = [v for v in values if v is not None]
+        return float(np.mean(values)) if values else None
+
+    return {
+        "success_rate": len(opened) / n if n else 0.0,
+        "successes": len(opened),
+        "cycles_to_open": mean([r.cycles for r in opened]),
+        "cycles": [int(r.cycles) for r in results],
+        "time_to_open": mean([r.time_to_open for r in opened]),
+        "peak_joint_torques": [float(v) for v in peak_tau.max(axis=0)] if n else [0.0] * 7,
+        "peak_grip": float(max((r.peak_grip for r in results), default=0.0)),
+        "mean_peak_grip": mean([r.peak_grip for r in results]),
+        "peak_grip_measured": float(max((r.peak_grip_measured for r in results), default=0.0)),
+        "slip_events": int(sum(r.slip_events for r in results)),
+        "mean_slip_events": mean([r.slip_events for r in results]),
+        "total_slip": float(sum(r.total_slip for r in results)),
+        "clamps": clamps,
+        "failure_reasons": dict(reasons),
+        "real_time_factor": _rtf(results),
+    }
+
+
+def _rtf(results) -> float | None:
+    sim = sum(r.sim_time for r in results if r.wall_time > 0)
+    wall = sum(r.wall_time for r in results if r.wall_time > 0)
+    return float(sim / wall) if wall > 0 else None
+
+
+def _trace_figure(result, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tr = result.trace
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    t = np.asarray(tr["t"])
+    turning = np.asarray(tr["phase"]) == 1
+    cycles = np.asarray(tr["cycle"])
+    for ax in axes:
+        for c in np.unique(cycles[turning]):
+            sel = t[turning & (cycles == c)]
+            ax.axvspan(sel[0], sel[-1], color="0.92", zorder=0)
+    angle = np.where(turning, tr["angle"], np.nan)
+    true = np.where(turning, tr["true_angle"], np.nan)
+    axes[0].plot(t, np.degrees(angle), label="wrist (measured)")
+    axes[0].plot(t, np.degrees(true), "--", label="cap (true)")
+    axes[0].set_ylabel("displacement (deg)")
+    axes[0].legend(loc="upper left", fontsize=8)
+    axes[1].plot(t, tr["torque"], label="commanded")
+    axes[1].plot(t, tr["bottle_torque"], alpha=0.7, label="bottle F/T sensor")
+    axes[1].set_ylabel("torque (N·m)")
+    axes[1].legend(loc="upper left", fontsize=8)
+    axes[2].plot(t, tr["grip"], label="commanded")
+    axes[2].plot(t, tr["grip_measured"], alpha=0.7, label="fingertip sensors")
+    axes[2].set_ylabel("grip force (N)")
+    axes[2].legend(loc="upper left", fontsize=8)
+    width = max((len(r) for r in tr["responsibilities"]), default=0)
+    if width:
+        resp = np.full((len(t), width), np.nan)
+        for i, r in enumerate(tr["responsibilities"]):
+            if len(r) == width:
+                resp[i] = r
+        for k in range(width):
+            axes[3].plot(t, resp[:, k], label=f"module {k + 1}")
+        axes[3].legend(loc="upper left", fontsize=8)
+    else:
+        axes[3].text(0.5, 0.5, "no modules (fixed ramp)", ha="center", va="center",
+                     transform=axes[3].transAxes)
+    axes[3].set_ylabel("responsibility")
+    axes[3].set_ylim(-0.05, 1.05)
+    axes[3].set_xlabel("time (s)")
+    outcome = "opened" if result.success else f"failed: {result.reason}"
+    fig.suptitle(f"{title} ({outcome}, {result.cycles} cycles)")
+    fig.tight_layout()
+    return fig
+
+
+def _comparison_figure(summary: dict, bottle: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(summary)
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.2))
+    panels = [("success_rate", "success rate"), ("cycles_to_open", "cycles to open"),
+              ("mean_peak_grip", "mean peak grip (N)"), ("mean_slip_events", "slip events")]
+    for ax, (key, label) in zip(axes, panels):
+        values = [summary[n][key] if summary[n][key] is not None else 0.0 for n in names]
+        ax.bar(names, values, color=["C0", "C1", "C2", "C3"][:len(names)])
+        ax.set_title(label, fontsize=10)
+        ax.tick_params(axis="x", labelrotation=30, labelsize=8)
+    fig.suptitle(f"robot evaluation on {bottle}")
+    fig.tight_layout()
+    return fig
+
+
+def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
+    """Run the robot episodes for every controller and write the outputs.
+
+    Parameters
+    ----------
+    cfg : DictConfig or mapping
+        The composed config (keys ``robot``, ``bottle``, ``episodes``, ``seed``, ``render``).
+    checkpoint_path : path or None
+        Trained checkpoint; without one only the ramp baseline runs.
+    run_dir : path
+        Output folder (``robot/`` inside it).
+    writer : SummaryWriter, optional
+        TensorBoard writer for the figures and scalars.
+
+    Returns
+    -------
+    dict
+        ``{"bottle", "episodes", "controllers": {name: {...}}, "real_time_factor", ...}``,
+        the value of metrics.json's ``robot`` key.
+    """
+    from torchmosaic.robot.episodes import (
+        make_episodes,
+        mixer_policy_source,
+        ramp_policy_source,
+        run_episodes,
+    )
+
+    robot = robot_config_from_dict(_plain(_get(cfg, "robot")) if _get(cfg, "robot") is not None
+                                   else {})
+    if bool(_get(cfg, "render", False)) and not robot.render:
+        robot = RobotConfig(**{**robot.__dict__, "render": True})
+    bottle_cfg = _plain(_get(cfg, "bottle"))
+    bottle = bottle_from_dict(dict(bottle_cfg), source="config key 'bottle'")
+    episodes = int(_get(cfg, "episodes", 20))
+    seed = int(_get(cfg, "seed", 0))
+    run_dir = Path(run_dir)
+    out = run_dir / "robot"
+    out.mkdir(parents=True, exist_ok=True)
+
+    sources: dict[str, tuple] = {}
+    cycle_angle = robot.cycle_angle
+    notes = []
+    if checkpoint_path is not None:
+        from torchmosaic.checkpoint import load_checkpoint, load_controllers
+
+        checkpoint = load_checkpoint(checkpoint_path)
+        controllers = load_controllers(checkpoint)
+        for name in ("mosaic", "single", "hard_switch"):
+            if name in robot.controllers:
+                sources[name] = mixer_policy_source(controllers[name])
+        if cycle_angle is None and checkpoint.get("cycle_angle"):
+            cycle_angle = float(checkpoint["cycle_angle"])
+    else:
+        notes.append("no checkpoint: only the ramp baseline ran")
+    if "ramp" in robot.controllers:
+        sources["ramp"] = ramp_policy_source(robot)
+    if cycle_angle is None:
+        cycle_angle = DEFAULT_CYCLE_ANGLE
+        notes.append(f"cycle angle {DEFAULT_CYCLE_ANGLE} rad (none in config or checkpoint)")
+
+    specs = make_episodes(bottle, robot, episodes, seed)
+    results = run_episodes(specs, sources, robot, cycle_angle, video_dir=out)
+
+    summary = {name: summarize(rs) for name, rs in results.items()}
+    all_results = [r for rs in results.values() for r in rs]
+    metrics = {
+        "bottle": bottle.name,
+        "cap": robot.cap,
+        "episodes": episodes,
+        "cycle_angle": cycle_angle,
+        "friction_randomization": robot.friction_randomization,
+        "controllers": summary,
+        "real_time_factor": _rtf(all_results),
+        "notes": notes,
+    }
+    videos = [r.params["video"] for r in all_results if "video" in r.params]
+    if videos:
+        metrics["videos"] = videos
+    atomic_write_json(out / "episodes.json", {
+        name: [{k: v for k, v in r.__dict__.items() if k != "trace"} for r in rs]
+        for name, rs in results.items()})
+
+    figures = []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for name, rs in results.items():
+        for r in rs:
+            if not r.trace:
+                continue
+            index = r.params.get("index", 0)
+            fig = _trace_figure(r, f"{name} on {bottle.name}, episode {index}")
+            path = out / f"trace_{name}_{index}.png"
+            fig.savefig(path, dpi=90)
+            figures.append(str(path))
+            if writer is not None:
+                writer.add_figure(f"robot/trace_{name}_{index}", fig)
+            plt.close(fig)
+        if writer is not None:
+            for key in ("success_rate", "cycles_to_open", "mean_peak_grip", "slip_events"):
+                if summary[name][key] is not None:
+                    writer.add_scalar(f"robot/{name}/{key}", summary[name][key])
+    fig = _comparison_figure(summary, bottle.name)
+    fig.savefig(out / "comparison.png", dpi=90)
+    figures.append(str(out / "comparison.png"))
+    if writer is not None:
+        writer.add_figure("robot/comparison", fig)
+    plt.close(fig)
+    metrics["figures"] = figures
+    for name, entry in summary.items():
+        log.info("robot %s on %s: success %.0f%%, cycles %s, peak grip %.0f N, slips %d",
+                 name, bottle.name, 100 * entry["success_rate"], entry["cycles_to_open"],
+                 entry["peak_grip"], entry["slip_events"])
+    return metrics
+
+
+def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
+    """The CLI's work on a composed config: evaluate ``cfg.checkpoint``, write metrics.json."""
+    from torchmosaic.config import validate
+
+    validate(cfg)
+    if run_dir is None:
+        from hydra.core.hydra_config import HydraConfig
+
+        run_dir = (HydraConfig.get().runtime.output_dir if HydraConfig.initialized()
+                   else "outputs/evaluate")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    writer = None
+    if cfg.logger.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
+    try:
+        checkpoint = cfg.get("checkpoint")
+        robot = run_robot_evaluation(cfg, checkpoint, run_dir, writer)
+    finally:
+        if writer is not None:
+            writer.close()
+    metrics = {"checkpoint": None if checkpoint is None else str(checkpoint), "robot": robot}
+    atomic_write_json(run_dir / "metrics.json", metrics)
+    log.info("wrote %s", run_dir / "metrics.json")
+    return metrics
+
+
+def _register() -> None:
+    from torchmosaic.train import register_configs
+
+    register_configs()
+
+
+_register()
+
+
+@hydra.main(version_base="1.3", config_path="../conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Entry point of ``python -m torchmosaic.evaluate``; returns MOSAIC's success rate."""
+    metrics = evaluate(cfg)
+    controllers = metrics["robot"]["controllers"]
+    name = "mosaic" if "mosaic" in controllers else next(iter(controllers))
+    value = controllers[name]["success_rate"]
+    return float(value) if math.isfinite(value) else 0.0
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,259 @@
+"""Randomized robot episodes, run in parallel across cores.
+
+Episode ``i`` of a bottle is the same for every controller: its bottle friction (scaled by a
+factor uniform in ``1 +- friction_randomization``), wrist-angle noise level and grasp offset
+come from ``numpy.random.default_rng([seed, i])``, so the baselines run on exactly the
+episodes MOSAIC runs on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from torchmosaic.bottle import CAPS, Bottle
+from torchmosaic.progress import bar
+from torchmosaic.robot.config import RobotConfig
+
+__all__ = ["EpisodeSpec", "make_episodes", "ramp_policy_source", "mixer_policy_source",
+           "run_episode", "run_episodes"]
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One randomized episode.
+
+    Parameters
+    ----------
+    index : int
+    bottle : Bottle
+        The bottle with its friction torques scaled by ``friction_scale``.
+    friction_scale : float
+    grasp_offset : (float, float)
+        Bottle shift (m) from where the robot expects it.
+    angle_noise : float
+        Wrist-angle noise (rad) of this episode.
+    noise_seed : int
+    """
+
+    index: int
+    bottle: Bottle
+    friction_scale: float
+    grasp_offset: tuple[float, float]
+    angle_noise: float
+    noise_seed: int
+
+
+def make_episodes(bottle: Bottle, cfg: RobotConfig, n: int, seed: int) -> list[EpisodeSpec]:
+    """``n`` randomized episodes of ``bottle`` (episode ``i`` depends only on seed and i)."""
+    specs = []
+    for i in range(n):
+        rng = np.random.default_rng([int(seed), i])
+        r = cfg.friction_randomization
+        scale = float(rng.uniform(1.0 - r, 1.0 + r))
+        offset = rng.normal(0.0, cfg.grasp_offset_std, size=2)
+        noise = float(cfg.angle_noise * rng.uniform(0.5, 1.5))
+        randomized = bottle.replace(seal_torque=bottle.seal_torque * scale,
+                                    kinetic_torque=bottle.kinetic_torque * scale,
+                                    restiction_torque=bottle.restiction_torque * scale)
+        specs.append(EpisodeSpec(i, randomized, scale, (float(offset[0]), float(offset[1])),
+                                 noise, int(rng.integers(2**31 - 1))))
+    return specs
+
+
+def ramp_policy_source(cfg: RobotConfig) -> tuple:
+    """A picklable description of the torque-ramp baseline."""
+    return ("ramp", {"rate": cfg.ramp_rate, "max_torque": cfg.ramp_max_torque,
+                     "grip_ratio": cfg.ramp_grip_ratio, "min_grip": cfg.min_grip})
+
+
+def mixer_policy_source(mixer) -> tuple:
+    """A picklable description of a MosaicMixer (its spec and state dict)."""
+    from torchmosaic.checkpoint import mixer_to_dict
+
+    return ("mixer", mixer_to_dict(mixer))
+
+
+def _make_policy(source: tuple):
+    from torchmosaic.robot.controller import MixerPolicy, RampPolicy
+
+    kind, payload = source
+    if kind == "ramp":
+        return RampPolicy(**payload)
+    if kind == "mixer":
+        from torchmosaic.checkpoint import mixer_from_dict
+
+        mixer = mixer_from_dict(payload)
+        mixer.eval()
+        return MixerPolicy(mixer)
+    raise ValueError(f"unknown policy source {kind!r}")
+
+
+@functools.lru_cache(maxsize=4)
+def _kinematics(model_path: str | None):
+    from torchmosaic.robot.kinematics import ArmKinematics
+
+    return ArmKinematics(model_path)
+
+
+@functools.lru_cache(maxsize=16)
+def _grasp_pose(model_path: str | None, cap_name: str, physics_dt: float) -> np.ndarray:
+    """IK of the initial pose at the nominal cap position (the robot ignores the offset)."""
+    from torchmosaic.bottle import load_bottle
+    from torchmosaic.robot.controller import Q7_START
+    from torchmosaic.robot.scene import Scene
+
+    scene = Scene(load_bottle("b1"), CAPS[cap_name], physics_dt=physics_dt, arm_path=model_path)
+    return scene.solve_grasp(scene.cap_center, Q7_START)
+
+
+def run_episode(spec: EpisodeSpec, source: tuple, cfg: RobotConfig, cycle_angle: float, *,
+                record: bool = True, video_path: str | None = None,
+                fault_time: float | None = None, policy=None):
+    """Run one episode; never raises (failures are recorded in the result's ``reason``).
+
+    Returns
+    -------
+    EpisodeResult
+        With ``params`` describing the episode, and ``video`` in params when rendered.
+    """
+    from torchmosaic.robot.controller import Episode, EpisodeResult
+    from torchmosaic.robot.scene import Scene
+
+    params = {"index": spec.index, "friction_scale": spec.friction_scale,
+              "grasp_offset": list(spec.grasp_offset), "angle_noise": spec.angle_noise,
+              "seal_torque": spec.bottle.seal_torque}
+    try:
+        cfg_episode = dataclasses.replace(cfg, angle_noise=spec.angle_noise)
+        scene = Scene(spec.bottle, CAPS[cfg.cap], physics_dt=cfg.physics_dt,
+                      arm_path=cfg.model_path, bottle_offset=spec.grasp_offset)
+        q_grasp = _grasp_pose(cfg.model_path, cfg.cap, cfg.physics_dt)
+        scene.set_arm(q_grasp)
+        policy = policy if policy is not None else _make_policy(source)
+        recorder = _VideoRecorder(scene, cfg) if video_path else None
+        episode = Episode(scene, policy, cfg_episode, cycle_angle=cycle_angle,
+                          kinematics=_kinematics(cfg.model_path),
+                          rng=np.random.default_rng(spec.noise_seed), q_grasp=q_grasp,
+                          fault_time=fault_time, record=record,
+                          frame_callback=recorder)
+        result = episode.run()
+        if recorder is not None:
+            params["video"] = recorder.write(video_path)
+    except Exception as error:  # a broken episode is a failed episode, never a crash
+        result = EpisodeResult(reason=f"error ({type(error).__name__}: {error})")
+    result.params = params
+    return result
+
+
+class _VideoRecorder:
+    """Offscreen frames (mujoco.Renderer, ``MUJOCO_GL=egl`` without a display) to MP4."""
+
+    def __init__(self, scene, cfg: RobotConfig) -> None:
+        import mujoco
+
+        self.renderer = mujoco.Renderer(scene.model, height=360, width=480)
+        self.every = max(1, int(round(cfg.control_rate_hz / cfg.render_fps)))
+        self.fps = cfg.render_fps
+        self.frames: list[np.ndarray] = []
+        self._tick = 0
+
+    def __call__(self, scene) -> None:
+        if self._tick % self.every == 0:
+            self.renderer.update_scene(scene.data, camera="side")
+            self.frames.append(self.renderer.render().copy())
+        self._tick += 1
+
+    def write(self, path: str) -> str:
+        """Write the frames; MP4 with imageio-ffmpeg, else an animated GIF beside it."""
+        import imageio.v2 as imageio
+
+        self.renderer.close()
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            import imageio_ffmpeg  # noqa: F401
+
+            writer = imageio.get_writer(path, fps=self.fps, codec="libx264", quality=7,
+                                        macro_block_size=8)
+            for frame in self.frames:
+                writer.append_data(frame)
+            writer.close()
+            return str(path)
+        except ImportError:
+            gif = path.with_suffix(".gif")
+            imageio.mimsave(gif, self.frames[::2], duration=2.0 / self.fps)
+            return str(gif)
+
+
+def _worker_init() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _work(task):
+    name, spec, source, cfg, cycle_angle, record, video_path = task
+    return name, spec.index, run_episode(spec, source, cfg, cycle_angle, record=record,
+                                         video_path=video_path)
+
+
+def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: RobotConfig,
+                 cycle_angle: float, *, video_dir: str | os.PathLike | None = None
+                 ) -> dict[str, list]:
+    """Run every controller on every episode, in a process pool across the cores.
+
+    Parameters
+    ----------
+    specs : list of EpisodeSpec
+    sources : dict
+        Controller name -> policy source (:func:`ramp_policy_source`,
+        :func:`mixer_policy_source`).
+    cfg : RobotConfig
+        ``workers`` (0 = one per core), ``trace_episodes``, ``render``, ``progress``.
+    cycle_angle : float
+        Turning angle per cycle (rad).
+    video_dir : path, optional
+        Where the first episode of each controller is rendered when ``cfg.render``.
+
+    Returns
+    -------
+    dict
+        Controller name -> list of EpisodeResult in episode order.
+    """
+    tasks = []
+    for name, source in sources.items():
+        for spec in specs:
+            video = None
+            if cfg.render and video_dir is not None and spec.index == 0:
+                video = str(Path(video_dir) / f"episode_{name}_{spec.index}.mp4")
+            tasks.append((name, spec, source, cfg, cycle_angle,
+                          spec.index < cfg.trace_episodes, video))
+    workers = cfg.workers or os.cpu_count() or 1
+    workers = max(1, min(workers, len(tasks)))
+    results: dict[str, dict[int, object]] = {name: {} for name in sources}
+    progress = bar(len(tasks), enabled=cfg.progress, desc="robot episodes", unit="episode")
+    start = time.perf_counter()
+    try:
+        if workers == 1:
+            for task in tasks:
+                name, index, result = _work(task)
+                results[name][index] = result
+                progress.update(1)
+        else:
+            context = multiprocessing.get_context("spawn")
+            with context.Pool(workers, initializer=_worker_init) as pool:
+                for name, index, result in pool.imap_unordered(_work, tasks):
+                    results[name][index] = result
+                    progress.update(1)
+    finally:
+        progress.close()
+    del start
+    return {name: [by_index[i] for i in sorted(by_index)] for name, by_index in results.items()}
