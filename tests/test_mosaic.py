@@ -294,6 +294,26 @@ def test_underflowing_likelihoods_give_no_nan():
         assert abs(float(resp.sum()) - 1.0) < 1e-12
 
 
+def test_online_step_when_one_inverse_model_is_far_from_the_query():
+    """Module 1's inverse components all underflow relative to module 0's: the online path
+    must fall back to per-module normalization and still give module 1's GMR command."""
+    modules = random_models(9, differences=False, reference=False)
+    far = modules[1].inverse_model.gmm
+    shifted = GaussianMixture.from_parameters(far.weights.detach(), far.means.detach() + 60.0,
+                                              far.covariances.detach())
+    modules[1] = InternalModel(modules[1].forward_model, InverseModel(shifted, differences=False,
+                               loc=modules[1].inverse_model.loc,
+                               scale=modules[1].inverse_model.scale))
+    mixer = MosaicMixer(modules, smoothing=0.0)
+    x = torch.zeros(1, 1, 4)
+    with torch.no_grad():
+        out = mixer(x[..., 0], x[..., 1], x[..., 2:], x[..., 0])
+    assert torch.isfinite(out.module_actions).all()
+    mixer.reset()
+    commands = mixer._fast.commands(0.0, 0.0, 0.0, 0.0)
+    np.testing.assert_allclose(commands, out.module_actions[0, 0].numpy(), rtol=1e-8, atol=1e-9)
+
+
 def test_invalid_mixer_options():
     modules = random_models(6)
     with pytest.raises(ValueError, match=r"\[0, 1\)"):

@@ -665,48 +665,60 @@ class MosaicMixer(nn.Module):
 class _FastPath:
     """Float64 numpy snapshot of a mixer's models for :meth:`MosaicMixer.step`.
 
-    Every quantity the step needs is affine in the query, so each model's Mahalanobis
-    factors ``(x - mu_k) @ P_k`` (``P_k`` the Cholesky factor of the precision, in the
-    latent coordinates) and each inverse component's conditional mean (eq. 8) become one
-    matrix product with a precomputed matrix. Modules are padded to the largest number of
-    components with ``-inf`` log-weights.
+    Each component's log-density is a quadratic form in the physical query ``x`` (4
+    numbers), ``log w_k N(x) = x^T Q_k x + l_k^T x + c_k``, and each inverse component's
+    conditional mean (eq. 8) is affine in it. So with the features
+    ``phi(x) = [vec(x x^T) (16), x (4), 1]`` every log-density and every conditional mean of
+    every module is one product ``phi(x) @ W`` with a precomputed matrix ``W``. Per-module
+    sums use a global maximum for the exponentials (one reduction instead of one per
+    module); a module whose sum underflows falls back to exact per-module log-sum-exp.
+    The result equals the torch path up to float64 rounding of the expanded quadratic.
     """
 
     def __init__(self, mixer: MosaicMixer) -> None:
         modules = list(mixer.internal_models)
-        n_mod = len(modules)
-        k_max = max(max(m.forward_model.n_components, m.inverse_model.n_components)
-                    for m in modules)
-        conditional = mixer.responsibility == "conditional"
-        # forward: columns [joint (4) | inputs marginal (3)]
-        self.f_matrix = np.zeros((4, n_mod, k_max, 7))
-        self.f_bias = np.zeros((n_mod, k_max, 7))
-        self.f_const = np.full((n_mod, k_max, 2), -np.inf)
-        # inverse: columns [inputs (4) | conditional mean of a_t (2)]
-        self.i_matrix = np.zeros((4, n_mod, k_max, 6))
-        self.i_bias = np.zeros((n_mod, k_max, 6))
-        self.i_const = np.full((n_mod, k_max), -np.inf)
-        self.f_jacobian = np.zeros((n_mod, 2))
-        for j, m in enumerate(modules):
-            self._fill_forward(j, m.forward_model)
-            self._fill_inverse(j, m.inverse_model)
-        self.conditional = conditional
-        self.f_matrix = self.f_matrix.reshape(4, -1)
-        self.i_matrix = self.i_matrix.reshape(4, -1)
-        self.shape_f = (n_mod, k_max, 7)
-        self.shape_i = (n_mod, k_max, 6)
-        self.one_hot = np.eye(n_mod)
+        self.n_modules = len(modules)
+        self.conditional = mixer.responsibility == "conditional"
+        f_sizes = [m.forward_model.n_components for m in modules]
+        i_sizes = [m.inverse_model.n_components for m in modules]
+        self.f_offsets = np.cumsum([0] + f_sizes)
+        self.i_offsets = np.cumsum([0] + i_sizes)
+        # forward: columns [joint (sum f_sizes) | inputs marginal (sum f_sizes, conditional)]
+        f_cols = [self._forward_columns(m.forward_model) for m in modules]
+        joint = np.concatenate([c[0] for c in f_cols], axis=1)
+        if self.conditional:
+            marginal = np.concatenate([c[1] for c in f_cols], axis=1)
+            self.f_matrix = np.ascontiguousarray(np.concatenate([joint, marginal], axis=1))
+        else:
+            self.f_matrix = np.ascontiguousarray(joint)
+        # inverse: columns [log beta numerator (sum i_sizes) | conditional means (2 each)]
+        i_cols = [self._inverse_columns(m.inverse_model) for m in modules]
+        self.i_matrix = np.ascontiguousarray(np.concatenate(
+            [np.concatenate([c[0] for c in i_cols], axis=1),
+             np.concatenate([c[1] for c in i_cols], axis=1)], axis=1))
+        self.n_inverse = int(self.i_offsets[-1])
+        n_f = int(self.f_offsets[-1])
+        # indicator matrices for per-module sums
+        self.f_indicator = np.zeros((self.n_modules, n_f))
+        self.i_indicator = np.zeros((self.n_modules, self.n_inverse))
+        for j in range(self.n_modules):
+            self.f_indicator[j, self.f_offsets[j]:self.f_offsets[j + 1]] = 1.0
+            self.i_indicator[j, self.i_offsets[j]:self.i_offsets[j + 1]] = 1.0
+        self.one_hot = np.eye(self.n_modules)
         lengths = [m.reference.shape[0] for m in modules]
-        length = max(max(lengths), 1)
-        self.increments = np.zeros((n_mod, length))
+        self.increments = np.zeros((self.n_modules, max(max(lengths), 1)))
         for j, m in enumerate(modules):
             inc = m.reference_increments.detach().double().cpu().numpy()
             if inc.size:
                 self.increments[j, :inc.size] = inc
                 self.increments[j, inc.size:] = inc[-1]
-            elif mixer.desired == "reference":
+            else:
                 self.increments[j] = np.nan  # only used when s_next_desired is None
-        self._x = np.zeros(4)
+        self._phi = np.zeros(21)
+        self._phi[20] = 1.0
+        self._outer = self._phi[:16].reshape(4, 4)
+
+    # -- building the matrices --------------------------------------------------------------
 
     @staticmethod
     def _params(model: _LatentGMM):
@@ -715,85 +727,119 @@ class _FastPath:
         means = gmm.means.detach().double().cpu().numpy()
         cov = gmm.covariances.detach().double().cpu().numpy()
         a, b = model.affine_parameters()
-        return weights, means, cov, a, b
+        return np.log(weights), means, cov, a, b
 
     @staticmethod
-    def _precision_factor(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """P with cov^{-1} = P P^T (P = L^{-T}) and log det P, batched over components."""
-        chol = np.linalg.cholesky(cov)
-        eye = np.broadcast_to(np.eye(cov.shape[-1]), cov.shape)
-        inv_chol = np.linalg.solve(chol, eye)          # L^{-1}, only at reset
-        return np.swapaxes(inv_chol, -1, -2), -np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1)
+    def _quadratic(cov: np.ndarray, means: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   log_w: np.ndarray) -> np.ndarray:
+        """Columns (21, K) of ``log w_k N(a x + b; mu_k, cov_k)`` as ``phi(x) @ W``.
 
-    def _fill_forward(self, j: int, model: ForwardModel) -> None:
-        weights, means, cov, a, b = self._params(model)
-        k = weights.shape[0]
-        log_w = np.log(weights)
-        # joint over latent z (4), z = x @ a.T + b; y = (z - mu) @ P
-        p, log_det_p = self._precision_factor(cov)                        # (K,4,4), (K,)
-        self.f_matrix[:, j, :k, :4] = np.einsum("ij,kjl->ikl", a.T, p)
-        self.f_bias[j, :k, :4] = np.einsum("kj,kjl->kl", b - means, p)
-        self.f_const[j, :k, 0] = log_w + log_det_p - 2.0 * _LOG_2PI
-        # marginal over the inputs (latent cols 1..3 depend on x cols 1..3 only)
+        ``a`` is (d, 4): the latent coordinates of the Gaussian from the physical query.
+        """
+        d = cov.shape[-1]
+        chol = np.linalg.cholesky(cov)                                    # (K, d, d)
+        eye = np.broadcast_to(np.eye(d), cov.shape)
+        inv_chol = np.linalg.solve(chol, eye)                             # L^{-1}
+        # white = L^{-1} (a x + b - mu) = g x + h
+        g = inv_chol @ a                                                  # (K, d, 4)
+        h = np.einsum("kij,kj->ki", inv_chol, b - means)                  # (K, d)
+        log_det = np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1)
+        quad = -0.5 * np.einsum("kdi,kdj->kij", g, g)                     # (K, 4, 4)
+        lin = -np.einsum("kdi,kd->ki", g, h)                              # (K, 4)
+        const = log_w - log_det - 0.5 * d * _LOG_2PI - 0.5 * (h * h).sum(-1)
+        k = cov.shape[0]
+        return np.concatenate([quad.reshape(k, 16), lin, const[:, None]], axis=1).T
+
+    def _forward_columns(self, model: ForwardModel) -> tuple[np.ndarray, np.ndarray]:
+        log_w, means, cov, a, b = self._params(model)
+        log_jac = np.log(np.abs(np.linalg.det(a)))
+        joint = self._quadratic(cov, means, a, b, log_w)
+        joint[20] += log_jac
         cols = list(ForwardModel.INPUTS)
-        p_in, log_det_in = self._precision_factor(cov[:, cols][:, :, cols])
-        a_in = a[np.ix_(cols, [0, 1, 2, 3])]
-        self.f_matrix[:, j, :k, 4:] = np.einsum("ij,kjl->ikl", a_in.T, p_in)
-        self.f_bias[j, :k, 4:] = np.einsum("kj,kjl->kl", b[cols] - means[:, cols], p_in)
-        self.f_const[j, :k, 1] = log_w + log_det_in - 1.5 * _LOG_2PI
-        self.f_jacobian[j] = [np.log(np.abs(np.linalg.det(a))),
-                              np.log(np.abs(np.linalg.det(a[np.ix_(cols, cols)])))]
+        marginal = self._quadratic(cov[:, cols][:, :, cols], means[:, cols], a[cols], b[cols],
+                                   log_w)
+        marginal[20] += np.log(np.abs(np.linalg.det(a[np.ix_(cols, cols)])))
+        return joint, marginal
 
-    def _fill_inverse(self, j: int, model: InverseModel) -> None:
-        weights, means, cov, a, b = self._params(model)
-        k = weights.shape[0]
+    def _inverse_columns(self, model: InverseModel) -> tuple[np.ndarray, np.ndarray]:
+        log_w, means, cov, a, b = self._params(model)
         ins, outs = list(InverseModel.INPUTS), list(InverseModel.OUTPUTS)
         cov_ii = cov[:, ins][:, :, ins]
         cov_oi = cov[:, outs][:, :, ins]
-        p_in, log_det_in = self._precision_factor(cov_ii)
-        a_in, b_in = a[np.ix_(ins, ins)], b[ins]        # latent inputs from physical inputs
-        self.i_matrix[:, j, :k, :4] = np.einsum("ij,kjl->ikl", a_in.T, p_in)
-        self.i_bias[j, :k, :4] = np.einsum("kj,kjl->kl", b_in - means[:, ins], p_in)
-        self.i_const[j, :k] = np.log(weights) + log_det_in - 2.0 * _LOG_2PI
+        a_in, b_in = a[np.ix_(ins, ins)], b[ins]         # latent inputs from physical inputs
+        beta = self._quadratic(cov_ii, means[:, ins], a_in, b_in, log_w)   # eq. 12 numerator
         # eq. 8 in latent coordinates: z_out = mu_o + R (z_in - mu_i), R = S_oi S_ii^{-1}
         gain = np.linalg.solve(cov_ii, np.swapaxes(cov_oi, -1, -2)).swapaxes(-1, -2)  # (K,2,4)
         scale = model.scale.detach().double().cpu().numpy()[outs]
         loc = model.loc.detach().double().cpu().numpy()[outs]
         # physical a_t = z_out * scale + loc + x[base]: affine in the physical inputs
-        matrix = np.einsum("ij,kmj->kim", a_in.T, gain) * scale               # (K,4,2)
+        matrix = np.einsum("ij,kmj->kim", a_in.T, gain) * scale               # (K, 4, 2)
         base = model.base.tolist()
         for o, c in enumerate(outs):
             if base[c] >= 0:
                 matrix[:, ins.index(base[c]), o] += 1.0
         bias = (np.einsum("kmj,kj->km", gain, b_in - means[:, ins]) + means[:, outs]) * scale + loc
-        self.i_matrix[:, j, :k, 4:] = np.transpose(matrix, (1, 0, 2))
-        self.i_bias[j, :k, 4:] = bias
+        k = cov.shape[0]
+        mean_cols = np.zeros((21, k, 2))
+        mean_cols[16:20] = np.transpose(matrix, (1, 0, 2))
+        mean_cols[20] = bias
+        return beta, mean_cols.reshape(21, 2 * k)
+
+    # -- per step ---------------------------------------------------------------------------
+
+    def _features(self, x0: float, x1: float, x2: float, x3: float) -> np.ndarray:
+        phi = self._phi
+        phi[16], phi[17], phi[18], phi[19] = x0, x1, x2, x3
+        x = phi[16:20]
+        np.multiply(x[:, None], x[None, :], out=self._outer)
+        return phi
+
+    def _module_sums(self, log_terms: np.ndarray, indicator: np.ndarray, offsets
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-module ``sum exp(log_terms)`` scaled by a common factor, and the terms."""
+        terms = np.exp(log_terms - log_terms.max())
+        sums = indicator @ terms
+        if sums.min() > 0.0:
+            return sums, terms
+        # exact fallback: per-module maxima (log sums relative to the best module)
+        maxima = np.array([log_terms[offsets[j]:offsets[j + 1]].max()
+                           for j in range(len(offsets) - 1)])
+        terms = np.exp(log_terms - np.repeat(maxima, np.diff(offsets)))
+        return indicator @ terms, terms
+
+    def _log_sums(self, log_terms: np.ndarray, offsets) -> np.ndarray:
+        """Exact per-module log-sum-exp."""
+        out = np.empty(len(offsets) - 1)
+        for j in range(len(out)):
+            part = log_terms[offsets[j]:offsets[j + 1]]
+            peak = part.max()
+            out[j] = peak + np.log(np.exp(part - peak).sum())
+        return out
 
     def responsibilities(self, s_t: float, s_prev: float, tau_prev: float,
                          grip_prev: float) -> np.ndarray:
         """Unfiltered responsibilities (K,) from the forward models (eq. 13)."""
-        x = self._x
-        x[0], x[1], x[2], x[3] = s_t, s_prev, tau_prev, grip_prev
-        y = (x @ self.f_matrix).reshape(self.shape_f) + self.f_bias        # (M, K, 7)
-        y *= y
-        quad = np.stack([y[..., :4].sum(-1), y[..., 4:].sum(-1)], axis=-1)  # (M, K, 2)
-        log_comp = self.f_const - 0.5 * quad
-        peak = log_comp.max(axis=1)                                          # (M, 2)
-        log_lik = np.log(np.exp(log_comp - peak[:, None]).sum(axis=1)) + peak + self.f_jacobian
-        score = log_lik[:, 0] - log_lik[:, 1] if self.conditional else log_lik[:, 0]
-        score = np.exp(score - score.max())
-        return score / score.sum()                                           # eq. 13
+        log_terms = self._features(s_t, s_prev, tau_prev, grip_prev) @ self.f_matrix
+        if not self.conditional:
+            # one global maximum: the best module's sum is >= 1, a module whose sum
+            # underflows has a responsibility below 1e-300 anyway
+            sums = self.f_indicator @ np.exp(log_terms - log_terms.max())
+            return sums / sums.sum()                                       # eq. 13
+        n = int(self.f_offsets[-1])
+        scores = (self._log_sums(log_terms[:n], self.f_offsets)
+                  - self._log_sums(log_terms[n:], self.f_offsets))
+        scores = np.exp(scores - scores.max())
+        return scores / scores.sum()
 
     def commands(self, s_t: float, s_next: float, tau_prev: float, grip_prev: float) -> np.ndarray:
         """Each inverse model's GMR command (K, 2) (eqs. 8, 10, 12)."""
-        x = self._x
-        x[0], x[1], x[2], x[3] = s_t, s_next, tau_prev, grip_prev
-        y = (x @ self.i_matrix).reshape(self.shape_i) + self.i_bias        # (M, K, 6)
-        white = y[..., :4]
-        log_beta = self.i_const - 0.5 * (white * white).sum(-1)            # (M, K)
-        beta = np.exp(log_beta - log_beta.max(axis=1, keepdims=True))
-        beta /= beta.sum(axis=1, keepdims=True)                            # eq. 12
-        return np.einsum("mk,mkd->md", beta, y[..., 4:])                   # eq. 10
+        out = self._features(s_t, s_next, tau_prev, grip_prev) @ self.i_matrix
+        n = self.n_inverse
+        log_beta = out[:n]
+        means = out[n:].reshape(n, 2)
+        sums, terms = self._module_sums(log_beta, self.i_indicator, self.i_offsets)
+        weighted = self.i_indicator * terms                                # (M, K)
+        return (weighted @ means) / sums[:, None]                          # eqs. 10, 12
 
 
 # ----------------------------------------------------------------------------------------
@@ -998,7 +1044,7 @@ def fine_tune(mixer: MosaicMixer, train: Sequences, *, steps: int = 100, lr: flo
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         if callback is not None:
             callback(step, float(loss))
     mixer._fast = None

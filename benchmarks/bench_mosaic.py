@@ -1,0 +1,179 @@
+"""Benchmark of the MOSAIC mixer and of the learning half.
+
+1. Online ``MosaicMixer.step`` with 3 modules of 25, 40 and 15 Gaussians (the paper's
+   sizes; forward models over 4 features, inverse models over 6): 3 forward likelihoods,
+   3 inverse GMRs, the filter and the mix. Peer, in the same run: one single-point
+   ``predict`` of the ``gmr`` package on the 40-Gaussian inverse model (4 inputs -> 2
+   outputs). Target: a full step >= 100x faster than that one gmr call.
+2. The learning half of ``python -m torchmosaic.train +exp=b4`` stage by stage
+   (``--learning``), with scikit-learn's BIC loop over the same candidates on the largest
+   module's forward data as the peer of the model stage.
+
+Usage::
+
+    python benchmarks/bench_mosaic.py              # step only
+    python benchmarks/bench_mosaic.py --learning   # plus the learning half (minutes)
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchmosaic.gmm import GaussianMixture
+from torchmosaic.mosaic import ForwardModel, InternalModel, InverseModel, MosaicMixer
+
+SIZES = (25, 40, 15)
+
+
+def random_gmm(k: int, d: int, rng: np.random.Generator) -> GaussianMixture:
+    weights = rng.random(k) + 0.1
+    weights /= weights.sum()
+    means = rng.normal(size=(k, d))
+    a = rng.normal(size=(k, d, d)) * 0.3
+    cov = a @ np.swapaxes(a, -1, -2) + 0.1 * np.eye(d)
+    return GaussianMixture.from_parameters(torch.from_numpy(weights), torch.from_numpy(means),
+                                           torch.from_numpy(cov))
+
+
+def build_mixer(rng) -> MosaicMixer:
+    modules = []
+    for k in SIZES:
+        fwd = ForwardModel(random_gmm(k, 4, rng), loc=torch.zeros(4), scale=torch.ones(4))
+        inv = InverseModel(random_gmm(k, 6, rng), loc=torch.zeros(6), scale=torch.ones(6))
+        reference = torch.from_numpy(np.cumsum(rng.random((200, 3)) * 0.01, 0))
+        modules.append(InternalModel(fwd, inv, reference))
+    return MosaicMixer(modules, smoothing=0.8)
+
+
+def time_per_call(fn, n: int, repeats: int = 5) -> float:
+    """Median over ``repeats`` of the mean seconds per call over ``n`` calls."""
+    samples = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(n):
+            fn()
+        samples.append((time.perf_counter() - start) / n)
+    return statistics.median(samples)
+
+
+def bench_step() -> list[tuple[str, float]]:
+    from gmr import GMM
+
+    rng = np.random.default_rng(0)
+    mixer = build_mixer(rng)
+    queries = rng.normal(size=(1000, 4))
+    mixer.reset()
+    state = {"i": 0}
+
+    def one_step():
+        i = state["i"] = (state["i"] + 1) % 1000
+        q = queries[i]
+        mixer.step(q[0], q[1], (q[2], q[3]))
+
+    def one_step_tensor_inputs():
+        i = state["i"] = (state["i"] + 1) % 1000
+        mixer.step(tq[i, 0], tq[i, 1], tq[i, 2:])
+
+    tq = torch.from_numpy(queries)
+    step = time_per_call(one_step, 5000)
+    step_tensor = time_per_call(one_step_tensor_inputs, 5000)
+    # the batched torch path for a single time step, for comparison
+    s = torch.zeros(1, 1, dtype=torch.float64)
+    a = torch.zeros(1, 1, 2, dtype=torch.float64)
+
+    def torch_forward():
+        with torch.no_grad():
+            mixer(s, s, a, s)
+
+    batched = time_per_call(torch_forward, 50)
+    # peer: one single-point gmr predict on the 40-Gaussian inverse model
+    inverse = mixer.internal_models[1].inverse_model.gmm
+    ref = GMM(n_components=40, priors=inverse.weights.detach().numpy(),
+              means=inverse.means.detach().numpy(),
+              covariances=inverse.covariances.detach().numpy())
+    x_in = queries[:1]
+    gmr_time = time_per_call(lambda: ref.predict(np.arange(4), x_in), 100)
+    rows = [
+        ("step() floats in (3 modules: 25/40/15 Gaussians)", step),
+        ("step() tensor inputs", step_tensor),
+        ("forward() batched torch path, one step", batched),
+        ("peer: gmr GMM.predict, 1 point, K=40, 4 -> 2", gmr_time),
+    ]
+    print(f"\n{'online step':58s} {'time':>12s} {'gmr / this':>11s}")
+    for name, seconds in rows:
+        print(f"{name:58s} {seconds * 1e6:10.1f} us {gmr_time / seconds:10.1f}x")
+    ratio = gmr_time / step
+    print(f"target: step >= 100x faster than one gmr predict -> {ratio:.0f}x "
+          f"({'met' if ratio >= 100 else 'NOT met'})")
+    return rows
+
+
+def bench_learning() -> None:
+    from hydra import compose, initialize_config_dir
+
+    import torchmosaic.train  # noqa: F401  (schemas)
+    from torchmosaic.config import Config, validate
+    from torchmosaic.pipeline import learn
+
+    conf = str(Path(__file__).resolve().parent.parent / "conf")
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("config", overrides=["+exp=b4", "robot.evaluate=false"])
+    validate(cfg)
+    from omegaconf import OmegaConf
+
+    plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
+    start = time.perf_counter()
+    result = learn(plain, progress=False)
+    total = time.perf_counter() - start
+    print(f"\n{'learning half (+exp=b4, default config)':40s} {'seconds':>9s}")
+    for name, seconds in result.stage_seconds.items():
+        print(f"{name:40s} {seconds:9.2f}")
+    print(f"{'total':40s} {total:9.2f}")
+    print(f"modules: {result.clustering.n_clusters}, components: "
+          f"{[(f['n_components']['forward'], f['n_components']['inverse']) for f in result.module_fits]}"
+          f", held-out RMSE: {result.heldout['rmse']}")
+    # peer of the model stage: scikit-learn's BIC loop on the largest module's forward data
+    from sklearn.mixture import GaussianMixture as SkGMM
+
+    from torchmosaic.mosaic import fit_forward_model
+
+    labels = result.clustering.labels
+    largest = int(torch.bincount(labels).argmax())
+    members = [i for i in result.train_indices if int(labels[i]) == largest]
+    data = result.demos.forward_data(members)
+    candidates = list(plain.model.forward_candidates)
+    start = time.perf_counter()
+    model, _ = fit_forward_model(data, candidates, max_iter=plain.model.max_iter,
+                                 tol=plain.model.tol, reg_covar=plain.model.reg_covar)
+    ours = time.perf_counter() - start
+    z = ((model.latent(data) - model.loc) / model.scale).numpy()
+    start = time.perf_counter()
+    sk_bic = {k: SkGMM(k, covariance_type="full", max_iter=plain.model.max_iter,
+                       tol=plain.model.tol, reg_covar=plain.model.reg_covar,
+                       random_state=0).fit(z).bic(z) for k in candidates}
+    peer = time.perf_counter() - start
+    print(f"\nBIC sweep K={candidates} on {data.shape[0]} forward rows (largest module)")
+    print(f"{'ours (batched EM)':30s} {ours:8.2f} s   K={model.n_components}")
+    print(f"{'scikit-learn loop':30s} {peer:8.2f} s   K={min(sk_bic, key=sk_bic.get)}"
+          f"   ratio {peer / ours:.1f}x")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--learning", action="store_true", help="also time the learning half")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    bench_step()
+    if args.learning:
+        torch.set_num_threads(2)
+        bench_learning()
+
+
+if __name__ == "__main__":
+    main()
