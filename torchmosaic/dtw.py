@@ -53,6 +53,13 @@ def _big(dtype: torch.dtype) -> float:
     return 1e300 if dtype == torch.float64 else 1e30
 
 
+def _exp_floor(dtype: torch.dtype) -> float:
+    """Lower clamp for exp arguments: e^-60 (float64) / e^-30 (float32) is below rounding next
+    to 1, so values are unchanged at working precision, and exp never has to underflow (which
+    is 100x slower in vectorised exp implementations)."""
+    return -60.0 if dtype == torch.float64 else -30.0
+
+
 # --------------------------------------------------------------------------- validation
 
 
@@ -191,7 +198,7 @@ def _soft_forward_torch(cost: Tensor, gamma: float, band: bool, want_length: boo
     (the forward-mode derivative of ``R`` along an all-ones cost perturbation):
     ``P[i, j] = 1 + sum_pred p_pred P[pred]`` with the softmin probabilities ``p``.
     """
-    big = _big(cost.dtype)
+    big, floor = _big(cost.dtype), _exp_floor(cost.dtype)
     n, m = cost.shape[1] - 2, cost.shape[2] - 2
     r = _frame(cost)
     plen = torch.zeros_like(cost) if want_length else None
@@ -202,9 +209,9 @@ def _soft_forward_torch(cost: Tensor, gamma: float, band: bool, want_length: boo
         up = _diag(r, k - 1, i0 - 1, L)  # R[i-1, j]
         left = _diag(r, k - 1, i0, L)  # R[i, j-1]
         low = torch.minimum(torch.minimum(diag, up), left)
-        e_diag = torch.exp((low - diag) / gamma)
-        e_up = torch.exp((low - up) / gamma)
-        e_left = torch.exp((low - left) / gamma)
+        e_diag = torch.exp(((low - diag) / gamma).clamp(min=floor))
+        e_up = torch.exp(((low - up) / gamma).clamp(min=floor))
+        e_left = torch.exp(((low - left) / gamma).clamp(min=floor))
         total = e_diag + e_up + e_left  # in [1, 3]: the max-shift trick keeps it finite
         value = low - gamma * torch.log(total) + _diag(cost, k, i0, L)
         if band:
@@ -233,9 +240,11 @@ def _soft_backward_torch(r: Tensor, cost: Tensor, xl: Tensor, yl: Tensor, gamma:
 
     ``E[i, j] = sum_succ E[succ] * exp((R[succ] - cost[succ] - R[i, j]) / gamma)``: the weight
     is the softmin probability that the successor came from (i, j), which is <= 1, so its
-    exponent is clamped at 0 against rounding. Cells outside the lengths or band get E = 0.
+    exponent is clamped at 0 against rounding (and from below at ``_exp_floor``). Cells
+    outside the lengths or band get E = 0.
     """
     n, m = cost.shape[1] - 2, cost.shape[2] - 2
+    floor = _exp_floor(cost.dtype)
     inside, end = _valid_frame(cost, xl, yl)
     soft_min = r - cost  # min_gamma of each cell's predecessors
     e = torch.zeros_like(cost)
@@ -246,7 +255,7 @@ def _soft_backward_torch(r: Tensor, cost: Tensor, xl: Tensor, yl: Tensor, gamma:
         acc = torch.zeros_like(here)
         # successors (i+1, j), (i, j+1), (i+1, j+1)
         for kk, ii in ((k + 1, i0 + 1), (k + 1, i0), (k + 2, i0 + 1)):
-            w = torch.exp(((_diag(soft_min, kk, ii, L) - here) / gamma).clamp(max=0.0))
+            w = torch.exp(((_diag(soft_min, kk, ii, L) - here) / gamma).clamp(floor, 0.0))
             acc = acc + _diag(e, kk, ii, L) * w
         _diag(e, k, i0, L).copy_(acc * _diag(inside, k, i0, L) + _diag(end, k, i0, L))
     return e[:, 1:n + 1, 1:m + 1]
