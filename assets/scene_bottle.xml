@@ -21,7 +21,7 @@
   </asset>
   <worldbody>
     <light pos="0.5 -0.5 2" dir="0 0.3 -1" directional="true"/>
-    <camera name="side" pos="1.1 -0.55 0.45" xyaxes="0.45 0.89 0 -0.25 0.12 0.96"/>
+    <camera name="side" pos="0.8 -0.28 0.33" mode="targetbody" target="cap"/>
     <geom name="floor" type="plane" size="2 2 0.1" material="grid" contype="0" conaffinity="0"/>
     <body name="table" pos="0.55 0 0.05">
       <geom name="table_top" type="box" size="0.2 0.2 0.05" rgba="0.55 0.4 0.3 1"/>

@@ -5,7 +5,7 @@ cap: c3
 physics_dt: 0.002         # 500 Hz physics
 control_rate_hz: 100.0    # controller, mixer and Jacobian rate
 cycles: 4
-max_cycles: 12
+max_cycles: 15
 cycle_angle: null         # null: the demonstrated mean from the checkpoint
 angle_noise: 0.002        # rad, wrist-joint reading
 torque_noise: 0.0005      # N·m
@@ -19,13 +19,13 @@ joint_damping: 40.0
 jacobian_tolerance: 0.0  # rad; 0 = fresh pytorch-kinematics Jacobian every control step
 wrist_margin: 0.15
 turn_timeout: 4.0
-episode_timeout: 60.0
+episode_timeout: 90.0
 ramp_rate: 3.0
-ramp_grip_ratio: 110.0
-ramp_max_torque: 2.0
+ramp_grip_ratio: 85.53    # N per N·m: 1.3 x the slip limit of c3 (mu 0.8, r 19 mm)
+ramp_max_torque: 1.155    # tuned on b2c3: tune_ramp() -> 1.05 N·m opens 10/10 episodes, +10 %
 controllers: [mosaic, single, hard_switch, ramp]
 workers: 0                # 0: one process per core
 render: false
-render_fps: 30
+render_fps: 15
 trace_episodes: 1
 progress: true

@@ -79,7 +79,8 @@ class RobotConfig:
     workers : int
         Processes for the episodes (0 = one per CPU core).
     render : bool
-        Write an MP4 of the first episode of each controller (offscreen, ``MUJOCO_GL=egl``).
+        Write an MP4 of the first episode of the first controller (offscreen,
+        ``MUJOCO_GL=egl``; needs imageio-ffmpeg, else an animated GIF).
     render_fps : int
         Frames per second of the video.
     trace_episodes : int
@@ -94,7 +95,7 @@ class RobotConfig:
     physics_dt: float = 0.002
     control_rate_hz: float = 100.0
     cycles: int = 4
-    max_cycles: int = 12
+    max_cycles: int = 15
     cycle_angle: float | None = None
     angle_noise: float = 0.002
     torque_noise: float = 0.0005
@@ -108,14 +109,14 @@ class RobotConfig:
     jacobian_tolerance: float = 0.0
     wrist_margin: float = 0.15
     turn_timeout: float = 4.0
-    episode_timeout: float = 60.0
+    episode_timeout: float = 90.0
     ramp_rate: float = 3.0
-    ramp_grip_ratio: float = 110.0
-    ramp_max_torque: float = 2.0
+    ramp_grip_ratio: float = 85.53
+    ramp_max_torque: float = 1.155
     controllers: list[str] = field(default_factory=lambda: list(_CONTROLLERS))
     workers: int = 0
     render: bool = False
-    render_fps: int = 30
+    render_fps: int = 15
     trace_episodes: int = 1
     progress: bool = True
 

@@ -23,7 +23,7 @@ from torchmosaic.progress import bar
 from torchmosaic.robot.config import RobotConfig
 
 __all__ = ["EpisodeSpec", "make_episodes", "ramp_policy_source", "mixer_policy_source",
-           "run_episode", "run_episodes"]
+           "run_episode", "run_episodes", "tune_ramp"]
 
 
 @dataclass(frozen=True)
@@ -158,7 +158,7 @@ class _VideoRecorder:
     def __init__(self, scene, cfg: RobotConfig) -> None:
         import mujoco
 
-        self.renderer = mujoco.Renderer(scene.model, height=360, width=480)
+        self.renderer = mujoco.Renderer(scene.model, height=240, width=320)
         self.every = max(1, int(round(cfg.control_rate_hz / cfg.render_fps)))
         self.fps = cfg.render_fps
         self.frames: list[np.ndarray] = []
@@ -221,7 +221,8 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
     cycle_angle : float
         Turning angle per cycle (rad).
     video_dir : path, optional
-        Where the first episode of each controller is rendered when ``cfg.render``.
+        Where the first episode of the first controller is rendered when ``cfg.render``
+        (software EGL renders about 3-4 frames per second here, so one episode only).
 
     Returns
     -------
@@ -229,10 +230,10 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
         Controller name -> list of EpisodeResult in episode order.
     """
     tasks = []
-    for name, source in sources.items():
+    for position, (name, source) in enumerate(sources.items()):
         for spec in specs:
             video = None
-            if cfg.render and video_dir is not None and spec.index == 0:
+            if cfg.render and video_dir is not None and spec.index == 0 and position == 0:
                 video = str(Path(video_dir) / f"episode_{name}_{spec.index}.mp4")
             tasks.append((name, spec, source, cfg, cycle_angle,
                           spec.index < cfg.trace_episodes, video))
@@ -257,3 +258,40 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
         progress.close()
     del start
     return {name: [by_index[i] for i in sorted(by_index)] for name, by_index in results.items()}
+
+
+def tune_ramp(cfg: RobotConfig, *, bottle: str = "b2", episodes: int = 5, seed: int = 1000,
+              torques=None, margin: float = 0.1, safety: float = 1.3) -> dict:
+    """Tune the torque-ramp baseline on one bottle (b2c3 by default), as an engineer would.
+
+    The grip follows the torque with a ``safety`` factor over the slip limit of the config's
+    cap (``grip = safety * torque / (mu r)``); the plateau is the smallest torque of the grid
+    that opens every one of ``episodes`` randomized episodes, plus ``margin``. The tuning
+    episodes use their own seed, apart from the evaluation's.
+
+    Returns
+    -------
+    dict
+        ``{"ramp_max_torque", "ramp_grip_ratio", "ramp_rate", "trials": {torque: successes}}``.
+    """
+    from torchmosaic.bottle import load_bottle
+
+    cap = CAPS[cfg.cap]
+    ratio = safety / (cap.finger_friction * cap.radius)
+    torques = np.round(np.arange(0.6, 4.01, 0.1), 2) if torques is None else torques
+    specs = make_episodes(load_bottle(bottle), cfg, episodes, seed)
+    trials = {}
+    for torque in torques:
+        trial = dataclasses.replace(cfg, ramp_max_torque=float(torque), ramp_grip_ratio=ratio)
+        results = [run_episode(spec, ramp_policy_source(trial), trial, DEFAULT_TUNING_ANGLE,
+                               record=False) for spec in specs]
+        trials[float(torque)] = sum(r.success for r in results)
+        if trials[float(torque)] == episodes:
+            return {"ramp_max_torque": round(float(torque) * (1.0 + margin), 3),
+                    "ramp_grip_ratio": round(ratio, 2), "ramp_rate": cfg.ramp_rate,
+                    "bottle": bottle, "trials": trials}
+    raise RuntimeError(f"no ramp plateau in {list(torques)} opens {bottle}; trials {trials}")
+
+
+#: Turning angle per cycle (rad) during the ramp tuning: 100 deg, a typical human stroke.
+DEFAULT_TUNING_ANGLE = 1.75
