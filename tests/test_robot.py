@@ -234,3 +234,26 @@ def test_evaluation_cli_writes_metrics(tmp_path):
     seals = [e["params"]["seal_torque"] / e["params"]["friction_scale"] for e in episodes["ramp"]]
     assert np.allclose(seals, 0.35)  # the command-line bottle override reached the scene
     assert (run_dir / "robot/trace_ramp_0.png").is_file()
+
+
+@pytest.mark.slow
+def test_training_app_runs_the_robot_evaluation_at_its_end(tmp_path):
+    """The training hook: a tiny training run, then run_robot_evaluation into metrics.json."""
+    run_dir = tmp_path / "run"
+    args = ["+exp=b1", "model=fast", "cluster.barycenter_max_iter=2", "logger=quiet",
+            "data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
+            "data.n_cycles=2", "model.forward_candidates=[2,3]",
+            "model.inverse_candidates=[2,3]", "model.single_candidates=[2,3]", "episodes=1",
+            "robot.controllers=[mosaic,single,hard_switch,ramp]", "robot.workers=1",
+            "robot.max_cycles=5", f"data.cache_dir={tmp_path / 'cache'}",
+            f"hydra.run.dir={run_dir}"]
+    subprocess.run([sys.executable, "-m", "torchmosaic.train", *args], check=True, cwd=ROOT,
+                   capture_output=True, timeout=900)
+    robot = json.loads((run_dir / "metrics.json").read_text())["robot"]
+    assert set(robot["controllers"]) == {"mosaic", "single", "hard_switch", "ramp"}
+    assert robot["episodes"] == 1 and robot["cycle_angle"] > 0
+    for entry in robot["controllers"].values():
+        assert 0.0 <= entry["success_rate"] <= 1.0
+        assert sum(entry["failure_reasons"].values()) + entry["successes"] == 1
+    # the mixers' traces carry their responsibilities
+    assert (run_dir / "robot/trace_mosaic_0.png").is_file()

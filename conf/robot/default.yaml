@@ -16,7 +16,7 @@ max_cap_torque: 5.0       # N·m
 min_grip: 5.0
 joint_stiffness: 400.0
 joint_damping: 40.0
-jacobian_tolerance: 0.0  # rad; 0 = fresh pytorch-kinematics Jacobian every control step
+jacobian_tolerance: 0.002  # rad; reuse the pk Jacobian while joints 1-6 stay this close (0 = every control step)
 wrist_margin: 0.15
 turn_timeout: 4.0
 episode_timeout: 90.0

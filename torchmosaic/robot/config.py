@@ -61,7 +61,10 @@ class RobotConfig:
         Joint impedance damping (N·m·s/rad).
     jacobian_tolerance : float
         Reuse the last pytorch-kinematics Jacobian while joints 1-6 stay within this many rad
-        of where it was computed (0 = a fresh Jacobian at every control step).
+        of where it was computed (0 = a fresh Jacobian at every control step). The cap-torque
+        mapping uses the Jacobian's angular rows, which do not depend on joint 7, and the
+        impedance holds joints 1-6, so a turn needs only a few fresh Jacobians; a fresh one
+        at every step costs about 4x in real-time factor (benchmarks/bench_robot.py).
     wrist_margin : float
         Stop turning this far (rad) before the wrist joint's limit.
     turn_timeout : float
@@ -106,7 +109,7 @@ class RobotConfig:
     min_grip: float = 5.0
     joint_stiffness: float = 400.0
     joint_damping: float = 40.0
-    jacobian_tolerance: float = 0.0
+    jacobian_tolerance: float = 0.002
     wrist_margin: float = 0.15
     turn_timeout: float = 4.0
     episode_timeout: float = 90.0
