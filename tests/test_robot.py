@@ -257,3 +257,18 @@ def test_training_app_runs_the_robot_evaluation_at_its_end(tmp_path):
         assert sum(entry["failure_reasons"].values()) + entry["successes"] == 1
     # the mixers' traces carry their responsibilities
     assert (run_dir / "robot/trace_mosaic_0.png").is_file()
+
+
+def test_model_path_loads_another_arm_file_and_names_a_missing_one(tmp_path):
+    from torchmosaic.robot.kinematics import ArmKinematics
+    from torchmosaic.robot.scene import ARM_FILE, Scene
+
+    copy = tmp_path / "my_iiwa.xml"
+    copy.write_text(ARM_FILE.read_text())
+    scene = Scene(load_bottle("b1"), CAPS["c3"], arm_path=copy)
+    assert scene.model.nu == 9
+    assert tuple(ArmKinematics(copy).chain.get_joint_parameter_names())[-1] == "joint7"
+    with pytest.raises(FileNotFoundError, match="robot.model_path"):
+        Scene(load_bottle("b1"), CAPS["c3"], arm_path=tmp_path / "missing.xml")
+    with pytest.raises(ValueError, match="model_path"):
+        RobotConfig(model_path="arm.urdf")
