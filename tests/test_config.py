@@ -98,6 +98,7 @@ INVALID = [
     ("cluster.normalize=length", "cluster.normalize", "one of"),
     ("cluster.algorithm=ward", "cluster.algorithm", "one of"),
     ("cluster.band=0", "cluster.band", "integer >= 1"),
+    ("cluster.reference=mean", "cluster.reference", "one of"),
     ("cluster.barycenter_gamma=0", "cluster.barycenter_gamma", "> 0"),
     ("cluster.barycenter_max_iter=0", "cluster.barycenter_max_iter", "integer >= 1"),
     ("mixer.smoothing=1.0", "mixer.smoothing", "[0, 1)"),

@@ -108,6 +108,10 @@ class ClusterConfig:
         Threshold margin over the largest same-group distance (the paper's 10 %), >= 0.
     threshold : float or None
         A fixed clustering threshold (> 0) instead of the rule above.
+    reference : str
+        Each module's reference trajectory: ``"barycenter"`` (the cluster's soft-DTW
+        barycenter) or ``"medoid"`` (the member with the least summed distance to the
+        others, from the distance matrix; no optimization).
     barycenter_gamma : float
         Soft-DTW smoothing of each cluster's barycenter (the module's reference trajectory).
     barycenter_max_iter : int
@@ -121,6 +125,7 @@ class ClusterConfig:
     algorithm: str = "algorithm1"
     margin: float = 0.10
     threshold: float | None = None
+    reference: str = "barycenter"
     barycenter_gamma: float = 0.1
     barycenter_max_iter: int = 30
 
@@ -364,6 +369,7 @@ def validate(cfg: Any) -> Any:
         fail("cluster.margin", "must be >= 0", "set cluster.margin=0.10")
     if _get(cfg, "cluster.threshold") is not None:
         positive("cluster.threshold")
+    choice("cluster.reference", ("barycenter", "medoid"))
     positive("cluster.barycenter_gamma")
     integer("cluster.barycenter_max_iter", 1)
     # model

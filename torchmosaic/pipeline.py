@@ -179,9 +179,19 @@ def discover_modules(demos, cluster: ClusterConfig, *, progress: bool = False
 # stage 3: models
 # ----------------------------------------------------------------------------------------
 
-def _reference(demos, indices: Sequence[int], cluster: ClusterConfig) -> Tensor:
-    """The soft-DTW barycenter of the segments ``indices`` in physical units, (T, 3)."""
-    series = demos.series(list(indices))
+def _reference(demos, indices: Sequence[int], cluster: ClusterConfig,
+               distances: Tensor | None = None) -> Tensor:
+    """The reference trajectory of the segments ``indices`` in physical units, (T, 3).
+
+    The soft-DTW barycenter (``cluster.reference="barycenter"``), or the medoid: the
+    member with the least summed distance to the others (``"medoid"``, needs ``distances``).
+    """
+    indices = list(indices)
+    if cluster.reference == "medoid" and distances is not None:
+        sub = distances[indices][:, indices]
+        best = indices[int(sub.sum(1).argmin())]
+        return demos[best].stacked().to(torch.float64)
+    series = demos.series(indices)
     center = barycenter(series, gamma=cluster.barycenter_gamma,
                         max_iter=cluster.barycenter_max_iter)
     return (center * demos.feature_scale.to(center)).to(torch.float64)
@@ -194,8 +204,8 @@ def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
 
 
 def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: ModelConfig,
-                cluster: ClusterConfig, *, seed: int = 0, progress: bool = False
-                ) -> tuple[list[InternalModel], list[dict]]:
+                cluster: ClusterConfig, *, seed: int = 0, progress: bool = False,
+                distances: Tensor | None = None) -> tuple[list[InternalModel], list[dict]]:
     """One forward/inverse pair per cluster, on the training segments of that cluster.
 
     Returns
@@ -215,19 +225,19 @@ def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: Mode
                              "held out); change data.heldout_repetitions")
         log.info("model: module %d/%d on %d segments", j + 1, n_clusters, len(members))
         module, info = _fit_one(demos, members, model, cluster, seed=seed, progress=progress,
-                                name=f"cluster {j + 1}")
+                                name=f"cluster {j + 1}", distances=distances)
         modules.append(module)
         fits.append(info)
     return modules, fits
 
 
-def _fit_one(demos, members, model, cluster, *, seed, progress, name):
+def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=None):
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
         forward_candidates=model.forward_candidates,
         inverse_candidates=model.inverse_candidates if name != "single"
         else model.single_candidates,
-        reference=_reference(demos, members, cluster), name=name,
+        reference=_reference(demos, members, cluster, distances), name=name,
         **_fit_kwargs(model, seed, progress))
     info = {
         "bic": bic,
@@ -241,11 +251,12 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name):
 
 
 def fit_single(demos, train_indices: Sequence[int], model: ModelConfig, cluster: ClusterConfig,
-               *, seed: int = 0, progress: bool = False) -> tuple[InternalModel, dict]:
+               *, seed: int = 0, progress: bool = False, distances: Tensor | None = None
+               ) -> tuple[InternalModel, dict]:
     """The single-module baseline: one forward/inverse pair on all training segments."""
     single_model = dataclasses.replace(model, forward_candidates=list(model.single_candidates))
     return _fit_one(demos, list(train_indices), single_model, cluster, seed=seed,
-                    progress=progress, name="single")
+                    progress=progress, name="single", distances=distances)
 
 
 def action_scale(demos, indices: Sequence[int]) -> Tensor:
@@ -374,9 +385,9 @@ def learn(cfg: Config, *, progress: bool = True,
 
     start = time.perf_counter()
     modules, fits = fit_modules(demos, clustering.labels, train_idx, cfg.model, cfg.cluster,
-                                seed=cfg.seed, progress=progress)
+                                seed=cfg.seed, progress=progress, distances=distances)
     single_module, single_fit = fit_single(demos, train_idx, cfg.model, cfg.cluster,
-                                           seed=cfg.seed, progress=progress)
+                                           seed=cfg.seed, progress=progress, distances=distances)
     scale = action_scale(demos, train_idx)
     mosaic = make_mixer(modules, cfg.mixer, action_scale=scale)
     single = make_mixer([single_module], cfg.mixer, action_scale=scale)

@@ -6,5 +6,6 @@ band: null
 algorithm: algorithm1   # algorithm1 (paper) | average (scipy reference)
 margin: 0.10            # the paper's 10 % over the largest same-group distance
 threshold: null         # a fixed threshold instead of the rule
+reference: barycenter   # module reference trajectory: barycenter | medoid
 barycenter_gamma: 0.1
 barycenter_max_iter: 30

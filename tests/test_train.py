@@ -1,0 +1,133 @@
+"""The training app end to end, and sweeps (basic multirun, joblib, submitit local, optuna)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_dir
+
+from torchmosaic.checkpoint import load_checkpoint, load_controllers
+from torchmosaic.train import train
+
+ROOT = Path(__file__).resolve().parent.parent
+CONF = ROOT / "conf"
+# a quick learning half: small BIC sweeps, short EM, short barycenters
+FAST = ["model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
+        "logger.progress=false"]
+# a tiny data set for the sweeps (they test the launchers, not the learning)
+SMALL = FAST + ["data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
+                "data.n_cycles=2", "model.forward_candidates=[2,3]",
+                "model.inverse_candidates=[2,3]", "model.single_candidates=[2,3]",
+                "cluster.reference=medoid", "logger=quiet"]
+
+METRIC_KEYS = {"n_modules", "clusters", "n_components", "heldout_rmse", "stage_seconds", "robot"}
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+def _compose(overrides):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+@pytest.mark.slow
+def test_end_to_end_default_data(tmp_path, cache_dir):
+    cfg = _compose(["+exp=b4", *FAST, f"data.cache_dir={cache_dir}"])
+    run = tmp_path / "run"
+    objective = train(cfg, run_dir=run)
+    metrics = json.loads((run / "metrics.json").read_text())
+    assert METRIC_KEYS <= set(metrics)
+    assert objective == metrics["heldout_rmse"]["mosaic"]
+    # the paper's three strategies (Table 2)
+    assert metrics["n_modules"] == 3
+    assert sum(c["size"] for c in metrics["clusters"]) == 84
+    assert len(metrics["n_components"]) == 3
+    assert all(set(n) == {"forward", "inverse"} for n in metrics["n_components"])
+    assert set(metrics["heldout_rmse"]) == {"mosaic", "single", "hard_switch"}
+    assert metrics["heldout_rmse"]["mosaic"] < metrics["heldout_rmse"]["single"]
+    assert {"data", "cluster", "model", "evaluate", "save"} <= set(metrics["stage_seconds"])
+    assert metrics["robot"] is None                      # robot.evaluate=false
+    for name in ("dtw_heatmap", "dendrogram", "bic", "profiles", "responsibilities"):
+        assert (run / f"{name}.png").stat().st_size > 1000
+    table = (run / "table2.md").read_text()
+    assert "| b4 | I |" in table and "Cluster" in table
+    events = list((run / "tensorboard").glob("events.out.tfevents.*"))
+    assert events
+    # the checkpoint round-trips into the three controllers
+    checkpoint = load_checkpoint(run / "checkpoint.pt")
+    assert checkpoint["config"]["bottle"]["name"] == "b4"
+    assert checkpoint["cycle_angle"] > 0
+    controllers = load_controllers(run / "checkpoint.pt")
+    assert controllers["mosaic"].n_modules == 3
+    action, resp = controllers["mosaic"].step(0.0, 0.0, (0.0, 0.0))
+    assert action.shape == (2,) and resp.shape == (3,) and torch.isfinite(action).all()
+    # the cache is reused: a second run does not synthesize again
+    assert len(list(Path(cache_dir).glob("synthetic-*"))) == 1
+
+
+def _run_app(args, tmp_path, timeout=600):
+    env = {**os.environ, "HYDRA_FULL_ERROR": "1", "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "torchmosaic.train", *args], cwd=tmp_path,
+                          env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
+    return proc
+
+
+def _sweep_metrics(sweep_dir: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted(sweep_dir.glob("*/metrics.json"))]
+
+
+@pytest.mark.slow
+def test_small_multirun(tmp_path, cache_dir):
+    sweep = tmp_path / "sweep"
+    _run_app(["-m", "+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+              f"hydra.sweep.dir={sweep}", "mixer.smoothing=0.5,0.8"], tmp_path)
+    metrics = _sweep_metrics(sweep)
+    assert len(metrics) == 2
+    smoothing = sorted(yaml.safe_load((p / ".hydra" / "config.yaml").read_text())
+                       ["mixer"]["smoothing"] for p in sweep.iterdir() if p.is_dir()
+                       and not p.name.startswith("."))
+    assert smoothing == [0.5, 0.8]
+    assert all(METRIC_KEYS <= set(m) for m in metrics)
+
+
+@pytest.mark.slow
+def test_joblib_launcher(tmp_path, cache_dir):
+    sweep = tmp_path / "sweep"
+    _run_app(["-m", "+exp=b1", *SMALL, f"data.cache_dir={cache_dir}",
+              f"hydra.sweep.dir={sweep}", "hydra/launcher=parallel",
+              "mixer.responsibility=joint,conditional"], tmp_path)
+    assert len(_sweep_metrics(sweep)) == 2
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher(tmp_path, cache_dir):
+    sweep = tmp_path / "sweep"
+    _run_app(["-m", "+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+              f"hydra.sweep.dir={sweep}", "hydra/launcher=local",
+              "hydra.launcher.timeout_min=10", "mixer.smoothing=0.3"], tmp_path)
+    assert len(_sweep_metrics(sweep)) == 1
+    assert list(sweep.glob(".submitit/*")) or list(sweep.rglob("*submitit*"))
+
+
+@pytest.mark.slow
+def test_optuna_search(tmp_path, cache_dir):
+    sweep = tmp_path / "sweep"
+    _run_app(["+exp=b4", *SMALL, f"data.cache_dir={cache_dir}", "hparams_search=mosaic_optuna",
+              f"hydra.sweep.dir={sweep}", "hydra.sweeper.n_trials=2",
+              "hydra.sweeper.sampler.n_startup_trials=2"], tmp_path)
+    metrics = _sweep_metrics(sweep)
+    assert len(metrics) == 2
+    best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
+    values = [m["heldout_rmse"]["mosaic"] for m in metrics]
+    assert best["best_value"] == pytest.approx(min(values))
