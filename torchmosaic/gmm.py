@@ -35,10 +35,11 @@ __all__ = [
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+_LLOYD_ITERATIONS = 20
 _CHOLESKY_HINT = (
     "The covariance matrix of a component is not positive definite (for instance a component "
-    "collapsed onto a few identical points). Increase reg_covar or use float64 (or reduce "
-    "n_components / rescale the data)."
+    "collapsed onto a few identical points): increase reg_covar or use float64 (or reduce "
+    "n_components, or rescale the data)."
 )
 
 
@@ -199,28 +200,58 @@ class _EMState:
         return s
 
 
-def _estimate_log_prob(x: Tensor, xx: Tensor, state: _EMState) -> Tensor:
+class _Features:
+    """Per-point features ``[1, x, x_i x_j (i <= j)]`` (N, F) shared by the E- and M-steps, so
+    each step is one GEMM against them. ``weighted`` holds the same rows times the sample
+    weights (the M-step sums)."""
+
+    def __init__(self, x: Tensor, sample_weight: Tensor | None):
+        n, d = x.shape
+        rows, cols = torch.triu_indices(d, d, device=x.device)
+        self.x = x
+        self.d = d
+        self.rows, self.cols = rows, cols
+        self.matrix = torch.cat([torch.ones(n, 1, dtype=x.dtype, device=x.device), x,
+                                 x[:, rows] * x[:, cols]], 1)  # (N, 1 + D + D(D+1)/2)
+        self.weighted = (self.matrix if sample_weight is None
+                         else self.matrix * sample_weight.unsqueeze(-1))
+        # position of (i, j) in the packed upper triangle, for unpacking (D, D)
+        unpack = torch.empty(d, d, dtype=torch.long, device=x.device)
+        unpack[rows, cols] = torch.arange(rows.numel(), device=x.device)
+        unpack[cols, rows] = torch.arange(rows.numel(), device=x.device)
+        self.unpack = unpack.reshape(-1)
+        self.off_diagonal = (rows != cols).to(x.dtype)
+
+
+def _estimate_log_prob(feats: _Features, state: _EMState, out: Tensor | None = None) -> Tensor:
     """Weighted component log-densities ``log w_k + log N(x_n | k)``, shape (N, B, K).
 
-    The Mahalanobis term is expanded as ``x'Px - 2x'P mu + mu'P mu``: two small GEMMs against
-    the precomputed outer products ``xx`` (N, D*D) instead of an (N, K, D) tensor. Components
-    for which that expansion would lose more than ~1e-9 (absolute) to cancellation are
-    recomputed from differences ``(x - mu_k)`` with the inverse Cholesky factor.
+    The Mahalanobis term is expanded as ``x'Px - 2x'P mu + mu'P mu``, so the whole E-step is
+    one GEMM of the features (N, F) with a coefficient matrix (F, B*K) instead of building an
+    (N, K, D) tensor. Components for which that expansion could lose more than ~1e-9
+    (absolute) to cancellation are recomputed from differences ``(x - mu_k)``. ``out`` is an
+    optional flat work buffer of at least N*B*K elements to write into (large fresh
+    allocations are slow: every page is faulted in on first touch).
     """
-    n, d = x.shape
+    x, d = feats.x, feats.d
+    n = x.shape[0]
     b, k, _ = state.means.shape
     mu = state.means.reshape(b * k, d)
-    prec = state.precisions
+    prec = state.precisions  # (BK, D, D)
     prec_mu = (prec @ mu.unsqueeze(-1)).squeeze(-1)  # (BK, D)
     const = (state.log_weights.reshape(-1) + state.log_det_prec_chol
              - 0.5 * (d * _LOG_2PI + (prec_mu * mu).sum(-1)))  # (BK,)
-    log_prob = torch.addmm(const, xx, prec.reshape(b * k, d * d).T, alpha=-0.5)
-    log_prob.addmm_(x, prec_mu.T)  # (N, BK)
+    packed = prec[:, feats.rows, feats.cols] * (-0.5 - 0.5 * feats.off_diagonal)  # (BK, P)
+    coef = torch.cat([const.unsqueeze(-1), prec_mu, packed], 1)  # (BK, F)
+    if out is None:
+        log_prob = feats.matrix @ coef.T  # (N, BK)
+    else:
+        log_prob = torch.mm(feats.matrix, coef.T, out=out[:n * b * k].view(n, b * k))
     # cancellation guard: |x| <~ |mu| + 5 sigma for the points this component explains
     eps = torch.finfo(x.dtype).eps
     sigma = state.covariances.reshape(b * k, d, d).diagonal(dim1=-2, dim2=-1).sqrt()
     magnitude = mu.abs() + 5.0 * sigma  # (BK, D)
-    bound = ((magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1)))
+    bound = (magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1))
     risky = (bound * eps > 1e-9) & state.valid.reshape(-1)
     if bool(risky.any()):
         idx = risky.nonzero()[:, 0]
@@ -232,32 +263,47 @@ def _estimate_log_prob(x: Tensor, xx: Tensor, state: _EMState) -> Tensor:
     return log_prob.view(n, b, k)
 
 
-def _normalize(log_prob: Tensor) -> tuple[Tensor, Tensor]:
-    """Return (log_norm (N, B), responsibilities (N, B, K)) from log_prob (N, B, K)."""
+def _normalize(log_prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Unnormalised responsibilities from log_prob (N, B, K), in place.
+
+    Returns log_norm (N, B), ``e = exp(log_prob - max)`` (N, B, K) and ``1 / sum_k e``
+    (N, B, 1): the responsibilities are ``e / sum_k e``, a row scaling the M-step applies to
+    its (much narrower) feature matrix instead. Log-ratios are clamped just above the log of
+    the smallest normal number before ``exp`` (a responsibility below ~1e-307 instead of 0):
+    torch's exp is several times slower on inputs that underflow.
+    """
     top = log_prob.amax(-1, keepdim=True)  # (N, B, 1)
-    resp = (log_prob - top).exp_()
-    total = resp.sum(-1, keepdim=True)
-    resp.div_(total)
+    floor = math.log(torch.finfo(log_prob.dtype).tiny) + 1.0
+    e = log_prob.sub_(top).clamp_min_(floor).exp_()
+    total = e.sum(-1, keepdim=True)
     log_norm = (top + total.log()).squeeze(-1)
-    return log_norm, resp
+    return log_norm, e, total.reciprocal_()
 
 
-def _m_step(x: Tensor, xx: Tensor, resp: Tensor, valid: Tensor, reg_covar: float,
-            sample_weight: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
-    """scikit-learn's ``_estimate_gaussian_parameters`` for B mixtures.
+def _m_step(feats: _Features, resp: Tensor, valid: Tensor, reg_covar: float,
+            row_scale: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    """scikit-learn's ``_estimate_gaussian_parameters`` for B mixtures, as one GEMM of the
+    responsibilities (N, B, K) with the (sample-weighted) features. The responsibilities are
+    ``resp * row_scale`` when ``row_scale`` (N, B, 1) is given (see `_normalize`).
 
     Returns log_weights (B, K), means (B, K, D), covariances (B, K, D, D) with ``reg_covar``
     added to the diagonal.
     """
-    n, d = x.shape
+    x, d = feats.x, feats.d
+    n = x.shape[0]
     _, b, k = resp.shape
-    if sample_weight is not None:
-        resp = resp * sample_weight.view(n, 1, 1)
+    if row_scale is not None and b > 1:
+        resp = resp.mul_(row_scale)  # in place: resp is the caller's work buffer
+        row_scale = None
     flat = resp.reshape(n, b * k)
+    if row_scale is None:
+        sums = flat.T @ feats.weighted  # (BK, F)
+    else:
+        sums = flat.T @ (feats.weighted * row_scale.view(n, 1))
     eps = torch.finfo(x.dtype).eps
-    nk = flat.sum(0) + 10 * eps  # (BK,)  as scikit-learn
-    means = (flat.T @ x) / nk.unsqueeze(-1)  # (BK, D)
-    second = (flat.T @ xx).view(b * k, d, d) / nk.view(-1, 1, 1)
+    nk = sums[:, 0] + 10 * eps  # (BK,)  as scikit-learn
+    means = sums[:, 1:1 + d] / nk.unsqueeze(-1)  # (BK, D)
+    second = sums[:, 1 + d:][:, feats.unpack].view(b * k, d, d) / nk.view(-1, 1, 1)
     cov = second - means.unsqueeze(-1) * means.unsqueeze(-2)  # (BK, D, D)
     # cancellation guard: recompute from centred differences where mu^2 >> variance
     var = cov.diagonal(dim1=-2, dim2=-1)
@@ -266,8 +312,12 @@ def _m_step(x: Tensor, xx: Tensor, resp: Tensor, valid: Tensor, reg_covar: float
     if bool(risky.any()):
         idx = risky.nonzero()[:, 0]
         diff = x.unsqueeze(0) - means[idx].unsqueeze(1)  # (R, N, D)
-        weighted = diff * flat.T[idx].unsqueeze(-1)
-        cov[idx] = (weighted.mT @ diff) / nk[idx].view(-1, 1, 1)
+        w = flat.T[idx]
+        if row_scale is not None:
+            w = w * row_scale.view(1, n)
+        if feats.weighted is not feats.matrix:
+            w = w * feats.weighted[:, 0]
+        cov[idx] = ((diff * w.unsqueeze(-1)).mT @ diff) / nk[idx].view(-1, 1, 1)
     cov.diagonal(dim1=-2, dim2=-1).add_(reg_covar)
     nk = nk.view(b, k).masked_fill(~valid, 0.0)
     log_weights = (nk / nk.sum(-1, keepdim=True)).log().masked_fill(~valid, -math.inf)
@@ -292,7 +342,8 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     """
     b = state.means.shape[0]
     n, d = x.shape
-    xx = (x.unsqueeze(-1) * x.unsqueeze(-2)).reshape(n, d * d)
+    feats = _Features(x, sample_weight)
+    work = torch.empty(n * b * state.means.shape[1], dtype=x.dtype, device=x.device)
     out_lw = state.log_weights.clone()
     out_mu = state.means.clone()
     out_cov = state.covariances.clone()
@@ -305,9 +356,9 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     pbar = bar(max_iter, enabled=progress, desc=desc)
     try:
         for it in range(1, max_iter + 1):
-            log_norm, resp = _normalize(_estimate_log_prob(x, xx, state))
+            log_norm, resp, row_scale = _normalize(_estimate_log_prob(feats, state, work))
             lb = _weighted_mean_loglik(log_norm, sample_weight)  # (A,)
-            lw, mu, cov = _m_step(x, xx, resp, state.valid, reg_covar, sample_weight)
+            lw, mu, cov = _m_step(feats, resp, state.valid, reg_covar, row_scale)
             del resp, log_norm
             state = _EMState(lw, mu, cov, state.valid)
             change = lb - prev
@@ -382,26 +433,36 @@ def _kmeans_plusplus(x: Tensor, n_models: int, n_centers: int, generator: torch.
 
 def _lloyd(x: Tensor, centers: Tensor, valid: Tensor, n_iter: int,
            sample_weight: Tensor | None) -> Tensor:
-    """Hard assignment of x (N, D) to the nearest valid centre of each model, after ``n_iter``
-    Lloyd updates of centers (B, K, D). Returns labels (N, B)."""
+    """Hard assignment of x (N, D) to the nearest valid centre of each model, after up to
+    ``n_iter`` Lloyd updates of centers (B, K, D). Returns labels (N, B).
+
+    Distances for the assignment are computed in float32 (labels only; a near-tie may go
+    either way, which does not matter for an initialisation).
+    """
     n, d = x.shape
     b, k, _ = centers.shape
-    x_sq = x.square().sum(-1)
+    x32 = x.float()
     sw = torch.ones(n, dtype=x.dtype, device=x.device) if sample_weight is None else sample_weight
     offsets = (torch.arange(b, device=x.device) * k).unsqueeze(0)  # (1, B)
+    weighted = (x * sw.unsqueeze(-1)).repeat_interleave(b, 0)  # (N*B, D)
+    sw_rep = sw.repeat_interleave(b)
     labels = None
     for it in range(n_iter + 1):
-        dist = _sq_dist(x, x_sq, centers.reshape(b * k, d)).view(n, b, k)
-        dist.masked_fill_(~valid.unsqueeze(0), math.inf)
-        new_labels = dist.argmin(-1)  # (N, B)
+        c32 = centers.reshape(b * k, d).float()
+        half_sq = 0.5 * c32.square().sum(-1)
+        half_sq = half_sq.masked_fill(~valid.reshape(-1), math.inf)
+        # argmin_k |x - c_k|^2 = argmin_k (|c_k|^2 / 2 - x.c_k)
+        score = torch.addmm(half_sq, x32, c32.T, alpha=-1.0).view(n, b, k)
+        new_labels = score.argmin(-1)  # (N, B)
+        del score
         if it == n_iter or (labels is not None and torch.equal(new_labels, labels)):
             return new_labels
         labels = new_labels
         flat = (labels + offsets).reshape(-1)
         sums = torch.zeros(b * k, d, dtype=x.dtype, device=x.device)
-        sums.index_add_(0, flat, (x * sw.unsqueeze(-1)).repeat_interleave(b, 0))
+        sums.index_add_(0, flat, weighted)
         counts = torch.zeros(b * k, dtype=x.dtype, device=x.device)
-        counts.index_add_(0, flat, sw.repeat_interleave(b))
+        counts.index_add_(0, flat, sw_rep)
         filled = counts > 0
         new_centers = centers.reshape(b * k, d).clone()
         new_centers[filled] = sums[filled] / counts[filled].unsqueeze(-1)
@@ -410,8 +471,14 @@ def _lloyd(x: Tensor, centers: Tensor, valid: Tensor, n_iter: int,
 
 
 def _init_state(x: Tensor, n_components: Sequence[int], init: str, generator: torch.Generator,
-                reg_covar: float, sample_weight: Tensor | None) -> _EMState:
-    """Initial parameters for one model per entry of ``n_components`` (padded to the largest)."""
+                reg_covar: float, sample_weight: Tensor | None,
+                seeds: Tensor | None = None) -> _EMState:
+    """Initial parameters for one model per entry of ``n_components`` (padded to the largest).
+
+    ``seeds`` (S, K') optionally gives k-means++ seed indices to share: model b uses the first
+    K_b seeds of row ``b % S`` (the first K centres of a k-means++ run are themselves a
+    k-means++ run with K centres).
+    """
     n, d = x.shape
     b, k = len(n_components), max(n_components)
     sizes = torch.as_tensor(list(n_components), device=x.device)
@@ -421,17 +488,30 @@ def _init_state(x: Tensor, n_components: Sequence[int], init: str, generator: to
         u = u * valid
         resp = u / u.sum(-1, keepdim=True)
     elif init in ("kmeans++", "kmeans"):
-        idx = _kmeans_plusplus(x, b, k, generator, sample_weight)  # (B, K)
+        if seeds is None:
+            idx = _kmeans_plusplus(x, b, k, generator, sample_weight)  # (B, K)
+        else:
+            idx = seeds[torch.arange(b, device=x.device) % seeds.shape[0], :k]
         centers = x[idx]  # (B, K, D)
-        labels = _lloyd(x, centers, valid, 20 if init == "kmeans" else 0, sample_weight)
+        if init == "kmeans++":
+            # seeds as means, equal weights, and an isotropic covariance of the size a cell of
+            # a K-way partition of the data would have: the first E-step then assigns the
+            # points to the seeds (scikit-learn's "k-means++" start uses reg_covar * I)
+            size = valid.sum(-1).to(x.dtype)  # (B,)
+            var = (x.var(0, unbiased=False).mean() / size.pow(2.0 / d)).clamp_min(reg_covar)
+            eye = torch.eye(d, dtype=x.dtype, device=x.device)
+            cov = (var.view(b, 1, 1, 1) * eye).expand(b, k, d, d).clone()
+            cov.diagonal(dim1=-2, dim2=-1).add_(reg_covar)
+            log_weights = (-size.log()).view(b, 1).expand(b, k).masked_fill(~valid, -math.inf)
+            return _EMState(log_weights.contiguous(), centers, cov, valid)
+        labels = _lloyd(x, centers, valid, _LLOYD_ITERATIONS, sample_weight)
         resp = torch.zeros(n, b, k, dtype=x.dtype, device=x.device)
         resp.scatter_(2, labels.unsqueeze(-1), 1.0)
     else:
         raise ValueError(f"init={init!r} is not known: use 'kmeans++', 'kmeans', 'random' or "
                          f"'params'.")
-    xx = (x.unsqueeze(-1) * x.unsqueeze(-2)).reshape(n, d * d)
-    log_weights, means, cov = _m_step(x, xx, resp, valid, reg_covar, sample_weight)
-    if init in ("kmeans++", "kmeans"):
+    log_weights, means, cov = _m_step(_Features(x, sample_weight), resp, valid, reg_covar)
+    if init == "kmeans":
         # a centre that won no point (duplicate data) keeps its seed point and the data spread
         counts = resp.sum(0)  # (B, K)
         empty = (counts == 0) & valid
@@ -696,9 +776,11 @@ class GaussianMixture(nn.Module):
         tol : float
             Stop when the mean log-likelihood changes by less than this.
         init : {"kmeans++", "kmeans", "random", "params"}
-            "kmeans++": k-means++ seeds, then one hard assignment; "kmeans": k-means++ then up to
-            20 Lloyd iterations; "random": random responsibilities; "params": start from the
-            module's current parameters (then ``n_init`` must be 1).
+            "kmeans++": k-means++ seeds as the means, equal weights and an isotropic covariance
+            the size of a K-way partition of the data (the first E-step assigns the points);
+            "kmeans": k-means++ then up to 20 Lloyd iterations, parameters from the hard
+            assignment; "random": random responsibilities (as scikit-learn's "random");
+            "params": start from the module's current parameters (then ``n_init`` must be 1).
         n_init : int
             Independent initialisations, run as one batch; the best final likelihood wins.
         seed : int
@@ -807,7 +889,7 @@ class GaussianMixture(nn.Module):
 
                 loss = opt.step(closure)
                 pbar.update(1)
-                pbar.set_postfix(loglik=f"{-float(loss):.5g}")
+                pbar.set_postfix(loglik=f"{-float(loss.detach()):.5g}")
         finally:
             pbar.close()
         self._has_params = True
@@ -925,6 +1007,8 @@ class GaussianMixtureRegression(nn.Module):
         self.in_idx = ins
         self.out_idx = outs
         self.covariance_mode = covariance
+        self._single_shape = (1, len(ins))
+        self._sizes = (gmm.n_components, len(ins), len(outs))
         self._cache: dict | None = None
         self._cache_key = None
 
@@ -940,47 +1024,77 @@ class GaussianMixtureRegression(nn.Module):
         return f"in_idx={self.in_idx}, out_idx={self.out_idx}, covariance={self.covariance_mode!r}"
 
     def _precompute(self) -> dict:
-        """Query-independent terms from the parent's current parameters (differentiable)."""
+        """Query-independent terms from the parent's current parameters (differentiable).
+
+        In coordinates shifted by ``c`` (the mixture's mean input, which keeps the products
+        small) the log of ``p_n N(q | mu_q,n, Sigma_qq,n)`` (eq. 12) is a quadratic and the
+        conditional means (eq. 8) are affine in q. A batch of queries therefore needs two
+        GEMMs: ``q @ W + b`` for the linear parts of both, and the packed products
+        ``q_i q_j (i <= j)`` against the quadratic coefficients. Components whose expansion
+        could lose more than ~1e-9 to cancellation (far from ``c`` relative to their width)
+        are listed in ``exact`` and evaluated from differences ``q - mu_q,n`` instead.
+        """
         gmm = self.gmm
         dev = gmm.raw_means.device
         ins = torch.as_tensor(self.in_idx, device=dev)
         outs = torch.as_tensor(self.out_idx, device=dev)
         cov = gmm.covariances  # (K, D, D)
         mu = gmm.means
+        k, din, dout = gmm.n_components, len(self.in_idx), len(self.out_idx)
         cov_qq = cov[:, ins][:, :, ins]  # eq. 7, (K, Din, Din)
         cov_sq = cov[:, outs][:, :, ins]  # (K, Dout, Din)
         cov_ss = cov[:, outs][:, :, outs]  # (K, Dout, Dout)
         chol_qq = _cholesky(cov_qq)
-        eye = torch.eye(len(self.in_idx), dtype=cov.dtype, device=dev)
+        eye = torch.eye(din, dtype=cov.dtype, device=dev)
         inv_chol = torch.linalg.solve_triangular(chol_qq, eye.expand_as(cov_qq), upper=False)
-        # regression matrices Sigma_sq Sigma_qq^-1, (K, Dout, Din)
-        regression = torch.cholesky_solve(cov_sq.mT, chol_qq).mT
+        prec = inv_chol.mT @ inv_chol  # (K, Din, Din), Sigma_qq^-1
+        regression = torch.cholesky_solve(cov_sq.mT, chol_qq).mT  # (K, Dout, Din)
         cond_cov = cov_ss - regression @ cov_sq.mT  # eq. 9
         cond_cov = 0.5 * (cond_cov + cond_cov.mT)
         log_norm = (gmm.log_weights - chol_qq.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-                    - 0.5 * len(self.in_idx) * _LOG_2PI)  # (K,)
-        return {"mu_q": mu[:, ins], "mu_s": mu[:, outs], "inv_chol": inv_chol,
-                "regression": regression, "cond_cov": cond_cov, "log_norm": log_norm}
+                    - 0.5 * din * _LOG_2PI)  # (K,)
+        mu_q, mu_s = mu[:, ins], mu[:, outs]
+        center = gmm.weights.detach() @ mu_q.detach()  # (Din,)
+        shifted = mu_q - center  # (K, Din)
+        prec_mu = (prec @ shifted.unsqueeze(-1)).squeeze(-1)  # (K, Din)
+        const = log_norm - 0.5 * (prec_mu * shifted).sum(-1)  # (K,)
+        rows, cols = torch.triu_indices(din, din, device=dev)
+        quad = prec[:, rows, cols] * torch.where(rows == cols, -0.5, -1.0).to(cov.dtype)
+        reg_t = regression.mT  # (K, Din, Dout)
+        linear = torch.cat([prec_mu.T, reg_t.permute(1, 0, 2).reshape(din, k * dout)], 1)
+        offset = torch.cat([const, (mu_s - (shifted.unsqueeze(1) @ reg_t).squeeze(1))
+                            .reshape(k * dout)])
+        with torch.no_grad():
+            eps = torch.finfo(cov.dtype).eps
+            sigma = cov_qq.diagonal(dim1=-2, dim2=-1).sqrt()
+            magnitude = shifted.abs() + 5.0 * sigma
+            bound = (magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1))
+            exact = (bound * eps > 1e-9).nonzero()[:, 0]
+        return {"center": center, "linear": linear, "offset": offset,
+                "quad": quad.T.contiguous(), "rows": rows, "cols": cols, "exact": exact,
+                "mu_q": mu_q, "inv_chol": inv_chol, "log_norm": log_norm,
+                "cond_cov": cond_cov, "cond_cov_flat": cond_cov.reshape(k, dout * dout)}
 
-    def _key(self):
-        g = self.gmm
-        return tuple((p.data_ptr(), p._version, p.dtype, p.device)
-                     for p in (g.raw_logits, g.raw_means, g.raw_scale_tril))
+    def _raw(self) -> tuple[Tensor, Tensor, Tensor]:
+        # plain dict lookups: nn.Module.__getattr__ costs ~0.5 us a call on the hot path
+        params = self._modules["gmm"]._parameters
+        return params["raw_logits"], params["raw_means"], params["raw_scale_tril"]
 
-    def _cached(self) -> dict:
-        key = self._key()
+    def _key(self, raw: tuple[Tensor, Tensor, Tensor]):
+        a, b, c = raw
+        return (a._version, b._version, c._version, a.data_ptr(), b.data_ptr(), c.data_ptr(),
+                b.dtype, b.device)
+
+    def _cached(self, raw: tuple[Tensor, Tensor, Tensor] | None = None) -> dict:
+        key = self._key(self._raw() if raw is None else raw)
         if self._cache is None or self._cache_key != key:
             with torch.no_grad():
                 terms = self._precompute()
-            if terms["mu_q"].device.type == "cpu":
-                q = terms["inv_chol"].mT  # (K, Din, Din): z = d @ inv_chol^T
-                r = terms["regression"].mT  # (K, Din, Dout)
-                terms["np"] = {
-                    "mu_q": terms["mu_q"].numpy(), "mu_s": terms["mu_s"].numpy(),
-                    "proj": torch.cat([q, r], -1).contiguous().numpy(),
-                    "log_norm": terms["log_norm"].numpy(),
-                    "cond_cov": terms["cond_cov"].numpy(),
-                }
+            if terms["center"].device.type == "cpu":
+                arrays = {name: t.numpy() for name, t in terms.items()}
+                arrays["inv_chol_t"] = terms["inv_chol"].mT.numpy()
+                arrays["floor"] = math.log(torch.finfo(terms["center"].dtype).tiny) + 1.0
+                terms["np"] = arrays
             self._cache, self._cache_key = terms, key
         return self._cache
 
@@ -990,7 +1104,7 @@ class GaussianMixtureRegression(nn.Module):
         Parameters
         ----------
         x_in : Tensor, shape (N, Din)
-            Query points q (eq. 6 ordering: the features listed in ``in_idx``).
+            Query points q (eq. 6: the features listed in ``in_idx``, in that order).
 
         Returns
         -------
@@ -998,66 +1112,93 @@ class GaussianMixtureRegression(nn.Module):
             weights (N, K), means (N, K, Dout), covariances (K, Dout, Dout), mean (N, Dout),
             covariance (N, Dout, Dout).
         """
-        g = self.gmm
-        p = g.raw_means
-        needs_graph = torch.is_grad_enabled() and any(
-            t.requires_grad for t in (g.raw_logits, g.raw_means, g.raw_scale_tril))
-        x_is_tensor = isinstance(x_in, Tensor)
-        if (not needs_graph and x_is_tensor and x_in.dim() == 2 and x_in.shape[0] == 1
-                and p.device.type == "cpu" and x_in.device.type == "cpu"
-                and not (x_in.requires_grad and torch.is_grad_enabled())):
-            return self._single_query(x_in)
+        raw = self._raw()
+        p = raw[1]
+        grad = torch.is_grad_enabled()
+        needs_graph = grad and (raw[0].requires_grad or p.requires_grad or raw[2].requires_grad)
+        if (not needs_graph and type(x_in) is Tensor and x_in.is_cpu and p.is_cpu
+                and x_in.dtype == p.dtype and x_in.shape == self._single_shape
+                and not (grad and x_in.requires_grad)):
+            result = self._single_query(x_in, raw)
+            if result is not None:
+                return result
         x = _as_tensor(x_in, p.dtype, p.device, "x_in")
-        if x.dim() != 2:
-            raise ValueError(f"x_in must have shape (N, Din) = (N, {self.n_inputs}); got "
-                             f"{tuple(x.shape)}.")
+        if x.dim() != 2 or x.shape[-1] != self.n_inputs:
+            raise ValueError(f"x_in must have shape (N, Din) = (N, {self.n_inputs}) for "
+                             f"in_idx={self.in_idx}; got {tuple(x.shape)}.")
         _check_data(x, self.n_inputs, "x_in")
         terms = self._precompute() if needs_graph else self._cached()
         return self._evaluate(x, terms)
 
     def _evaluate(self, x: Tensor, t: dict) -> ConditionalMixture:
-        diff = x.unsqueeze(1) - t["mu_q"]  # (N, K, Din)
-        z = torch.einsum("nki,kji->nkj", diff, t["inv_chol"])  # (N, K, Din)
-        log_beta = torch.log_softmax(t["log_norm"] - 0.5 * z.square().sum(-1), -1)  # eq. 12
-        beta = log_beta.exp()  # (N, K)
-        means = t["mu_s"] + torch.einsum("nki,koi->nko", diff, t["regression"])  # eq. 8
-        mean = torch.einsum("nk,nko->no", beta, means)  # eq. 10
-        cond_cov = t["cond_cov"]
+        n = x.shape[0]
+        k, din, dout = self._sizes
+        # in place where no graph is recorded: fewer large allocations (page faults dominate)
+        inplace = not (torch.is_grad_enabled() and (x.requires_grad or t["log_norm"].requires_grad))
+        xc = x - t["center"]  # (N, Din)
+        lin = xc @ t["linear"]  # (N, K + K*Dout)
+        lin = lin.add_(t["offset"]) if inplace else lin + t["offset"]
+        products = xc[:, t["rows"]] * xc[:, t["cols"]]  # (N, Din(Din+1)/2)
+        log_beta = products @ t["quad"]  # (N, K)
+        log_beta = log_beta.add_(lin[:, :k]) if inplace else log_beta + lin[:, :k]
+        exact = t["exact"]
+        if exact.numel():
+            diff = x.unsqueeze(1) - t["mu_q"][exact]  # (N, R, Din)
+            z = torch.einsum("nri,rji->nrj", diff, t["inv_chol"][exact])
+            log_beta = log_beta.index_copy(
+                1, exact, t["log_norm"][exact] - 0.5 * z.square().sum(-1))
+        top = log_beta.detach().amax(-1, keepdim=True)
+        floor = math.log(torch.finfo(x.dtype).tiny) + 1.0  # exp is slow on underflow
+        if inplace:
+            beta = log_beta.sub_(top).clamp_min_(floor).exp_()
+            beta = beta.div_(beta.sum(-1, keepdim=True))  # eq. 12, (N, K)
+        else:
+            beta = (log_beta - top).clamp_min(floor).exp()
+            beta = beta / beta.sum(-1, keepdim=True)  # eq. 12, (N, K)
+        means = lin[:, k:].view(n, k, dout)  # eq. 8, (N, K, Dout)
+        mean = torch.bmm(beta.unsqueeze(1), means).squeeze(1)  # eq. 10, (N, Dout)
         if self.covariance_mode == "paper":
-            cov = torch.einsum("nk,kij->nij", beta.square(), cond_cov)  # eq. 11
+            cov = (beta.square() @ t["cond_cov_flat"]).view(n, dout, dout)  # eq. 11
         else:
             # law of total variance: sum_k beta_k (Sigma_k + (m_k - m)(m_k - m)^T)
             dev = means - mean.unsqueeze(1)  # (N, K, Dout)
-            cov = (torch.einsum("nk,kij->nij", beta, cond_cov)
-                   + torch.einsum("nk,nki,nkj->nij", beta, dev, dev))
-        return ConditionalMixture(beta, means, cond_cov, mean, cov)
+            within = (beta @ t["cond_cov_flat"]).view(n, dout, dout)
+            if dout == 1:
+                spread = (dev.squeeze(-1).square() * beta).sum(-1).view(n, 1, 1)
+            else:
+                spread = torch.bmm((dev * beta.unsqueeze(-1)).mT, dev)
+            cov = within.add_(spread) if inplace else within + spread
+        return ConditionalMixture(beta, means, t["cond_cov"], mean, cov)
 
-    def _single_query(self, x_in: Tensor) -> ConditionalMixture:
-        """The same computation for one CPU query in numpy (per-op overhead dominates)."""
-        t = self._cached()
+    def _single_query(self, x_in: Tensor, raw) -> ConditionalMixture | None:
+        """The same computation for one CPU query, in numpy (per-op overhead dominates).
+        Returns None (use the general path) when the query is not finite."""
+        t = self._cached(raw)
         c = t["np"]
-        q = x_in.detach().numpy()
-        if q.shape[1] != self.n_inputs:
-            _check_data(x_in, self.n_inputs, "x_in")
-        q = q.astype(c["mu_q"].dtype, copy=False)
-        diff = q - c["mu_q"]  # (K, Din)
-        if not np.isfinite(diff).all():
-            _check_data(x_in, self.n_inputs, "x_in")
-        proj = (diff[:, None, :] @ c["proj"])[:, 0, :]  # (K, Din + Dout)
-        din = self.n_inputs
-        z = proj[:, :din]
-        log_beta = c["log_norm"] - 0.5 * np.einsum("ki,ki->k", z, z)  # eq. 12
-        log_beta -= log_beta.max()
-        beta = np.exp(log_beta)
-        beta /= beta.sum()
-        means = c["mu_s"] + proj[:, din:]  # eq. 8, (K, Dout)
+        k, din, dout = self._sizes
+        q = x_in.detach().numpy()[0]
+        if not np.isfinite(q).all():
+            return None
+        xc = q - c["center"]
+        lin = xc @ c["linear"]
+        lin += c["offset"]
+        log_beta = lin[:k] + (xc[c["rows"]] * xc[c["cols"]]) @ c["quad"]
+        exact = c["exact"]
+        if exact.size:
+            z = ((q - c["mu_q"][exact])[:, None, :] @ c["inv_chol_t"][exact])[:, 0, :]
+            log_beta[exact] = c["log_norm"][exact] - 0.5 * (z * z).sum(-1)
+        top = log_beta.max()
+        if not math.isfinite(top):
+            return None
+        beta = np.exp(np.maximum(log_beta - top, c["floor"]))
+        beta /= beta.sum()  # eq. 12
+        means = lin[k:].reshape(k, dout)  # eq. 8
         mean = beta @ means  # eq. 10
-        cond_cov = c["cond_cov"]
         if self.covariance_mode == "paper":
-            cov = np.tensordot(beta * beta, cond_cov, 1)  # eq. 11
+            cov = ((beta * beta) @ c["cond_cov_flat"]).reshape(dout, dout)  # eq. 11
         else:
             dev = means - mean
-            cov = np.tensordot(beta, cond_cov, 1) + (dev.T * beta) @ dev
+            cov = (beta @ c["cond_cov_flat"]).reshape(dout, dout) + (dev.T * beta) @ dev
         return ConditionalMixture(torch.from_numpy(beta[None]), torch.from_numpy(means[None]),
                                   t["cond_cov"], torch.from_numpy(mean[None]),
                                   torch.from_numpy(cov[None]))
@@ -1088,7 +1229,8 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
                         reg_covar: float = 1e-6, max_iter: int = 200, tol: float = 1e-4,
                         init: str = "kmeans++", n_init: int = 1, seed: int = 0,
                         sample_weight=None, progress: bool = False, batched: bool = True,
-                        dtype: torch.dtype | None = None, device=None
+                        shared_seeds: bool = False, dtype: torch.dtype | None = None,
+                        device=None
                         ) -> tuple[GaussianMixture, dict[int, float]]:
     """Choose the number of components by BIC or AIC (the paper's Fig. 9).
 
@@ -1105,6 +1247,10 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         As in `GaussianMixture.fit` (``init="params"`` is not available here).
     batched : bool
         Fit several candidates per EM batch (default) or one at a time.
+    shared_seeds : bool
+        With a k-means init, draw one k-means++ sequence (per ``n_init``) for the largest
+        candidate and start every candidate K from its first K seeds: a cheaper
+        initialisation, but the candidates' fits are then less independent.
     dtype, device
         Where to fit; default: those of ``x`` if it is a floating tensor, else float64 CPU.
 
@@ -1135,13 +1281,22 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
     gen = torch.Generator(device=xc.device).manual_seed(int(seed))
     models: dict[int, GaussianMixture] = {}
     scores: dict[int, float] = {}
+    seeds = None
+    if shared_seeds and init in ("kmeans++", "kmeans"):
+        with torch.no_grad():
+            seeds = _kmeans_plusplus(xc, int(n_init), cands[-1], gen, sw)
     for group in groups:
         sizes = [k for k in group for _ in range(int(n_init))]
         with torch.no_grad():
-            state = _init_state(xc, sizes, init, gen, reg_covar, sw)
+            state = _init_state(xc, sizes, init, gen, reg_covar, sw, seeds)
             result = _run_em(xc, state, reg_covar=reg_covar, max_iter=int(max_iter),
                              tol=float(tol), sample_weight=sw, progress=progress,
                              desc=f"EM K={group[-1]}..{group[0]}")
+            # log-likelihood of the final parameters (one more batched E-step)
+            final = _EMState(result["log_weights"], result["means"], result["covariances"],
+                             state.valid)
+            log_norm, _, _ = _normalize(_estimate_log_prob(_Features(xc, None), final))
+            total = (log_norm.sum(0) if sw is None else sw @ log_norm).cpu()  # (B,)
         for gi, k in enumerate(group):
             rows = list(range(gi * int(n_init), (gi + 1) * int(n_init)))
             lbs = result["lower_bound"][rows]
@@ -1155,8 +1310,8 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
             model.converged_ = bool(result["converged"][best])
             model.lower_bound_ = float(result["lower_bound"][best])
             model.lower_bounds_ = result["history"][best]
-            data = xc + center
-            scores[k] = model.bic(data) if criterion == "bic" else model.aic(data)
+            penalty = math.log(n) if criterion == "bic" else 2.0
+            scores[k] = -2.0 * float(total[best]) + model.n_parameters() * penalty
             models[k] = model
     best_k = min(scores, key=scores.get)
     return models[best_k], {k: scores[k] for k in cands}

@@ -1,0 +1,172 @@
+"""Benchmark torchmosaic.gmm against scikit-learn (EM, BIC sweep) and gmr (regression).
+
+Workload (issue 2): N=12,000 points in D=4 drawn from a 40-component mixture; K=40; float64;
+CPU. Every timing is the best of ``--repeats`` runs, the peer measured in the same process
+on the same data.
+
+    python benchmarks/bench_gmm.py            # full workload (the sklearn BIC sweep takes ~25 s)
+    python benchmarks/bench_gmm.py --quick    # small smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+
+import numpy as np
+import torch
+from gmr import GMM
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.mixture import GaussianMixture as SkGaussianMixture
+from threadpoolctl import threadpool_limits
+
+from torchmosaic.gmm import GaussianMixture, select_n_components
+
+
+def make_data(n: int, d: int, k: int, seed: int = 0) -> np.ndarray:
+    """n points from a random k-component full-covariance mixture in d dimensions."""
+    rng = np.random.default_rng(seed)
+    means = rng.uniform(-10, 10, size=(k, d))
+    a = rng.normal(size=(k, d, d)) * rng.uniform(0.2, 1.0, size=(k, 1, 1))
+    covs = a @ a.transpose(0, 2, 1) + 0.05 * np.eye(d)
+    weights = rng.dirichlet(np.full(k, 5.0))
+    labels = rng.choice(k, size=n, p=weights)
+    chol = np.linalg.cholesky(covs)
+    z = rng.normal(size=(n, d, 1))
+    return means[labels] + (chol[labels] @ z)[..., 0]
+
+
+def initial_parameters(x: np.ndarray, k: int, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    means = x[rng.choice(len(x), size=k, replace=False)]
+    covs = np.repeat(np.diag(x.var(0) / k ** (2 / x.shape[1]))[None], k, 0)
+    weights = np.full(k, 1.0 / k)
+    return weights, means, covs
+
+
+def best_time(fn, repeats: int, inner: int = 1) -> tuple[float, object]:
+    """Best wall time of ``repeats`` runs of ``inner`` calls, per call, and the last result."""
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            out = fn()
+        best = min(best, (time.perf_counter() - t0) / inner)
+    return best, out
+
+
+def fmt(seconds: float) -> str:
+    if seconds >= 1:
+        return f"{seconds:.3f} s"
+    if seconds >= 1e-3:
+        return f"{seconds * 1e3:.2f} ms"
+    return f"{seconds * 1e6:.1f} us"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small smoke run")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--sweep-repeats", type=int, default=1,
+                        help="repeats of the (slow) BIC sweeps")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="threads for torch and for numpy's BLAS alike (default 1: the "
+                             "machine's cores are shared, and oversubscribed threads make "
+                             "timings erratic)")
+    parser.add_argument("--only", default="em,sweep,query,batch",
+                        help="comma-separated subset of em,sweep,query,batch")
+    args = parser.parse_args()
+    warnings.filterwarnings("ignore", category=ConvergenceWarning)
+    torch.set_grad_enabled(False)
+    torch.set_num_threads(args.threads)
+    threadpool_limits(args.threads)
+    only = set(args.only.split(","))
+
+    if args.quick:
+        n, d, k_true, k, n_iter, sweep, n_batch = 2000, 4, 10, 10, 20, range(1, 13), 1000
+    else:
+        n, d, k_true, k, n_iter, sweep, n_batch = 12000, 4, 40, 40, 100, range(1, 51), 10000
+    x = make_data(n, d, k_true)
+    xt = torch.from_numpy(x)
+    w0, m0, c0 = initial_parameters(x, k)
+    rows = []
+    print(f"workload: N={n}, D={d}, {k_true}-component truth, K={k}, float64, CPU, "
+          f"torch threads={torch.get_num_threads()}")
+
+    # 1. fixed EM iterations from identical parameters
+    def ours_em():
+        g = GaussianMixture.from_parameters(torch.from_numpy(w0), torch.from_numpy(m0),
+                                            torch.from_numpy(c0))
+        return g.fit(xt, init="params", max_iter=n_iter, tol=0.0)
+
+    def sk_em():
+        return SkGaussianMixture(k, covariance_type="full", tol=0.0, max_iter=n_iter,
+                                 weights_init=w0, means_init=m0,
+                                 precisions_init=np.linalg.inv(c0)).fit(x)
+
+    if "em" in only:
+        t_ours, g = best_time(ours_em, args.repeats)
+        t_sk, sk = best_time(sk_em, args.repeats)
+        rel = abs(g.lower_bound_ - sk.lower_bound_) / abs(sk.lower_bound_)
+        rows.append((f"{n_iter} EM iterations (K={k})", t_ours, t_sk, "scikit-learn",
+                     f"loglik rel diff {rel:.1e}" + (" ok" if rel <= 1e-6 else " FAIL")))
+    else:
+        g = ours_em()
+
+    # 2. BIC sweep
+    def ours_sweep():
+        return select_n_components(xt, sweep, tol=1e-3, max_iter=100, init="kmeans")
+
+    def sk_sweep():
+        scores = {}
+        for kk in sweep:
+            m = SkGaussianMixture(kk, covariance_type="full", tol=1e-3, max_iter=100,
+                                  random_state=0).fit(x)
+            scores[kk] = m.bic(x)
+        return scores
+
+    if "sweep" in only:
+        t_ours_s, (best, scores) = best_time(ours_sweep, args.sweep_repeats)
+        t_sk_s, sk_scores = best_time(sk_sweep, args.sweep_repeats)
+        ours_best = min(scores.values())
+        sk_best_k = min(sk_scores, key=sk_scores.get)
+        rows.append((f"BIC sweep K={sweep.start}..{sweep.stop - 1}", t_ours_s, t_sk_s,
+                     "scikit-learn",
+                     f"best K {best.n_components} (BIC {ours_best:.1f}) vs K {sk_best_k} "
+                     f"(BIC {sk_scores[sk_best_k]:.1f}): "
+                     + ("no worse" if ours_best <= sk_scores[sk_best_k] else "WORSE")))
+
+    # 3./4. regression 3 -> 1 with the fitted K-component model
+    peer = GMM(n_components=k, priors=g.weights.numpy(), means=g.means.numpy(),
+               covariances=g.covariances.numpy())
+    in_idx, out_idx = [0, 1, 2], [3]
+    regression = g.condition(in_idx, out_idx)
+    query = xt[:1, :3].clone()
+    regression(query)  # precompute
+    if "query" in only:
+        inner = 200 if args.quick else 2000
+        t_ours_q, r = best_time(lambda: regression(query), args.repeats, inner)
+        t_gmr_q, p = best_time(lambda: peer.predict(in_idx, x[:1, :3]), args.repeats,
+                               max(inner // 100, 5))
+        err = float(np.abs(r.mean.numpy() - p).max() / np.abs(p).max())
+        rows.append(("one GMR query (3->1)", t_ours_q, t_gmr_q, "gmr predict",
+                     f"mean rel diff {err:.1e}"))
+    if "batch" in only:
+        batch = xt[:n_batch, :3].clone()
+        t_ours_b, rb = best_time(lambda: regression(batch), args.repeats)
+        t_gmr_b, pb = best_time(lambda: peer.predict(in_idx, x[:n_batch, :3]), args.repeats)
+        err_b = float(np.abs(rb.mean.numpy() - pb).max() / np.abs(pb).max())
+        rows.append((f"{n_batch} GMR queries (3->1)", t_ours_b, t_gmr_b, "gmr predict",
+                     f"mean rel diff {err_b:.1e}"))
+
+    print()
+    print(f"| {'task':<28} | {'torchmosaic':>12} | {'peer':>12} | {'speed-up':>8} | peer | check")
+    print(f"|{'-' * 30}|{'-' * 14}|{'-' * 14}|{'-' * 10}|------|------")
+    for name, ours, theirs, peer_name, note in rows:
+        print(f"| {name:<28} | {fmt(ours):>12} | {fmt(theirs):>12} | {theirs / ours:>7.1f}x "
+              f"| {peer_name} | {note}")
+
+
+if __name__ == "__main__":
+    main()
