@@ -254,11 +254,11 @@ def test_fit_gradient_within_one_percent_of_em():
     w, m, c = random_gmm(rng, 3, 2, spread=3.0)
     x = t64(sample_np(rng, w, m, c, 1500))
     em = GaussianMixture(3, 2).fit(x, seed=1)
-    gd = GaussianMixture(3, 2).fit_gradient(x, steps=400, lr=0.05, seed=1)
+    gd = GaussianMixture(3, 2).fit_gradient(x, steps=200, lr=0.05, seed=1)
     ll_em, ll_gd = em.score(x), gd.score(x)
     assert ll_gd >= ll_em - 0.01 * abs(ll_em)
     # mini-batches also train, and the parameters keep their constraints
-    mb = GaussianMixture(3, 2).fit_gradient(x, steps=300, lr=0.05, batch_size=256, seed=2)
+    mb = GaussianMixture(3, 2).fit_gradient(x, steps=150, lr=0.05, batch_size=256, seed=2)
     assert mb.score(x) >= ll_em - 0.05 * abs(ll_em)
     assert torch.allclose(mb.weights.sum(), torch.tensor(1.0, dtype=torch.float64))
 

@@ -471,14 +471,8 @@ def _lloyd(x: Tensor, centers: Tensor, valid: Tensor, n_iter: int,
 
 
 def _init_state(x: Tensor, n_components: Sequence[int], init: str, generator: torch.Generator,
-                reg_covar: float, sample_weight: Tensor | None,
-                seeds: Tensor | None = None) -> _EMState:
-    """Initial parameters for one model per entry of ``n_components`` (padded to the largest).
-
-    ``seeds`` (S, K') optionally gives k-means++ seed indices to share: model b uses the first
-    K_b seeds of row ``b % S`` (the first K centres of a k-means++ run are themselves a
-    k-means++ run with K centres).
-    """
+                reg_covar: float, sample_weight: Tensor | None) -> _EMState:
+    """Initial parameters for one model per entry of ``n_components`` (padded to the largest)."""
     n, d = x.shape
     b, k = len(n_components), max(n_components)
     sizes = torch.as_tensor(list(n_components), device=x.device)
@@ -488,10 +482,7 @@ def _init_state(x: Tensor, n_components: Sequence[int], init: str, generator: to
         u = u * valid
         resp = u / u.sum(-1, keepdim=True)
     elif init in ("kmeans++", "kmeans"):
-        if seeds is None:
-            idx = _kmeans_plusplus(x, b, k, generator, sample_weight)  # (B, K)
-        else:
-            idx = seeds[torch.arange(b, device=x.device) % seeds.shape[0], :k]
+        idx = _kmeans_plusplus(x, b, k, generator, sample_weight)  # (B, K)
         centers = x[idx]  # (B, K, D)
         if init == "kmeans++":
             # seeds as means, equal weights, and an isotropic covariance of the size a cell of
@@ -1072,6 +1063,7 @@ class GaussianMixtureRegression(nn.Module):
             exact = (bound * eps > 1e-9).nonzero()[:, 0]
         return {"center": center, "linear": linear, "offset": offset,
                 "quad": quad.T.contiguous(), "rows": rows, "cols": cols, "exact": exact,
+                "quad_full": -0.5 * prec.detach(),
                 "mu_q": mu_q, "inv_chol": inv_chol, "log_norm": log_norm,
                 "cond_cov": cond_cov, "cond_cov_flat": cond_cov.reshape(k, dout * dout)}
 
@@ -1092,8 +1084,13 @@ class GaussianMixtureRegression(nn.Module):
                 terms = self._precompute()
             if terms["center"].device.type == "cpu":
                 arrays = {name: t.numpy() for name, t in terms.items()}
-                arrays["inv_chol_t"] = terms["inv_chol"].mT.numpy()
-                arrays["floor"] = math.log(torch.finfo(terms["center"].dtype).tiny) + 1.0
+                # the quadratic of eq. 12 as -1/2 q' P q: the full matrices, stacked (Din, K*Din)
+                quad = terms["quad_full"]
+                arrays["single_weight"] = np.concatenate(
+                    [arrays["linear"], quad.permute(1, 0, 2).reshape(quad.shape[1], -1).numpy()],
+                    1)
+                arrays["single_offset"] = np.concatenate(
+                    [arrays["offset"], np.zeros(quad.shape[0] * quad.shape[1])])
                 terms["np"] = arrays
             self._cache, self._cache_key = terms, key
         return self._cache
@@ -1171,34 +1168,38 @@ class GaussianMixtureRegression(nn.Module):
         return ConditionalMixture(beta, means, t["cond_cov"], mean, cov)
 
     def _single_query(self, x_in: Tensor, raw) -> ConditionalMixture | None:
-        """The same computation for one CPU query, in numpy (per-op overhead dominates).
-        Returns None (use the general path) when the query is not finite."""
+        """The same computation for one CPU query, in numpy (per-op overhead dominates, so the
+        query passes through two small dot products: ``q @ [linear | Q]`` then
+        ``(Q q) . q`` for the quadratic of eq. 12). Returns None (use the general path) when
+        the query is not finite."""
         t = self._cached(raw)
         c = t["np"]
         k, din, dout = self._sizes
-        q = x_in.detach().numpy()[0]
-        if not np.isfinite(q).all():
+        q = (x_in.detach() if x_in.requires_grad else x_in).numpy()[0]
+        if not all(map(math.isfinite, q.tolist())):
             return None
         xc = q - c["center"]
-        lin = xc @ c["linear"]
-        lin += c["offset"]
-        log_beta = lin[:k] + (xc[c["rows"]] * xc[c["cols"]]) @ c["quad"]
+        lin = np.dot(xc, c["single_weight"])
+        lin += c["single_offset"]
+        log_beta = lin[:k]
+        log_beta += np.dot(lin[k + k * dout:].reshape(k, din), xc)  # eq. 12 numerator
         exact = c["exact"]
         if exact.size:
-            z = ((q - c["mu_q"][exact])[:, None, :] @ c["inv_chol_t"][exact])[:, 0, :]
+            z = np.einsum("ri,rji->rj", q - c["mu_q"][exact], c["inv_chol"][exact])
             log_beta[exact] = c["log_norm"][exact] - 0.5 * (z * z).sum(-1)
         top = log_beta.max()
         if not math.isfinite(top):
             return None
-        beta = np.exp(np.maximum(log_beta - top, c["floor"]))
+        beta = np.exp(log_beta - top)
         beta /= beta.sum()  # eq. 12
-        means = lin[k:].reshape(k, dout)  # eq. 8
-        mean = beta @ means  # eq. 10
+        means = lin[k:k + k * dout].reshape(k, dout)  # eq. 8
+        mean = np.dot(beta, means)  # eq. 10
         if self.covariance_mode == "paper":
-            cov = ((beta * beta) @ c["cond_cov_flat"]).reshape(dout, dout)  # eq. 11
+            cov = np.dot(beta * beta, c["cond_cov_flat"]).reshape(dout, dout)  # eq. 11
         else:
             dev = means - mean
-            cov = (beta @ c["cond_cov_flat"]).reshape(dout, dout) + (dev.T * beta) @ dev
+            cov = np.dot(beta, c["cond_cov_flat"]).reshape(dout, dout)
+            cov += np.dot(dev.T * beta, dev)
         return ConditionalMixture(torch.from_numpy(beta[None]), torch.from_numpy(means[None]),
                                   t["cond_cov"], torch.from_numpy(mean[None]),
                                   torch.from_numpy(cov[None]))
@@ -1229,8 +1230,7 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
                         reg_covar: float = 1e-6, max_iter: int = 200, tol: float = 1e-4,
                         init: str = "kmeans++", n_init: int = 1, seed: int = 0,
                         sample_weight=None, progress: bool = False, batched: bool = True,
-                        shared_seeds: bool = False, dtype: torch.dtype | None = None,
-                        device=None
+                        dtype: torch.dtype | None = None, device=None
                         ) -> tuple[GaussianMixture, dict[int, float]]:
     """Choose the number of components by BIC or AIC (the paper's Fig. 9).
 
@@ -1247,10 +1247,7 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         As in `GaussianMixture.fit` (``init="params"`` is not available here).
     batched : bool
         Fit several candidates per EM batch (default) or one at a time.
-    shared_seeds : bool
-        With a k-means init, draw one k-means++ sequence (per ``n_init``) for the largest
-        candidate and start every candidate K from its first K seeds: a cheaper
-        initialisation, but the candidates' fits are then less independent.
+
     dtype, device
         Where to fit; default: those of ``x`` if it is a floating tensor, else float64 CPU.
 
@@ -1281,14 +1278,10 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
     gen = torch.Generator(device=xc.device).manual_seed(int(seed))
     models: dict[int, GaussianMixture] = {}
     scores: dict[int, float] = {}
-    seeds = None
-    if shared_seeds and init in ("kmeans++", "kmeans"):
-        with torch.no_grad():
-            seeds = _kmeans_plusplus(xc, int(n_init), cands[-1], gen, sw)
     for group in groups:
         sizes = [k for k in group for _ in range(int(n_init))]
         with torch.no_grad():
-            state = _init_state(xc, sizes, init, gen, reg_covar, sw, seeds)
+            state = _init_state(xc, sizes, init, gen, reg_covar, sw)
             result = _run_em(xc, state, reg_covar=reg_covar, max_iter=int(max_iter),
                              tol=float(tol), sample_weight=sw, progress=progress,
                              desc=f"EM K={group[-1]}..{group[0]}")
