@@ -338,38 +338,48 @@ class Episode:
                 raise _Stop("restore_timeout")
 
     def _liftcap(self, cycle: int) -> bool:
-        """LIFTCAP: squeeze, lift the hand 4 cm; success if the cap comes off with it."""
+        """LIFTCAP: squeeze and lift the hand 4 cm; success if the cap comes off with it.
+
+        A 6 mm probe comes first: if the bottle's F/T sensor feels the cap pull on the
+        bottle (the thread still holds it), the hand goes back down instead of dragging the
+        pads off the cap.
+        """
         cfg = self.cfg
         sensors = self._read()
-        grip = max(20.0, min(cfg.max_grip, 40.0))
+        grip = 40.0
         self._finger_target[:] = grip / 2.0
         jac = self.mapper.jacobian(sensors.q)
-        lift = np.zeros(7)
-        lift[:6] = np.linalg.pinv(jac[:, :6]) @ np.array([0, 0, 0.04, 0, 0, 0])
+        up = np.zeros(7)
+        up[:6] = np.linalg.pinv(jac[:, :6]) @ np.array([0, 0, 1.0, 0, 0, 0])  # per metre
         q_base = self.q_grasp.copy()
         q_base[6] = sensors.q[6]
-        rise0 = sensors.cap_rise
-        t0 = self.scene.time
-        lifted = False
-        for phase_time, direction in ((0.6, 1.0), (0.6, -1.0)):
-            t_start = self.scene.time
-            while self.scene.time - t_start < phase_time:
+        rise0, force0 = sensors.cap_rise, sensors.bottle_force_z
+        height = 0.0
+
+        def move(target: float, seconds: float, probe: bool) -> bool:
+            nonlocal height
+            start_height, t_start = height, self.scene.time
+            while self.scene.time - t_start < seconds:
                 sensors = self._read()
-                u = min(1.0, (self.scene.time - t_start) / (0.8 * phase_time))
-                blend = u * u * (3.0 - 2.0 * u)
-                frac = blend if direction > 0 else 1.0 - blend
-                q_ref = q_base + frac * lift
-                self._hold(sensors, q_ref, k7=cfg.joint_stiffness, d7=cfg.joint_damping)
+                u = min(1.0, (self.scene.time - t_start) / (0.8 * seconds))
+                height = start_height + (target - start_height) * u * u * (3.0 - 2.0 * u)
+                self._hold(sensors, q_base + height * up, k7=cfg.joint_stiffness,
+                           d7=cfg.joint_damping)
                 self._log("lifting", cycle, 0.0, 0.0, (0.0, grip), sensors, [])
                 self._advance()
-            if direction > 0:
-                sensors = self._read()
-                lifted = self.scene.cap_hinge.opened and sensors.cap_rise - rise0 > 0.025
-                if lifted:
-                    self.result.time_to_open = self.scene.time
-                    return True
-        del t0
-        return lifted
+                if probe and abs(self._read().bottle_force_z - force0) > 8.0:
+                    return False
+            return True
+
+        free = move(0.006, 0.3, probe=True)
+        if free:
+            move(0.04, 0.5, probe=False)
+            sensors = self._read()
+            if self.scene.cap_hinge.opened and sensors.cap_rise - rise0 > 0.025:
+                self.result.time_to_open = self.scene.time
+                return True
+        move(0.0, 0.4, probe=False)
+        return False
 
     # -- the episode ----------------------------------------------------------------------
 

@@ -193,6 +193,7 @@ class Sensors:
     bottle_torque: float   # torque (N·m) about the bottle axis at the F/T sensor, + opening
     cap_angle: float       # true thread travel (rad)
     cap_rise: float        # cap height on its slide (m)
+    bottle_force_z: float = 0.0  # axial force (N) at the bottle's F/T sensor
 
 
 class Scene:
@@ -234,6 +235,7 @@ class Scene:
         self.cap_rise_qadr = int(m.joint("cap_rise").qposadr[0])
         self._touch_adr = [int(m.sensor(n).adr[0]) for n in ("pad_left", "pad_right")]
         self._torque_adr = int(m.sensor("bottle_torque").adr[0])
+        self._force_adr = int(m.sensor("bottle_force").adr[0])
         self.cap_hinge = CapHinge(m, self.data, CapFriction(bottle))
         mujoco.mj_forward(m, self.data)
         self.cap_center = self.data.geom_xpos[self.cap_geom].copy()
@@ -263,6 +265,7 @@ class Scene:
             bottle_torque=float(-d.sensordata[self._torque_adr + 2]),
             cap_angle=self.cap_hinge.angle,
             cap_rise=float(d.qpos[self.cap_rise_qadr]),
+            bottle_force_z=float(d.sensordata[self._force_adr + 2]),
         )
 
     def step(self, arm_torque: np.ndarray, finger_force: tuple[float, float]) -> None:
