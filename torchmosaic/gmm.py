@@ -1061,7 +1061,12 @@ class GaussianMixtureRegression(nn.Module):
             magnitude = shifted.abs() + 5.0 * sigma
             bound = (magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1))
             exact = (bound * eps > 1e-9).nonzero()[:, 0]
+        # batched path: features [1, q, q_i q_j] against (1 + Din + P, K) for eq. 12 and
+        # [1, q] against (1 + Din, K*Dout) for eq. 8
+        beta_coef = torch.cat([const.unsqueeze(0), prec_mu.T, quad.T], 0)
+        means_coef = torch.cat([offset[k:].unsqueeze(0), linear[:, k:]], 0)
         return {"center": center, "linear": linear, "offset": offset,
+                "beta_coef": beta_coef, "means_coef": means_coef,
                 "quad": quad.T.contiguous(), "rows": rows, "cols": cols, "exact": exact,
                 "quad_full": -0.5 * prec.detach(),
                 "mu_q": mu_q, "inv_chol": inv_chol, "log_norm": log_norm,
@@ -1091,6 +1096,7 @@ class GaussianMixtureRegression(nn.Module):
                     1)
                 arrays["single_offset"] = np.concatenate(
                     [arrays["offset"], np.zeros(quad.shape[0] * quad.shape[1])])
+                arrays["ones"] = np.ones(quad.shape[0])
                 terms["np"] = arrays
             self._cache, self._cache_key = terms, key
         return self._cache
@@ -1133,11 +1139,10 @@ class GaussianMixtureRegression(nn.Module):
         # in place where no graph is recorded: fewer large allocations (page faults dominate)
         inplace = not (torch.is_grad_enabled() and (x.requires_grad or t["log_norm"].requires_grad))
         xc = x - t["center"]  # (N, Din)
-        lin = xc @ t["linear"]  # (N, K + K*Dout)
-        lin = lin.add_(t["offset"]) if inplace else lin + t["offset"]
-        products = xc[:, t["rows"]] * xc[:, t["cols"]]  # (N, Din(Din+1)/2)
-        log_beta = products @ t["quad"]  # (N, K)
-        log_beta = log_beta.add_(lin[:, :k]) if inplace else log_beta + lin[:, :k]
+        feats = torch.cat([torch.ones_like(xc[:, :1]), xc, xc[:, t["rows"]] * xc[:, t["cols"]]],
+                          1)  # (N, 1 + Din + Din(Din+1)/2)
+        log_beta = feats @ t["beta_coef"]  # (N, K), log of eq. 12's numerator
+        means = (feats[:, :1 + din] @ t["means_coef"]).view(n, k, dout)  # eq. 8, (N, K, Dout)
         exact = t["exact"]
         if exact.numel():
             diff = x.unsqueeze(1) - t["mu_q"][exact]  # (N, R, Din)
@@ -1152,15 +1157,19 @@ class GaussianMixtureRegression(nn.Module):
         else:
             beta = (log_beta - top).clamp_min(floor).exp()
             beta = beta / beta.sum(-1, keepdim=True)  # eq. 12, (N, K)
-        means = lin[:, k:].view(n, k, dout)  # eq. 8, (N, K, Dout)
-        mean = torch.bmm(beta.unsqueeze(1), means).squeeze(1)  # eq. 10, (N, Dout)
+        if dout == 1:
+            mean = (beta * means.squeeze(-1)).sum(-1, keepdim=True)  # eq. 10, (N, 1)
+        else:
+            mean = torch.bmm(beta.unsqueeze(1), means).squeeze(1)  # eq. 10, (N, Dout)
         if self.covariance_mode == "paper":
             cov = (beta.square() @ t["cond_cov_flat"]).view(n, dout, dout)  # eq. 11
         else:
             # law of total variance: sum_k beta_k (Sigma_k + (m_k - m)(m_k - m)^T)
             dev = means - mean.unsqueeze(1)  # (N, K, Dout)
             within = (beta @ t["cond_cov_flat"]).view(n, dout, dout)
-            if dout == 1:
+            if dout == 1 and inplace:
+                spread = dev.squeeze(-1).square_().mul_(beta).sum(-1).view(n, 1, 1)
+            elif dout == 1:
                 spread = (dev.squeeze(-1).square() * beta).sum(-1).view(n, 1, 1)
             else:
                 spread = torch.bmm((dev * beta.unsqueeze(-1)).mT, dev)
@@ -1191,18 +1200,21 @@ class GaussianMixtureRegression(nn.Module):
         if not math.isfinite(top):
             return None
         beta = np.exp(log_beta - top)
-        beta /= beta.sum()  # eq. 12
+        beta /= np.dot(beta, c["ones"])  # eq. 12 (a dot is cheaper than .sum() here)
         means = lin[k:k + k * dout].reshape(k, dout)  # eq. 8
-        mean = np.dot(beta, means)  # eq. 10
+        mean = np.dot(beta, means)  # eq. 10, (Dout,)
         if self.covariance_mode == "paper":
-            cov = np.dot(beta * beta, c["cond_cov_flat"]).reshape(dout, dout)  # eq. 11
+            cov = np.dot(beta * beta, c["cond_cov_flat"])  # eq. 11
         else:
             dev = means - mean
-            cov = np.dot(beta, c["cond_cov_flat"]).reshape(dout, dout)
-            cov += np.dot(dev.T * beta, dev)
-        return ConditionalMixture(torch.from_numpy(beta[None]), torch.from_numpy(means[None]),
-                                  t["cond_cov"], torch.from_numpy(mean[None]),
-                                  torch.from_numpy(cov[None]))
+            if dout == 1:
+                cov = np.dot(beta, c["cond_cov_flat"] + dev * dev)
+            else:
+                cov = np.dot(beta, c["cond_cov_flat"]) + np.dot(dev.T * beta, dev).reshape(-1)
+        return ConditionalMixture(torch.from_numpy(beta.reshape(1, k)),
+                                  torch.from_numpy(means.reshape(1, k, dout)), t["cond_cov"],
+                                  torch.from_numpy(mean.reshape(1, dout)),
+                                  torch.from_numpy(cov.reshape(1, dout, dout)))
 
 
 # --------------------------------------------------------------------------------------------
