@@ -16,6 +16,12 @@ Magnitudes and their sources (see also ``shared/reference/bottle-cap-physics.md`
 - Kinetic friction is "a few times smaller than static" (paper, sec. 4.2.3); plastic on
   plastic mu_k/mu_s is about 0.58 (PP datasheet figures), and the seal breaks once, so the
   running torque is a further factor below the seal torque.
+- After the first break the seal does not let go at once: the compressed liner and the
+  tamper-evident bridges break after the thread, at "a lower bridge-break peak" (Mecmesin
+  Orbis-TE application note), and b4's adhesive keeps dragging. ``seal_drag`` keeps that
+  fraction of ``seal_torque - kinetic_torque`` over the first ``seal_release_angle`` of
+  travel (an estimate, ~110 deg, about 0.8 mm of rise on the 2.7 mm pitch). This is what
+  makes a first turning cycle (phase I) hard all along, not only at its first instant.
 - Re-stiction at each restart after a regrasp: about 1.3 x kinetic, a reduced inverse of
   mu_k/mu_s = 0.58-0.69 for a short dwell (an estimate; no source measured it).
 - Thread travel: 4-6 turning strokes of 90-120 deg (paper, sec. 4.1), about 500 deg in all.
@@ -71,6 +77,16 @@ class Bottle:
         Axial rise of the cap per turn (m).
     description : str
         Free text.
+    seal_drag : float
+        Fraction of the seal's excess over kinetic friction (``seal_torque -
+        kinetic_torque``) that keeps resisting after the first break, while the seal is
+        still engaged: the compressed liner and the tamper-evident bridges, which break
+        after the thread does, at "a lower bridge-break peak" (Mecmesin Orbis-TE note), or
+        the adhesive of b4. 0 gives a seal that lets go at once. Estimate [E].
+    seal_release_angle : float
+        Thread travel (rad) over which that drag is released, as ``1 - (angle / release)**3``
+        (the liner decompresses and the bridges snap as the cap rises; ~110 deg, i.e. about
+        0.8 mm of rise on a 2.7 mm pitch). Estimate [E].
     """
 
     name: str
@@ -81,6 +97,8 @@ class Bottle:
     kinetic_slope: float = 0.0
     thread_pitch: float = 0.0027  # PCO 1881 pitch, 2.7 mm
     description: str = ""
+    seal_drag: float = 0.85
+    seal_release_angle: float = 1.9
 
     def __post_init__(self) -> None:
         for key in ("seal_torque", "kinetic_torque", "restiction_torque", "open_angle",
@@ -91,6 +109,13 @@ class Bottle:
                     f"bottle {self.name!r}: field {key!r} must be a positive finite number, "
                     f"got {value!r}; fix it in conf/bottle/{self.name}.yaml or the override"
                 )
+        if not (isinstance(self.seal_drag, (int, float)) and 0.0 <= self.seal_drag <= 1.0):
+            raise ValueError(f"bottle {self.name!r}: field 'seal_drag' must be in [0, 1], "
+                             f"got {self.seal_drag!r}")
+        if not (isinstance(self.seal_release_angle, (int, float))
+                and math.isfinite(self.seal_release_angle) and self.seal_release_angle > 0):
+            raise ValueError(f"bottle {self.name!r}: field 'seal_release_angle' must be a "
+                             f"positive number, got {self.seal_release_angle!r}")
         if not self.kinetic_torque <= self.restiction_torque <= self.seal_torque:
             raise ValueError(
                 f"bottle {self.name!r}: need kinetic_torque <= restiction_torque <= seal_torque, "
@@ -103,6 +128,23 @@ class Bottle:
         if angle >= self.open_angle:
             return 0.0
         return self.kinetic_torque * max(0.2, 1.0 + self.kinetic_slope * max(angle, 0.0))
+
+    def seal_drag_at(self, angle: float) -> float:
+        """Drag (N·m) of the not yet released seal at travel ``angle`` (rad), after the break."""
+        if self.seal_drag == 0.0 or angle >= self.seal_release_angle:
+            return 0.0
+        x = max(angle, 0.0) / self.seal_release_angle
+        return self.seal_drag * (self.seal_torque - self.kinetic_torque) * (1.0 - x**3)
+
+    def running_at(self, angle: float) -> float:
+        """Sliding friction (N·m) once the seal has broken: kinetic plus the seal's drag."""
+        if angle >= self.open_angle:
+            return 0.0
+        return self.kinetic_at(angle) + self.seal_drag_at(angle)
+
+    def restart_at(self, angle: float) -> float:
+        """Break torque (N·m) of a restart at ``angle`` after the seal has broken."""
+        return self.restiction_torque + self.seal_drag_at(angle)
 
     def replace(self, **changes) -> Bottle:
         """A copy with some fields changed (validated again)."""
@@ -234,9 +276,13 @@ class CapFriction:
         """Whether the thread has run out at travel ``angle`` (rad)."""
         return angle >= self.bottle.open_angle
 
-    def break_torque(self) -> float:
-        """Torque (N·m) needed to start the cap moving from rest now."""
-        return self.bottle.restiction_torque if self.seal_broken else self.bottle.seal_torque
+    def break_torque(self, angle: float | None = None) -> float:
+        """Torque (N·m) needed to start the cap moving from rest now (at travel ``angle``)."""
+        if not self.seal_broken:
+            return self.bottle.seal_torque
+        if angle is None:
+            return self.bottle.restiction_torque
+        return self.bottle.restart_at(angle)
 
     def friction_torque(self, applied: float, velocity: float, angle: float) -> float:
         """Thread torque (N·m) on the cap, given the transmitted torque and the motion.
@@ -258,14 +304,14 @@ class CapFriction:
             self.stuck = False
             return 0.0
         if self.stuck:
-            if abs(applied) > self.break_torque():
+            if abs(applied) > self.break_torque(angle):
                 self.stuck = False
                 self.seal_broken = True
                 self.breaks += 1
             else:
                 return -applied
-        kinetic = self.bottle.kinetic_at(angle)
-        if abs(velocity) < self.stick_velocity and abs(applied) <= self.bottle.restiction_torque:
+        kinetic = self.bottle.running_at(angle)
+        if abs(velocity) < self.stick_velocity and abs(applied) <= self.bottle.restart_at(angle):
             self.stuck = True
             return -applied
         direction = math.copysign(1.0, velocity if velocity != 0.0 else applied)
@@ -287,6 +333,6 @@ class CapFriction:
         if not self.is_open(angle) and velocity != 0.0 and new_velocity * velocity < 0.0:
             # friction cannot reverse the motion: the cap stops within this step
             new_velocity = 0.0
-            if abs(applied) <= self.bottle.restiction_torque:
+            if abs(applied) <= self.bottle.restart_at(angle):
                 self.stuck = True
         return angle + dt * new_velocity, new_velocity

@@ -49,14 +49,15 @@ __all__ = ["Segment", "DemoSet", "AlignedRecording", "preprocess", "DEFAULT_FEAT
            "detect_pulses"]
 
 #: Feature scaling of :meth:`DemoSet.series` (divides [angle rad, torque N·m, grip N]).
-#: Torque is the variable the strategies differ in (sec. 4.2.2: "the essential variable"),
-#: so it is measured in N·m. The grip force follows the torque through the slip limit
-#: ``F ~ tau / (mu r)``, so it repeats the friction information and adds the cap size;
-#: dividing it by 400 N (about the largest grip, b4 on c3 with its margin) keeps the cap
-#: size the weaker effect, as the paper found ("the size of the cap turns out to be playing
-#: a less important role", sec. 4.3.1). The angle (about 1.8 rad per stroke) is divided by
-#: 2 pi, so that it orders the alignment without dominating it.
-DEFAULT_FEATURE_SCALE = (2.0 * math.pi, 1.0, 400.0)
+#: Torque is "the essential variable" (sec. 4.1.2) and the one the strategies differ in, so
+#: it stays in N·m. The grip force follows the torque through the slip limit
+#: ``F ~ (1 + margin) tau / (mu r)``: it repeats the friction information and adds the cap
+#: size (a c1 cap needs 3x the grip of a c4 cap for the same torque). Dividing it by 500 N
+#: (about twice the largest demonstrated grip, b4 on c3) keeps the cap size the weaker
+#: effect, as the paper found ("the size of the cap turns out to be playing a less important
+#: role", sec. 4.3.1; checked in tests/test_data.py). The angle (~1.8 rad per stroke) is
+#: divided by 2 pi, so it orders the alignment without dominating it.
+DEFAULT_FEATURE_SCALE = (2.0 * math.pi, 1.0, 500.0)
 
 
 @dataclass

@@ -158,7 +158,7 @@ def _draw_style(rng: np.random.Generator, cap: Cap) -> _TrialStyle:
         ramp_rate=rng.uniform(2.0, 3.2),
         margin=rng.uniform(0.15, 0.40),  # IJARS 2021: 10-40 %
         speed=rng.uniform(1.8, 2.6),  # peak; Carse 2011: 1.59 rad/s mean opening speed (young)
-        stroke=math.radians(rng.uniform(95.0, 108.0)),
+        stroke=math.radians(rng.uniform(95.0, 110.0)),
         preload=rng.uniform(3.0, 6.0),
         finger_share=np.concatenate([[thumb], others]),
         side_share=rng.uniform(0.25, 0.35),
@@ -242,16 +242,18 @@ def _turn_cycle(
                 feedforward += (target - feedforward) * dt / 0.08
             if stage_time >= ref_duration:
                 stage, stage_time = "unload", 0.0
-        elif stage == "unload":  # stop pushing, then let go
+        elif stage == "unload":  # stop pushing, relax the wrist, then let go
             feedforward = max(feedforward - 12.0 * dt, 0.0)
+            ref_angle = max(ref_angle, angle)
             if feedforward <= 0.0 and stage_time > 0.08:
                 stage, stage_time = "release", 0.0
-        if stage in ("turn", "unload"):
-            s = min(stage_time / ref_duration, 1.0) if stage == "turn" else 1.0
+        if stage == "turn":
+            s = min(stage_time / ref_duration, 1.0)
             distance = max(start + stroke - ref_start, 0.05)
             ref_angle = ref_start + distance * (10 * s**3 - 15 * s**4 + 6 * s**5)
-            ref_velocity = distance * (30 * s**2 - 60 * s**3 + 30 * s**4) / ref_duration \
-                if stage == "turn" else 0.0
+            ref_velocity = distance * (30 * s**2 - 60 * s**3 + 30 * s**4) / ref_duration
+        elif stage == "unload":
+            ref_velocity = 0.0
         # anticipatory grip: the load the person expects a short time ahead
         if stage == "grasp":
             grip_command = style.preload
@@ -277,6 +279,8 @@ def _turn_cycle(
         else:
             wrist -= damping * velocity
             slope += damping
+        if velocity == 0.0 and wrist < 0.0:
+            wrist = 0.0  # a person relaxes at the end of a stroke; they do not tighten it back
         slip = mu * grip * radius
         if abs(wrist) > slip and velocity == 0.0:
             # the fingers slip before the cap breaks: the cap only sees mu*F*r
@@ -340,6 +344,16 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
     if cap_name not in CAPS:
         raise ValueError(f"setup {setup!r}: unknown cap {cap_name!r}; caps are {sorted(CAPS)}")
     cap = CAPS[cap_name]
+    # the bottle is re-tightened before each demonstration "with the same scale of
+    # tightness" (paper sec. 4.1.2), by hand, without a torque meter: the seal varies by
+    # up to +/-30 %, at most +/-0.3 N·m [E], and the thread friction by +/-8 % (lubricant
+    # or adhesive film, storage and temperature; Dulal et al. 2018)
+    spread = min(0.35 * bottle.seal_torque, 0.35)
+    tight = 1.0 + rng.uniform(-spread, spread) / bottle.seal_torque
+    slick = rng.uniform(0.92, 1.08)
+    bottle = bottle.replace(seal_torque=bottle.seal_torque * tight,
+                            kinetic_torque=bottle.kinetic_torque * slick,
+                            restiction_torque=bottle.restiction_torque * slick)
     style = _draw_style(rng, cap)
     friction = CapFriction(bottle)
     dt = 1.0 / _SIM_RATE
@@ -498,6 +512,10 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
             "tactile": "2 x Tekscan Grip (synthetic), front and side patches",
         },
         "synthetic": True,
+        "physics": {"seal_torque": bottle.seal_torque, "kinetic_torque": bottle.kinetic_torque,
+                    "restiction_torque": bottle.restiction_torque,
+                    "seal_drag": bottle.seal_drag, "cap_radius": cap.radius,
+                    "finger_friction": cap.finger_friction},
     }
     for name, cols in (("ft", FT_COLUMNS), ("mocap", MOCAP_COLUMNS),
                        ("tactile", ("time",) + TACTILE_COLUMNS), ("truth", TRUTH_COLUMNS)):
