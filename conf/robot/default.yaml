@@ -7,7 +7,7 @@ control_rate_hz: 100.0    # controller, mixer and Jacobian rate
 cycles: 4
 max_cycles: 15
 cycle_angle: null         # null: the demonstrated mean from the checkpoint
-angle_noise: 0.002        # rad, wrist-joint reading
+angle_noise: 0.0005       # rad, filtered 100 Hz wrist-joint reading (x 0.5-1.5 per episode)
 torque_noise: 0.0005      # N·m
 friction_randomization: 0.15
 grasp_offset_std: 0.001   # m
@@ -23,6 +23,7 @@ episode_timeout: 90.0
 ramp_rate: 3.0
 ramp_grip_ratio: 85.53    # N per N·m: 1.3 x the slip limit of c3 (mu 0.8, r 19 mm)
 ramp_max_torque: 1.155    # tuned on b2c3: tune_ramp() -> 1.05 N·m opens 10/10 episodes, +10 %
+previous_action: commanded   # a_{t-1} for the policy: commanded | measured (F/T + fingertips)
 controllers: [mosaic, single, hard_switch, ramp]
 workers: 0                # 0: one process per core
 render: false

@@ -40,7 +40,11 @@ class RobotConfig:
     cycle_angle : float or None
         Turning angle (rad) per cycle; ``None`` takes the demonstrated mean from the checkpoint.
     angle_noise : float
-        Standard deviation (rad) of the wrist-joint angle reading the controller sees.
+        Standard deviation (rad) of the filtered 100 Hz wrist-joint angle reading the
+        controller sees (each episode scales it by a factor in [0.5, 1.5]). The default,
+        5e-4 rad (0.03 deg), is an estimate for a joint-side encoder after filtering; at
+        2e-3 rad the responsibilities of the trained mixer no longer recognize a stuck b4
+        seal (see the robot section of the report).
     torque_noise : float
         Standard deviation (N·m) of the torque reading.
     friction_randomization : float
@@ -77,6 +81,10 @@ class RobotConfig:
         Grip force per cap torque (N per N·m) of the ramp baseline.
     ramp_max_torque : float
         Torque plateau (N·m) of the ramp baseline.
+    previous_action : str
+        What the policy gets as the previous action ``a_{t-1}``: ``"commanded"`` (the torque
+        and grip it commanded) or ``"measured"`` (the bottle F/T torque, with
+        ``torque_noise``, and the fingertip forces: the channels the demonstrations record).
     controllers : list of str
         Which controllers to evaluate: any of mosaic, single, hard_switch, ramp.
     workers : int
@@ -100,7 +108,7 @@ class RobotConfig:
     cycles: int = 4
     max_cycles: int = 15
     cycle_angle: float | None = None
-    angle_noise: float = 0.002
+    angle_noise: float = 0.0005
     torque_noise: float = 0.0005
     friction_randomization: float = 0.15
     grasp_offset_std: float = 0.001
@@ -116,6 +124,7 @@ class RobotConfig:
     ramp_rate: float = 3.0
     ramp_grip_ratio: float = 85.53
     ramp_max_torque: float = 1.155
+    previous_action: str = "commanded"
     controllers: list[str] = field(default_factory=lambda: list(_CONTROLLERS))
     workers: int = 0
     render: bool = False
@@ -176,6 +185,9 @@ class RobotConfig:
                              f"({self.max_grip})")
         if self.cap not in ("c1", "c2", "c3", "c4"):
             raise ValueError(f"robot.cap must be one of c1, c2, c3, c4, got {self.cap!r}")
+        if self.previous_action not in ("commanded", "measured"):
+            raise ValueError(f"robot.previous_action must be 'commanded' or 'measured', "
+                             f"got {self.previous_action!r}")
         unknown = [c for c in self.controllers if c not in _CONTROLLERS]
         if unknown or not self.controllers:
             raise ValueError(f"robot.controllers has unknown or no entries {unknown}; "

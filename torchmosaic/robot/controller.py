@@ -283,8 +283,16 @@ class Episode:
             self._log("turning", cycle, s_t, sensors.cap_angle - true_start, (torque, grip),
                       sensors, responsibilities)
             self._advance()
-            s_prev, a_prev = s_t, np.array([torque, grip])
+            s_prev = s_t
             sensors = self._read()
+            if cfg.previous_action == "measured":
+                # Algorithm 2 line 4: the previous torque and grip as the sensors read them
+                # (bottle F/T sensor, fingertip sensors), like the demonstrations' channels
+                a_prev = np.array([sensors.bottle_torque
+                                   + self.rng.normal(0.0, cfg.torque_noise),
+                                   float(sensors.pad_forces.sum())])
+            else:
+                a_prev = np.array([torque, grip])
             self.result.peak_grip_measured = max(self.result.peak_grip_measured,
                                                  float(sensors.pad_forces.sum()))
             # slip: wrist turned more than the cap did
