@@ -283,8 +283,8 @@ def _check_table(rec: Recording, name: str, required) -> dict:
     if (steps <= 0).any():
         k = int(np.flatnonzero(steps <= 0)[0])
         raise RecordingError(
-            f"time stamps go backwards or repeat at line {k + 3} ({time[k]!r} -> "
-            f"{time[k + 1]!r}); time must increase strictly", folder=rec.name, file=file,
+            f"time stamps go backwards or repeat at line {k + 3} ({float(time[k])!r} -> "
+            f"{float(time[k + 1])!r}); time must increase strictly", folder=rec.name, file=file,
             column="time")
     return {k: np.asarray(v, dtype=np.float64) for k, v in table.items()}
 
@@ -315,9 +315,10 @@ def detect_pulses(time, signal, *, rest=0.3, k_sigma=8.0, max_width=0.35, n=3):
     if quiet.sum() < 3:
         quiet = np.arange(time.size) < 3
     base = np.median(signal[quiet])
-    sigma = 1.4826 * np.median(np.abs(signal[quiet] - base))
-    scale = max(np.max(np.abs(signal - base)), 1e-300)
-    sigma = max(sigma, 1e-6 * scale, 1e-12)
+    scale = max(float(np.max(np.abs(signal - base))), 1e-300)
+    # robust noise level; a quantised sensor at rest may have no spread at all
+    sigma = 1.4826 * float(np.median(np.abs(signal[quiet] - base)))
+    sigma = sigma or float(np.std(signal[quiet])) or 1e-3 * scale
     deviation = np.abs(signal - base)
     above = deviation > k_sigma * sigma
     edges = np.diff(np.concatenate([[0], above.astype(np.int8), [0]]))

@@ -86,6 +86,7 @@ class RecordingError(ValueError):
         self.file = file
         self.column = column
         self.errors = list(errors) if errors else [self]
+        self.detail = message
         where = []
         if folder is not None:
             where.append(f"folder {self.folder}")
@@ -97,10 +98,14 @@ class RecordingError(ValueError):
 
     @classmethod
     def collect(cls, errors: list[RecordingError], what: str) -> RecordingError:
-        """One error that lists every bad recording."""
+        """One error that lists every bad recording (keeping folder/file/column if only one)."""
+        hint = "Fix or remove them, or pass on_error='skip' to leave them out with a warning."
+        if len(errors) == 1:
+            e = errors[0]
+            return cls(f"{e.detail}\n(1 bad recording while {what}. {hint})", folder=e.folder,
+                       file=e.file, column=e.column, errors=errors)
         lines = "\n".join(f"  - {e}" for e in errors)
-        return cls(f"{len(errors)} bad recording(s) while {what}:\n{lines}\n"
-                   "Fix or remove them, or pass on_error='skip' to leave them out with a warning.",
+        return cls(f"{len(errors)} bad recording(s) while {what}:\n{lines}\n{hint}",
                    errors=errors)
 
 
