@@ -121,10 +121,14 @@ class Episode:
         The pytorch-kinematics chain (shared between episodes of a process).
     rng : numpy.random.Generator
         Sensor noise.
+    q_grasp : ndarray, shape (7,)
+        The initial (grasp) pose, where each cycle starts.
     fault_time : float, optional
         Inject a NaN wrist-angle reading from this simulated time on (tests the safety stop).
     record : bool
         Keep the per-tick traces.
+    frame_callback : callable, optional
+        Called with the scene at every control tick (video frames, the viewer).
     """
 
     def __init__(self, scene: Scene, policy, cfg: RobotConfig, *, cycle_angle: float,
