@@ -116,7 +116,7 @@ def main() -> None:
 
     # 2. BIC sweep
     def ours_sweep():
-        return select_n_components(xt, sweep, tol=1e-3, max_iter=100, init="kmeans")
+        return select_n_components(xt, sweep, tol=1e-3, max_iter=100)
 
     def sk_sweep():
         scores = {}

@@ -36,6 +36,7 @@ __all__ = [
 
 _LOG_2PI = math.log(2.0 * math.pi)
 _LLOYD_ITERATIONS = 20
+_BLOCK_BYTES = 1 << 21  # row blocks of the E-step stay within L2
 _CHOLESKY_HINT = (
     "The covariance matrix of a component is not positive definite (for instance a component "
     "collapsed onto a few identical points): increase reg_covar or use float64 (or reduce "
@@ -215,6 +216,8 @@ class _Features:
                                  x[:, rows] * x[:, cols]], 1)  # (N, 1 + D + D(D+1)/2)
         self.weighted = (self.matrix if sample_weight is None
                          else self.matrix * sample_weight.unsqueeze(-1))
+        # (F, N) copy for the M-step GEMM: F^T @ resp is ~2.5x faster than resp^T @ F here
+        self.weighted_t = self.weighted.T.contiguous()
         # position of (i, j) in the packed upper triangle, for unpacking (D, D)
         unpack = torch.empty(d, d, dtype=torch.long, device=x.device)
         unpack[rows, cols] = torch.arange(rows.numel(), device=x.device)
@@ -223,54 +226,67 @@ class _Features:
         self.off_diagonal = (rows != cols).to(x.dtype)
 
 
-def _estimate_log_prob(feats: _Features, state: _EMState, out: Tensor | None = None) -> Tensor:
-    """Weighted component log-densities ``log w_k + log N(x_n | k)``, shape (N, B, K).
+def _log_prob_coefficients(state: _EMState) -> tuple[Tensor, Tensor]:
+    """Coefficients (F, B*K) such that ``features @ coef`` is ``log w_k + log N(x | k)``, and
+    the components (flat indices) that must be evaluated exactly instead.
 
-    The Mahalanobis term is expanded as ``x'Px - 2x'P mu + mu'P mu``, so the whole E-step is
-    one GEMM of the features (N, F) with a coefficient matrix (F, B*K) instead of building an
-    (N, K, D) tensor. Components for which that expansion could lose more than ~1e-9
-    (absolute) to cancellation are recomputed from differences ``(x - mu_k)``. ``out`` is an
-    optional flat work buffer of at least N*B*K elements to write into (large fresh
-    allocations are slow: every page is faulted in on first touch).
+    The Mahalanobis term is expanded as ``x'Px - 2x'P mu + mu'P mu``, so the E-step is one GEMM
+    of the features (N, F) with these coefficients instead of building an (N, K, D) tensor.
+    Components for which that expansion could lose more than ~1e-9 (absolute) to cancellation
+    (far from the data's centre relative to their width) are listed for `_exact_log_prob`.
     """
-    x, d = feats.x, feats.d
-    n = x.shape[0]
-    b, k, _ = state.means.shape
+    b, k, d = state.means.shape
     mu = state.means.reshape(b * k, d)
     prec = state.precisions  # (BK, D, D)
     prec_mu = (prec @ mu.unsqueeze(-1)).squeeze(-1)  # (BK, D)
     const = (state.log_weights.reshape(-1) + state.log_det_prec_chol
              - 0.5 * (d * _LOG_2PI + (prec_mu * mu).sum(-1)))  # (BK,)
-    packed = prec[:, feats.rows, feats.cols] * (-0.5 - 0.5 * feats.off_diagonal)  # (BK, P)
-    coef = torch.cat([const.unsqueeze(-1), prec_mu, packed], 1)  # (BK, F)
-    if out is None:
-        log_prob = feats.matrix @ coef.T  # (N, BK)
-    else:
-        log_prob = torch.mm(feats.matrix, coef.T, out=out[:n * b * k].view(n, b * k))
-    # cancellation guard: |x| <~ |mu| + 5 sigma for the points this component explains
-    eps = torch.finfo(x.dtype).eps
+    rows, cols = torch.triu_indices(d, d, device=mu.device)
+    packed = prec[:, rows, cols] * torch.where(rows == cols, -0.5, -1.0).to(mu.dtype)  # (BK, P)
+    coef = torch.cat([const.unsqueeze(0), prec_mu.T, packed.T], 0)  # (F, BK)
+    # cancellation bound: |x| <~ |mu| + 5 sigma for the points this component explains
+    eps = torch.finfo(mu.dtype).eps
     sigma = state.covariances.reshape(b * k, d, d).diagonal(dim1=-2, dim2=-1).sqrt()
     magnitude = mu.abs() + 5.0 * sigma  # (BK, D)
     bound = (magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1))
-    risky = (bound * eps > 1e-9) & state.valid.reshape(-1)
-    if bool(risky.any()):
-        idx = risky.nonzero()[:, 0]
-        diff = x.unsqueeze(1) - mu[idx]  # (N, R, D)
-        z = torch.einsum("nrd,red->nre", diff, state.inv_chol[idx])
-        exact = (state.log_weights.reshape(-1)[idx] + state.log_det_prec_chol[idx]
-                 - 0.5 * (d * _LOG_2PI + z.square().sum(-1)))
-        log_prob[:, idx] = exact
-    return log_prob.view(n, b, k)
+    risky = ((bound * eps > 1e-9) & state.valid.reshape(-1)).nonzero()[:, 0]
+    return coef, risky
+
+
+def _exact_log_prob(x: Tensor, state: _EMState, idx: Tensor) -> Tensor:
+    """``log w_k + log N(x | k)`` from differences ``x - mu_k``, for flat components idx (R,).
+    Returns (N, R)."""
+    d = x.shape[1]
+    mu = state.means.reshape(-1, d)[idx]
+    z = torch.einsum("nrd,red->nre", x.unsqueeze(1) - mu, state.inv_chol[idx])
+    return (state.log_weights.reshape(-1)[idx] + state.log_det_prec_chol[idx]
+            - 0.5 * (d * _LOG_2PI + z.square().sum(-1)))
+
+
+def _log_likelihood(feats: _Features, state: _EMState) -> Tensor:
+    """Per-point log-likelihood of every model, log p(x_n | model b), shape (N, B)."""
+    x = feats.x
+    n = x.shape[0]
+    b, k, _ = state.means.shape
+    coef, risky = _log_prob_coefficients(state)
+    out = torch.empty(n, b, dtype=x.dtype, device=x.device)
+    step = _chunk_rows(n, b * k)
+    for start in range(0, n, step):
+        stop = min(n, start + step)
+        block = feats.matrix[start:stop] @ coef
+        if risky.numel():
+            block[:, risky] = _exact_log_prob(x[start:stop], state, risky)
+        out[start:stop] = _normalize(block.view(stop - start, b, k))[0]
+    return out
 
 
 def _normalize(log_prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Unnormalised responsibilities from log_prob (N, B, K), in place.
 
     Returns log_norm (N, B), ``e = exp(log_prob - max)`` (N, B, K) and ``1 / sum_k e``
-    (N, B, 1): the responsibilities are ``e / sum_k e``, a row scaling the M-step applies to
-    its (much narrower) feature matrix instead. Log-ratios are clamped just above the log of
-    the smallest normal number before ``exp`` (a responsibility below ~1e-307 instead of 0):
-    torch's exp is several times slower on inputs that underflow.
+    (N, B, 1): the responsibilities are ``e / sum_k e``. Log-ratios are clamped just above
+    the log of the smallest normal number before ``exp`` (a responsibility below ~1e-307
+    instead of 0): torch's exp is several times slower on inputs that underflow.
     """
     top = log_prob.amax(-1, keepdim=True)  # (N, B, 1)
     floor = math.log(torch.finfo(log_prob.dtype).tiny) + 1.0
@@ -280,48 +296,97 @@ def _normalize(log_prob: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return log_norm, e, total.reciprocal_()
 
 
-def _m_step(feats: _Features, resp: Tensor, valid: Tensor, reg_covar: float,
-            row_scale: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """scikit-learn's ``_estimate_gaussian_parameters`` for B mixtures, as one GEMM of the
-    responsibilities (N, B, K) with the (sample-weighted) features. The responsibilities are
-    ``resp * row_scale`` when ``row_scale`` (N, B, 1) is given (see `_normalize`).
+def _chunk_rows(n: int, width: int) -> int:
+    """Rows per block so that an (rows, width) float64 block stays within ~2 MB (L2): the
+    E-step's passes over the responsibilities then run from cache, 3-4x faster than
+    streaming the whole (N, B*K) array from memory several times."""
+    return max(64, min(n, _BLOCK_BYTES // (8 * max(width, 1))))
 
+
+def _params_from_sums(feats: _Features, sums: Tensor, valid: Tensor, reg_covar: float,
+                      resp_columns) -> tuple[Tensor, Tensor, Tensor]:
+    """scikit-learn's ``_estimate_gaussian_parameters`` from the responsibility-weighted
+    feature sums (F, B*K) = sum_n r_nk [1, x_n, x_n x_n'].
+
+    Where the uncentred second moment would cancel badly (mu^2 >> variance), the covariance
+    is recomputed from centred differences with ``resp_columns(idx) -> (N, R)`` (the
+    responsibilities, times the sample weights, of those flat components).
     Returns log_weights (B, K), means (B, K, D), covariances (B, K, D, D) with ``reg_covar``
     added to the diagonal.
     """
     x, d = feats.x, feats.d
-    n = x.shape[0]
-    _, b, k = resp.shape
-    if row_scale is not None and b > 1:
-        resp = resp.mul_(row_scale)  # in place: resp is the caller's work buffer
-        row_scale = None
-    flat = resp.reshape(n, b * k)
-    if row_scale is None:
-        sums = flat.T @ feats.weighted  # (BK, F)
-    else:
-        sums = flat.T @ (feats.weighted * row_scale.view(n, 1))
+    b, k = valid.shape
+    sums = sums.T  # (BK, F)
     eps = torch.finfo(x.dtype).eps
     nk = sums[:, 0] + 10 * eps  # (BK,)  as scikit-learn
     means = sums[:, 1:1 + d] / nk.unsqueeze(-1)  # (BK, D)
     second = sums[:, 1 + d:][:, feats.unpack].view(b * k, d, d) / nk.view(-1, 1, 1)
     cov = second - means.unsqueeze(-1) * means.unsqueeze(-2)  # (BK, D, D)
-    # cancellation guard: recompute from centred differences where mu^2 >> variance
     var = cov.diagonal(dim1=-2, dim2=-1)
     risky = ((means.square() * eps > 1e-10 * (var.clamp_min(0) + reg_covar)).any(-1)
              & valid.reshape(-1))
     if bool(risky.any()):
         idx = risky.nonzero()[:, 0]
+        weights = resp_columns(idx)  # (N, R)
         diff = x.unsqueeze(0) - means[idx].unsqueeze(1)  # (R, N, D)
-        w = flat.T[idx]
-        if row_scale is not None:
-            w = w * row_scale.view(1, n)
-        if feats.weighted is not feats.matrix:
-            w = w * feats.weighted[:, 0]
-        cov[idx] = ((diff * w.unsqueeze(-1)).mT @ diff) / nk[idx].view(-1, 1, 1)
+        cov[idx] = ((diff * weights.T.unsqueeze(-1)).mT @ diff) / nk[idx].view(-1, 1, 1)
     cov.diagonal(dim1=-2, dim2=-1).add_(reg_covar)
     nk = nk.view(b, k).masked_fill(~valid, 0.0)
     log_weights = (nk / nk.sum(-1, keepdim=True)).log().masked_fill(~valid, -math.inf)
     return log_weights, means.view(b, k, d), cov.view(b, k, d, d)
+
+
+def _m_step(feats: _Features, resp: Tensor, valid: Tensor, reg_covar: float
+            ) -> tuple[Tensor, Tensor, Tensor]:
+    """M-step from explicit responsibilities resp (N, B, K) (used by the initialisation)."""
+    n = resp.shape[0]
+    flat = resp.reshape(n, -1)
+    sums = feats.weighted_t @ flat  # (F, BK)
+
+    def resp_columns(idx):
+        cols = flat[:, idx]
+        return cols if feats.weighted is feats.matrix else cols * feats.weighted[:, :1]
+
+    return _params_from_sums(feats, sums, valid, reg_covar, resp_columns)
+
+
+def _em_iteration(feats: _Features, state: _EMState, reg_covar: float,
+                  sample_weight: Tensor | None, work: Tensor
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """One E-step and M-step for the B models of ``state``, in row blocks that fit in cache.
+
+    Returns the mean log-likelihood under the current parameters (B,) and the new
+    log_weights (B, K), means (B, K, D), covariances (B, K, D, D).
+    """
+    x = feats.x
+    n = x.shape[0]
+    b, k, _ = state.means.shape
+    width = b * k
+    coef, risky = _log_prob_coefficients(state)
+    sums = torch.zeros(coef.shape[0], width, dtype=x.dtype, device=x.device)
+    log_norm = torch.empty(n, b, dtype=x.dtype, device=x.device)
+    step = _chunk_rows(n, width)
+    for start in range(0, n, step):
+        stop = min(n, start + step)
+        m = stop - start
+        block = torch.mm(feats.matrix[start:stop], coef, out=work[:m * width].view(m, width))
+        if risky.numel():
+            block[:, risky] = _exact_log_prob(x[start:stop], state, risky)
+        norm, e, inv_total = _normalize(block.view(m, b, k))
+        log_norm[start:stop] = norm
+        weighted_t = feats.weighted_t[:, start:stop]
+        if b == 1:  # scale the (F, m) features rather than the (m, K) responsibilities
+            sums.addmm_(weighted_t * inv_total.view(1, m), e.view(m, width))
+        else:
+            sums.addmm_(weighted_t, e.mul_(inv_total).view(m, width))
+    lb = _weighted_mean_loglik(log_norm, sample_weight)
+
+    def resp_columns(idx):  # recomputed for the few components that need a centred pass
+        model = idx // k
+        resp = (_exact_log_prob(x, state, idx) - log_norm[:, model]).exp()
+        return resp if feats.weighted is feats.matrix else resp * feats.weighted[:, :1]
+
+    return (lb, *_params_from_sums(feats, sums, state.valid, reg_covar, resp_columns))
 
 
 def _weighted_mean_loglik(log_norm: Tensor, sample_weight: Tensor | None) -> Tensor:
@@ -343,7 +408,10 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     b = state.means.shape[0]
     n, d = x.shape
     feats = _Features(x, sample_weight)
-    work = torch.empty(n * b * state.means.shape[1], dtype=x.dtype, device=x.device)
+    width = b * state.means.shape[1]
+    # blocks only grow in rows as converged models leave the batch: size for the worst case
+    work = torch.empty(min(n * width, max(_BLOCK_BYTES // 8, 64 * width)), dtype=x.dtype,
+                       device=x.device)
     out_lw = state.log_weights.clone()
     out_mu = state.means.clone()
     out_cov = state.covariances.clone()
@@ -356,10 +424,7 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     pbar = bar(max_iter, enabled=progress, desc=desc)
     try:
         for it in range(1, max_iter + 1):
-            log_norm, resp, row_scale = _normalize(_estimate_log_prob(feats, state, work))
-            lb = _weighted_mean_loglik(log_norm, sample_weight)  # (A,)
-            lw, mu, cov = _m_step(feats, resp, state.valid, reg_covar, row_scale)
-            del resp, log_norm
+            lb, lw, mu, cov = _em_iteration(feats, state, reg_covar, sample_weight, work)
             state = _EMState(lw, mu, cov, state.valid)
             change = lb - prev
             prev = lb
@@ -399,33 +464,37 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
 # --------------------------------------------------------------------------------------------
 
 
-def _sq_dist(x: Tensor, x_sq: Tensor, centers: Tensor) -> Tensor:
-    """Squared distances (N, C) between x (N, D) and centers (C, D)."""
-    c_sq = centers.square().sum(-1)
-    return torch.addmm(x_sq.unsqueeze(1) + c_sq, x, centers.T, alpha=-2.0).clamp_min_(0.0)
-
-
 def _kmeans_plusplus(x: Tensor, n_models: int, n_centers: int, generator: torch.Generator,
                      sample_weight: Tensor | None) -> Tensor:
     """k-means++ seeding (scikit-learn's greedy variant with 2 + log K local trials) for
-    ``n_models`` independent seedings at once. Returns centre indices (B, K)."""
+    ``n_models`` independent seedings at once. Returns centre indices (B, K).
+
+    Distances are computed in float32 (they only steer the sampling)."""
     n = x.shape[0]
-    x_sq = x.square().sum(-1)
-    sw = torch.ones(n, dtype=x.dtype, device=x.device) if sample_weight is None else sample_weight
+    x32 = x.float()
+    x_sq = x32.square().sum(-1)  # (N,)
+    sw = None if sample_weight is None else sample_weight.float()
     n_trials = 2 + int(math.log(max(n_centers, 1)))
-    first = torch.multinomial(sw.expand(n_models, n), 1, generator=generator)  # (B, 1)
-    indices = [first[:, 0]]
-    closest = _sq_dist(x, x_sq, x[first[:, 0]]).T  # (B, N)
+    rows = torch.arange(n_models, device=x.device)
+
+    def sq_dist(idx: Tensor) -> Tensor:  # (M,) -> (M, N)
+        c = x32[idx]
+        return torch.addmm(x_sq[idx].unsqueeze(1) + x_sq, c, x32.T, alpha=-2.0).clamp_min_(0.0)
+
+    start = torch.ones(n_models, n, device=x.device) if sw is None else sw.expand(n_models, n)
+    first = torch.multinomial(start, 1, generator=generator)[:, 0]  # (B,)
+    indices = [first]
+    closest = sq_dist(first)  # (B, N)
     for _ in range(1, n_centers):
-        prob = closest * sw
-        empty = prob.sum(-1, keepdim=True) <= 0
-        prob = torch.where(empty, sw.expand_as(prob), prob)
+        prob = closest if sw is None else closest * sw
+        empty = prob.sum(-1, keepdim=True) <= 0  # all points on the chosen centres
+        if bool(empty.any()):
+            prob = torch.where(empty, torch.ones_like(prob), prob)
         cand = torch.multinomial(prob, n_trials, replacement=True, generator=generator)  # (B, T)
-        dist = _sq_dist(x, x_sq, x[cand.reshape(-1)]).T.view(n_models, n_trials, n)
-        dist = torch.minimum(dist, closest.unsqueeze(1))  # (B, T, N)
-        pot = (dist * sw).sum(-1)  # (B, T)
+        dist = sq_dist(cand.reshape(-1)).view(n_models, n_trials, n)
+        dist = torch.minimum(dist, closest.unsqueeze(1), out=dist)  # (B, T, N)
+        pot = dist.sum(-1) if sw is None else dist @ sw  # (B, T)
         best = pot.argmin(-1)  # (B,)
-        rows = torch.arange(n_models, device=x.device)
         indices.append(cand[rows, best])
         closest = dist[rows, best]
     return torch.stack(indices, 1)
@@ -1300,7 +1369,7 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
             # log-likelihood of the final parameters (one more batched E-step)
             final = _EMState(result["log_weights"], result["means"], result["covariances"],
                              state.valid)
-            log_norm, _, _ = _normalize(_estimate_log_prob(_Features(xc, None), final))
+            log_norm = _log_likelihood(_Features(xc, None), final)
             total = (log_norm.sum(0) if sw is None else sw @ log_norm).cpu()  # (B,)
         for gi, k in enumerate(group):
             rows = list(range(gi * int(n_init), (gi + 1) * int(n_init)))
