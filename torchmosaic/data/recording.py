@@ -109,7 +109,7 @@ class RecordingError(ValueError):
                    errors=errors)
 
 
-@dataclass
+@dataclass(eq=False)
 class Recording:
     """One demonstration: its metadata and the raw channels, each a dict column -> array.
 
@@ -166,8 +166,13 @@ class Recording:
             raise RecordingError(f"no {name} data", folder=self.name, file=f"{name}.csv")
         return table
 
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Recording) and self.equals(other)
+
+    __hash__ = None  # mutable
+
     def equals(self, other: Recording) -> bool:
-        """Exact equality of metadata and every column (bit for bit)."""
+        """Exact equality of metadata and every column (bit for bit); ``source`` is ignored."""
         if self.meta != other.meta:
             return False
         for name in ("ft", "mocap", "tactile", "truth"):

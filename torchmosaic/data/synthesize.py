@@ -66,8 +66,9 @@ _SIM_RATE = 500.0  # Hz, physics and policy step
 _TRUTH_RATE = 100.0  # Hz, truth.csv
 
 # Sensor constants -----------------------------------------------------------------------
-# ATI Mini45 SI-145-5 (ATI Mini45 data sheet): Tz range 5 N·m, Fz 290 N, resolution
-# 1/752 N·m and 1/16 N; we use noise of about one resolution step.
+# ATI Mini45, calibration SI-145-5 (ATI's Mini45 specification, quoted from memory, not
+# re-checked here): Tz range 5 N·m, Fz 290 N, resolution about 1/752 N·m and 1/16 N; the
+# noise is about one resolution step. A Mini40 SI-40-2 (2 N·m) would saturate on b4.
 _FT_TORQUE_RANGE = 5.0
 _FT_FORCE_RANGE = 290.0
 _FT_TORQUE_NOISE = 1.3e-3
@@ -172,8 +173,8 @@ def _turn_cycle(
     style: _TrialStyle,
     rng: np.random.Generator,
     angle: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-    """Simulate one grasp-load-turn-release cycle at 1 kHz.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Simulate one grasp-load-turn-release cycle at ``_SIM_RATE`` (500 Hz).
 
     The wrist torque is ``u * hill(w) + K (theta_ref - theta) + B (w_ref - w)``: a feedforward
     activation ``u`` (ramped while the cap is stuck, then adapted to the torque felt, with a
@@ -182,9 +183,11 @@ def _turn_cycle(
 
     Returns
     -------
-    cap_angle, torque, grip : ndarray, shape (T,)
-        Cap angle (rad, accumulated), torque transmitted to the cap (N·m) and grip force (N)
-        from first contact to release.
+    cap_angle, torque, reaction, grip : ndarray, shape (T,)
+        Cap angle (rad, accumulated), torque the hand applies to the cap (N·m), the thread's
+        reaction torque that the F/T sensor under the cap measures (the applied torque minus
+        the cap's inertia times its acceleration) and the grip force (N), from first contact
+        to release.
     angle : float
         Cap angle at the end of the cycle.
     """
@@ -203,6 +206,7 @@ def _turn_cycle(
     n_max = int(12.0 * _SIM_RATE)
     cap_angles = [0.0] * n_max
     torques = [0.0] * n_max
+    reactions = [0.0] * n_max
     grips = [0.0] * n_max
     velocities = [0.0] * (n_max + delay + 1)
 
@@ -294,11 +298,13 @@ def _turn_cycle(
         velocities[i + delay + 1] = velocity
         cap_angles[i] = angle
         torques[i] = transmitted
+        reactions[i] = transmitted - cap.inertia * acceleration  # thread torque (F/T reads it)
         grips[i] = grip
         if stage == "release" and grip < 0.05:
             break
     n = i + 1
-    return np.array(cap_angles[:n]), np.array(torques[:n]), np.array(grips[:n]), angle
+    return (np.array(cap_angles[:n]), np.array(torques[:n]), np.array(reactions[:n]),
+            np.array(grips[:n]), angle)
 
 
 def _min_jerk(n: int) -> np.ndarray:
@@ -358,22 +364,23 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
     friction = CapFriction(bottle)
     dt = 1.0 / _SIM_RATE
 
-    # ---- the timeline on the true clock (1 kHz grid) -------------------------------------
+    # ---- the timeline on the true clock (simulation grid) --------------------------------
     rest = rng.uniform(0.6, 0.9)
     tap_gaps = rng.uniform(0.35, 0.55, size=2)
     taps = rest + np.concatenate([[0.0], np.cumsum(tap_gaps)])
-    taps = np.round(taps * _SIM_RATE) / _SIM_RATE  # on the 1 kHz grid, so truth samples hit it
-    angle_parts, torque_parts, grip_parts, contact = [], [], [], []
+    taps = np.round(taps * _SIM_RATE) / _SIM_RATE  # on the simulation grid: truth samples hit it
+    angle_parts, torque_parts, reaction_parts, grip_parts, contact = [], [], [], [], []
     t_cursor = taps[-1] + rng.uniform(0.5, 0.8)  # pause after the taps, then reach
     angle = 0.0
     first = True
     while not friction.is_open(angle) and len(contact) < 12:
         reach = rng.uniform(0.6, 0.8) if first else rng.uniform(0.35, 0.5)
         t_cursor += reach
-        a, tq, g, angle = _turn_cycle(friction, cap, person, style, rng, angle)
+        a, tq, rq, g, angle = _turn_cycle(friction, cap, person, style, rng, angle)
         contact.append((t_cursor, t_cursor + len(a) * dt))
         angle_parts.append(a)
         torque_parts.append(tq)
+        reaction_parts.append(rq)
         grip_parts.append(g)
         t_cursor += len(a) * dt + rng.uniform(0.05, 0.15)  # let go, then turn the wrist back
         first = False
@@ -382,16 +389,19 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
     t = np.arange(n) * dt
     cap_angle = np.zeros(n)
     torque = np.zeros(n)
+    reaction = np.zeros(n)
     grip = np.zeros(n)
     hand_turn = np.zeros(n)  # wrist angle (rad), follows the cap in contact, returns after
     prev_end_angle = 0.0
     prev_end = 0
-    for (t0, _t1), a, tq, g in zip(contact, angle_parts, torque_parts, grip_parts):
+    for (t0, _t1), a, tq, rq, g in zip(contact, angle_parts, torque_parts, reaction_parts,
+                                       grip_parts):
         i0 = int(round(t0 * _SIM_RATE))
         i1 = i0 + len(a)
         cap_angle[prev_end:i0] = prev_end_angle
         cap_angle[i0:i1] = a
         torque[i0:i1] = tq
+        reaction[i0:i1] = rq
         grip[i0:i1] = g
         hand_turn[i0:i1] = a - a[0]
         # return stroke of the wrist, from the end of contact to the next reach
@@ -433,7 +443,9 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
     # ---- F/T sensor (~1 kHz) -------------------------------------------------------------
     ft_offset = rng.uniform(0.5, 5.0)
     ft_t = _sample_times(rng, 0.0, duration, 1000.0, 0.05)
-    torque_z = np.interp(ft_t, t, torque) + rng.normal(0, 0.01) \
+    # the sensor sits between bottle and cap: it reads the thread's torque; with the cap's
+    # small inertia this is the applied torque ("zero angular momentum", paper sec. 4.1.2)
+    torque_z = np.interp(ft_t, t, reaction) + rng.normal(0, 0.01) \
         + _FT_TORQUE_NOISE * rng.standard_normal(ft_t.size)
     force_z = -(np.interp(ft_t, t, axial) + tap_force(ft_t)) + rng.normal(0, 0.3) \
         + _FT_FORCE_NOISE * rng.standard_normal(ft_t.size)
