@@ -19,18 +19,27 @@ from torchmosaic.mosaic import (
     fine_tune,
     fit_forward_model,
     fit_inverse_model,
+    rollout,
 )
 
-torch.set_default_dtype(torch.float64)
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """Hand-built models and data in float64 (restored after each test)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(previous)
 
 
 def random_gmm(k: int, d: int, seed: int, spread: float = 1.0) -> GaussianMixture:
     g = torch.Generator().manual_seed(seed)
-    weights = torch.rand(k, generator=g) + 0.2
+    f64 = torch.float64
+    weights = torch.rand(k, generator=g, dtype=f64) + 0.2
     weights = weights / weights.sum()
-    means = torch.randn(k, d, generator=g) * spread
-    a = torch.randn(k, d, d, generator=g) * 0.4
-    cov = a @ a.mT + 0.3 * torch.eye(d)
+    means = torch.randn(k, d, generator=g, dtype=f64) * spread
+    a = torch.randn(k, d, d, generator=g, dtype=f64) * 0.4
+    cov = a @ a.mT + 0.3 * torch.eye(d, dtype=f64)
     return GaussianMixture.from_parameters(weights, means, cov)
 
 
@@ -58,13 +67,15 @@ def random_models(seed: int, sizes=((3, 4), (5, 2), (2, 3)), differences: bool =
     g = torch.Generator().manual_seed(seed + 100)
     modules = []
     for j, (kf, ki) in enumerate(sizes):
+        f64 = torch.float64
         fwd = ForwardModel(random_gmm(kf, 4, seed + 10 * j), differences=differences,
-                           loc=torch.randn(4, generator=g) * 0.1,
-                           scale=torch.rand(4, generator=g) + 0.5)
+                           loc=torch.randn(4, generator=g, dtype=f64) * 0.1,
+                           scale=torch.rand(4, generator=g, dtype=f64) + 0.5)
         inv = InverseModel(random_gmm(ki, 6, seed + 10 * j + 5), differences=differences,
-                           loc=torch.randn(6, generator=g) * 0.1,
-                           scale=torch.rand(6, generator=g) + 0.5)
-        ref = torch.randn(15 + 5 * j, 3, generator=g).cumsum(0) * 0.1 if reference else None
+                           loc=torch.randn(6, generator=g, dtype=f64) * 0.1,
+                           scale=torch.rand(6, generator=g, dtype=f64) + 0.5)
+        ref = (torch.randn(15 + 5 * j, 3, generator=g, dtype=f64).cumsum(0) * 0.1
+               if reference else None)
         modules.append(InternalModel(fwd, inv, ref, name=f"m{j}"))
     return modules
 
@@ -248,6 +259,43 @@ def test_step_equals_batched_forward(responsibility, hard_switch, desired_given)
         assert set(out.responsibilities.unique().tolist()) <= {0.0, 1.0}
 
 
+def test_rollout_feeds_back_its_own_actions():
+    """rollout() (online step path) equals the batched torch path run on growing prefixes
+    whose previous actions are the generated ones."""
+    mixer = MosaicMixer(random_models(11), smoothing=0.6, compensation_torque=0.02)
+
+    class Seg:
+        pass
+
+    g = torch.Generator().manual_seed(11)
+    segments = []
+    for n in (9, 12):
+        seg = Seg()
+        seg.angle = torch.rand(n, generator=g).cumsum(0) * 0.1
+        seg.torque = torch.randn(n, generator=g)
+        seg.grip = torch.randn(n, generator=g)
+        segments.append(seg)
+    seq = Sequences.from_segments(segments)
+    generated = rollout(mixer, seq)
+    for b, n in enumerate(seq.mask.sum(1).tolist()):
+        a_prev = seq.a_prev[b:b + 1, :n].clone()
+        for t in range(n):
+            with torch.no_grad():
+                out = mixer(seq.s_t[b:b + 1, :t + 1], seq.s_prev[b:b + 1, :t + 1],
+                            a_prev[:, :t + 1], seq.s_next[b:b + 1, :t + 1])
+            if t + 1 < n:
+                a_prev[0, t + 1] = out.actions[0, t]
+            torch.testing.assert_close(generated[b, t], out.actions[0, t], rtol=1e-9,
+                                       atol=1e-10)
+        assert (generated[b, n:] == 0).all()
+    rmse, per_channel = action_rmse(mixer, seq, mode="rollout")
+    err = (generated - seq.a_t)[seq.mask] / mixer.action_scale
+    assert rmse == pytest.approx(float(err.pow(2).mean().sqrt()))
+    assert len(per_channel) == 2
+    with pytest.raises(ValueError, match="mode"):
+        action_rmse(mixer, seq, mode="free")
+
+
 def test_default_desired_follows_reference_velocity():
     modules = random_models(5)
     mixer = MosaicMixer(modules, smoothing=0.0)
@@ -386,9 +434,7 @@ def test_modular_mixer_beats_single_and_fine_tuning_reduces_loss():
     mosaic = MosaicMixer(modules, smoothing=0.5, action_scale=scale)
     one = MosaicMixer([single], smoothing=0.5, action_scale=scale)
     seq = Sequences.from_segments(test["stiff"] + test["free"])
-    rmse_mosaic, _ = action_rmse(mosaic, seq)
-    rmse_single, _ = action_rmse(one, seq)
-    assert rmse_mosaic < rmse_single
+    assert action_rmse(mosaic, seq, mode="teacher")[0] < action_rmse(one, seq, mode="teacher")[0]
     with torch.no_grad():
         out = mosaic(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
     mean_resp = (out.responsibilities * seq.mask[..., None]).sum(1) / seq.mask.sum(1)[:, None]

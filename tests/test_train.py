@@ -131,3 +131,30 @@ def test_optuna_search(tmp_path, cache_dir):
     best = yaml.safe_load((sweep / "optimization_results.yaml").read_text())
     values = [m["heldout_rmse"]["mosaic"] for m in metrics]
     assert best["best_value"] == pytest.approx(min(values))
+
+
+@pytest.mark.slow
+def test_gradient_training_on_a_recorded_folder(tmp_path, cache_dir):
+    """model.training=gradient reports whether fine-tuning improved the held-out error;
+    data=recorded reads a folder of recordings (here the synthetic cache, written by
+    write_dataset in the documented format)."""
+    tiny = [o for o in SMALL if not o.startswith("logger")] + [
+        "logger.tensorboard=true", "logger.figures=false", "logger.progress=false"]
+    first = tmp_path / "first"
+    train(_compose(["+exp=b4", *tiny, f"data.cache_dir={tmp_path / 'cache'}"]), run_dir=first)
+    folder = next((tmp_path / "cache").glob("synthetic-*"))
+    run = tmp_path / "gradient"
+    train(_compose(["+exp=b4", *tiny, "data=recorded", f"data.folder={folder}",
+                    "model.training=gradient", "model.gradient_steps=4",
+                    "model.gradient_batch=4"]), run_dir=run)
+    metrics = json.loads((run / "metrics.json").read_text())
+    gradient = metrics["gradient"]
+    assert set(gradient) == {"heldout_rmse_before", "heldout_rmse_after", "improved",
+                             "heldout_rmse_one_step_before", "heldout_rmse_one_step_after"}
+    assert gradient["improved"] == (gradient["heldout_rmse_after"]
+                                    < gradient["heldout_rmse_before"])
+    assert gradient["heldout_rmse_after"] == pytest.approx(metrics["heldout_rmse"]["mosaic"])
+    assert metrics["data_source"] == str(folder)
+    assert "gradient" in metrics["stage_seconds"]
+    # the same recordings give the same clustering as the synthetic run
+    assert metrics["clusters"] == json.loads((first / "metrics.json").read_text())["clusters"]

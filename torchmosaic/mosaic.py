@@ -58,6 +58,7 @@ __all__ = [
     "fit_internal_model",
     "fine_tune",
     "action_rmse",
+    "rollout",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -898,12 +899,47 @@ class Sequences:
                            ("s_t", "s_prev", "s_next", "a_prev", "a_t", "mask")))
 
 
-def action_rmse(mixer: MosaicMixer, sequences: Sequences, *, normalized: bool = True
-                ) -> tuple[float, list[float]]:
-    """Teacher-forced action RMSE over the valid samples of ``sequences``.
+def rollout(mixer: MosaicMixer, sequences: Sequences) -> Tensor:
+    """Generate each sequence's actions with the controller's own previous actions.
+
+    The states are the demonstrated ones (``s_t``, ``s_{t-1}`` and ``s*_{t+1} = s_{t+1}``),
+    but from the second step on ``a_{t-1}`` is the mixer's previous output, as in the
+    control loop (Algorithm 2 feeds the executed command back). The first step uses the
+    demonstrated ``a_prev``. Runs :meth:`MosaicMixer.step` (one ``reset()`` per sequence).
 
     Parameters
     ----------
+    sequences : Sequences, (B, T)
+
+    Returns
+    -------
+    Tensor, shape (B, T, 2): the generated actions (zeros past each sequence's end).
+    """
+    out = torch.zeros_like(sequences.a_t)
+    s_t, s_prev, s_next = (getattr(sequences, f).detach().numpy() for f in
+                           ("s_t", "s_prev", "s_next"))
+    lengths = sequences.mask.sum(1).tolist()
+    for b, n in enumerate(lengths):
+        mixer.reset()
+        tau, grip = sequences.a_prev[b, 0].tolist()
+        for t in range(int(n)):
+            action, _ = mixer.step(s_t[b, t], s_prev[b, t], (tau, grip), s_next[b, t])
+            tau, grip = float(action[0]), float(action[1])
+            out[b, t, 0], out[b, t, 1] = tau, grip
+    mixer.reset()
+    return out
+
+
+def action_rmse(mixer: MosaicMixer, sequences: Sequences, *, mode: str = "rollout",
+                normalized: bool = True) -> tuple[float, list[float]]:
+    """Action RMSE over the valid samples of ``sequences``.
+
+    Parameters
+    ----------
+    mode : {"rollout", "teacher"}
+        ``"rollout"``: actions generated with the mixer's own previous actions
+        (:func:`rollout`), the error that matters in the control loop; ``"teacher"``:
+        one-step predictions with the demonstrated previous actions (:meth:`forward`).
     normalized : bool
         Divide each channel's error by ``mixer.action_scale`` before pooling.
 
@@ -914,9 +950,15 @@ def action_rmse(mixer: MosaicMixer, sequences: Sequences, *, normalized: bool = 
     per_channel : list of 2 floats
         Torque (N·m) and grip (N) RMSE in physical units.
     """
-    with torch.no_grad():
-        out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
-    err = (out.actions - sequences.a_t)[sequences.mask]                   # (N, 2)
+    if mode == "rollout":
+        actions = rollout(mixer, sequences)
+    elif mode == "teacher":
+        with torch.no_grad():
+            actions = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev,
+                            sequences.s_next).actions
+    else:
+        raise ValueError(f"mode must be 'rollout' or 'teacher', got {mode!r}")
+    err = (actions - sequences.a_t)[sequences.mask]                       # (N, 2)
     per_channel = err.pow(2).mean(0).sqrt().tolist()
     pooled = (err / mixer.action_scale) if normalized else err
     return float(pooled.pow(2).mean().sqrt()), per_channel

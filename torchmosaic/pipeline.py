@@ -282,7 +282,7 @@ def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
 
 def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
                      labels: Tensor | None = None) -> dict:
-    """Teacher-forced action RMSE of each controller on the held-out sequences.
+    """Action RMSE of each controller on the held-out sequences.
 
     Parameters
     ----------
@@ -294,16 +294,25 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
 
     Returns
     -------
-    dict with ``rmse`` (name -> pooled RMSE of the actions, each channel divided by the
-    training standard deviation), ``rmse_torque`` and ``rmse_grip`` (physical units) and,
-    with labels, ``module_accuracy`` of the multi-module controllers.
+    dict with, per controller name:
+
+    - ``rmse``: RMSE of the actions generated along the demonstrated states with the
+      controller's own previous actions (:func:`torchmosaic.mosaic.rollout`), each channel
+      divided by its training standard deviation, pooled: the ``heldout_rmse`` of
+      metrics.json;
+    - ``rmse_torque``, ``rmse_grip``: the same in N·m and N;
+    - ``rmse_one_step``: teacher-forced one-step RMSE (the demonstrated previous action
+      as input), normalized and pooled like ``rmse``;
+    - ``module_accuracy`` (multi-module controllers, with labels).
     """
-    result = {"rmse": {}, "rmse_torque": {}, "rmse_grip": {}, "module_accuracy": {}}
+    result = {"rmse": {}, "rmse_torque": {}, "rmse_grip": {}, "rmse_one_step": {},
+              "module_accuracy": {}}
     for name, mixer in controllers.items():
-        pooled, (torque, grip) = action_rmse(mixer, sequences)
+        pooled, (torque, grip) = action_rmse(mixer, sequences, mode="rollout")
         result["rmse"][name] = pooled
         result["rmse_torque"][name] = torque
         result["rmse_grip"][name] = grip
+        result["rmse_one_step"][name] = action_rmse(mixer, sequences, mode="teacher")[0]
         if labels is not None and mixer.n_modules > 1:
             with torch.no_grad():
                 out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
@@ -399,15 +408,21 @@ def learn(cfg: Config, *, progress: bool = True,
     if cfg.model.training == "gradient":
         start = time.perf_counter()
         before = action_rmse(mosaic, heldout_seq)[0]
+        before_one_step = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
         train_seq = Sequences.from_segments([demos[i] for i in train_idx])
         losses = fine_tune(mosaic, train_seq, steps=cfg.model.gradient_steps,
                            lr=cfg.model.gradient_lr, batch_size=cfg.model.gradient_batch,
                            seed=cfg.seed, progress=progress)
         after = action_rmse(mosaic, heldout_seq)[0]
+        after_one_step = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
         gradient = {"heldout_rmse_before": before, "heldout_rmse_after": after,
-                    "improved": bool(after < before), "losses": losses}
-        log.info("gradient fine-tuning: held-out RMSE %.4f -> %.4f (%s)", before, after,
-                 "improved" if after < before else "not improved")
+                    "improved": bool(after < before),
+                    "heldout_rmse_one_step_before": before_one_step,
+                    "heldout_rmse_one_step_after": after_one_step,
+                    "losses": losses}
+        log.info("gradient fine-tuning: held-out RMSE %.4f -> %.4f (%s); one-step %.4f -> %.4f",
+                 before, after, "improved" if after < before else "not improved",
+                 before_one_step, after_one_step)
         done("gradient", start)
 
     start = time.perf_counter()
