@@ -292,10 +292,11 @@ def test_cap_size_matters_less_than_friction(demos, distances):
         return np.mean(values)
     caps = [(f"b2{x}", f"b2{y}") for x in ("c1", "c2", "c3", "c4")
             for y in ("c1", "c2", "c3", "c4") if x < y]
-    bottles = [(f"{x}c3", f"{y}c3") for x in ("b1", "b2", "b3", "b4")
-               for y in ("b1", "b2", "b3", "b4") if x < y]
+    # b1-b3 only: the adhesive b4 would make the friction effect trivially larger
+    bottles = [(f"{x}c3", f"{y}c3") for x in ("b1", "b2", "b3")
+               for y in ("b1", "b2", "b3") if x < y]
     for phase in (1, 2):
-        assert mean_between(caps, phase) < mean_between(bottles, phase)
+        assert mean_between(caps, phase) < 0.5 * mean_between(bottles, phase)
 
 
 @pytest.mark.slow
