@@ -1205,36 +1205,63 @@ class GaussianMixtureRegression(nn.Module):
     def _evaluate(self, x: Tensor, t: dict) -> ConditionalMixture:
         n = x.shape[0]
         k, din, dout = self._sizes
-        # in place where no graph is recorded: fewer large allocations (page faults dominate)
+        # in place where no graph is recorded, and in row blocks that stay in cache
         inplace = not (torch.is_grad_enabled() and (x.requires_grad or t["log_norm"].requires_grad))
-        xc = x - t["center"]  # (N, Din)
+        if not inplace:
+            beta, means, mean, cov = self._block(x, t, None, None)
+            return ConditionalMixture(beta, means, t["cond_cov"], mean, cov)
+        beta = torch.empty(n, k, dtype=x.dtype, device=x.device)
+        means = torch.empty(n, k, dout, dtype=x.dtype, device=x.device)
+        mean = torch.empty(n, dout, dtype=x.dtype, device=x.device)
+        cov = torch.empty(n, dout, dout, dtype=x.dtype, device=x.device)
+        step = _chunk_rows(n, 4 * k * (1 + dout))
+        for start in range(0, n, step):
+            stop = min(n, start + step)
+            _, _, mean[start:stop], cov[start:stop] = self._block(
+                x[start:stop], t, beta[start:stop], means[start:stop])
+        return ConditionalMixture(beta, means, t["cond_cov"], mean, cov)
+
+    def _block(self, x: Tensor, t: dict, beta_out: Tensor | None, means_out: Tensor | None
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Eqs. 8-12 for the queries x (M, Din); writes into beta_out (M, K) and means_out
+        (M, K, Dout) (and works in place) when they are given."""
+        n = x.shape[0]
+        k, din, dout = self._sizes
+        inplace = beta_out is not None
+        xc = x - t["center"]  # (M, Din)
         feats = torch.cat([torch.ones_like(xc[:, :1]), xc, xc[:, t["rows"]] * xc[:, t["cols"]]],
-                          1)  # (N, 1 + Din + Din(Din+1)/2)
-        log_beta = feats @ t["beta_coef"]  # (N, K), log of eq. 12's numerator
-        means = (feats[:, :1 + din] @ t["means_coef"]).view(n, k, dout)  # eq. 8, (N, K, Dout)
+                          1)  # (M, 1 + Din + Din(Din+1)/2)
+        if inplace:
+            log_beta = torch.mm(feats, t["beta_coef"], out=beta_out)  # log of eq. 12 numerator
+            means = torch.mm(feats[:, :1 + din], t["means_coef"],
+                             out=means_out.view(n, k * dout)).view(n, k, dout)  # eq. 8
+        else:
+            log_beta = feats @ t["beta_coef"]  # (M, K)
+            means = (feats[:, :1 + din] @ t["means_coef"]).view(n, k, dout)  # eq. 8
         exact = t["exact"]
         if exact.numel():
-            diff = x.unsqueeze(1) - t["mu_q"][exact]  # (N, R, Din)
+            diff = x.unsqueeze(1) - t["mu_q"][exact]  # (M, R, Din)
             z = torch.einsum("nri,rji->nrj", diff, t["inv_chol"][exact])
-            log_beta = log_beta.index_copy(
-                1, exact, t["log_norm"][exact] - 0.5 * z.square().sum(-1))
+            values = t["log_norm"][exact] - 0.5 * z.square().sum(-1)
+            log_beta = (log_beta.index_copy_(1, exact, values) if inplace
+                        else log_beta.index_copy(1, exact, values))
         top = log_beta.detach().amax(-1, keepdim=True)
         floor = math.log(torch.finfo(x.dtype).tiny) + 1.0  # exp is slow on underflow
         if inplace:
             beta = log_beta.sub_(top).clamp_min_(floor).exp_()
-            beta = beta.div_(beta.sum(-1, keepdim=True))  # eq. 12, (N, K)
+            beta = beta.div_(beta.sum(-1, keepdim=True))  # eq. 12, (M, K)
         else:
             beta = (log_beta - top).clamp_min(floor).exp()
-            beta = beta / beta.sum(-1, keepdim=True)  # eq. 12, (N, K)
+            beta = beta / beta.sum(-1, keepdim=True)  # eq. 12, (M, K)
         if dout == 1:
-            mean = (beta * means.squeeze(-1)).sum(-1, keepdim=True)  # eq. 10, (N, 1)
+            mean = (beta * means.squeeze(-1)).sum(-1, keepdim=True)  # eq. 10, (M, 1)
         else:
-            mean = torch.bmm(beta.unsqueeze(1), means).squeeze(1)  # eq. 10, (N, Dout)
+            mean = torch.bmm(beta.unsqueeze(1), means).squeeze(1)  # eq. 10, (M, Dout)
         if self.covariance_mode == "paper":
             cov = (beta.square() @ t["cond_cov_flat"]).view(n, dout, dout)  # eq. 11
         else:
             # law of total variance: sum_k beta_k (Sigma_k + (m_k - m)(m_k - m)^T)
-            dev = means - mean.unsqueeze(1)  # (N, K, Dout)
+            dev = means - mean.unsqueeze(1)  # (M, K, Dout)
             within = (beta @ t["cond_cov_flat"]).view(n, dout, dout)
             if dout == 1 and inplace:
                 spread = dev.squeeze(-1).square_().mul_(beta).sum(-1).view(n, 1, 1)
@@ -1243,7 +1270,7 @@ class GaussianMixtureRegression(nn.Module):
             else:
                 spread = torch.bmm((dev * beta.unsqueeze(-1)).mT, dev)
             cov = within.add_(spread) if inplace else within + spread
-        return ConditionalMixture(beta, means, t["cond_cov"], mean, cov)
+        return beta, means, mean, cov
 
     def _single_query(self, x_in: Tensor, raw) -> ConditionalMixture | None:
         """The same computation for one CPU query, in numpy (per-op overhead dominates, so the
