@@ -222,6 +222,8 @@ class BottleConfig:
     open_angle: float = 8.7
     kinetic_slope: float = -0.03
     thread_pitch: float = 0.0027
+    seal_drag: float = 0.85
+    seal_release_angle: float = 1.9
     description: str = ""
 
 
