@@ -1,7 +1,7 @@
 // Soft-DTW / DTW CPU kernel for torchmosaic: pairs in SIMD lanes.
 //
-// A group of LANES pairs (8 for double, 16 for float: one 512-bit register) is computed
-// together; every DP cell is a short loop over the lanes with a compile-time trip count, so
+// A group of pairs (see FWD_LANES / BWD_LANES) is computed together; every DP cell is a
+// short loop over the lanes with a compile-time trip count, so
 // the compiler vectorises it, including exp/log through glibc's libmvec (-O3 -ffast-math).
 // The feature loop has a compile-time bound for D = 1..4 (generic fallback otherwise).
 // Groups are formed from pairs sorted by length, so lanes do little padded work, and run in
@@ -10,8 +10,8 @@
 // -ffast-math safety: no infinities are used. The DP boundary is a large finite sentinel
 // (BIG); softmin(a, b, c) = m - g log(1 + exp((m - u)/g) + exp((m - v)/g)) with m the
 // smallest and u, v the two others (2 exps per cell), so every exp argument is <= 0 and the
-// log argument is in [1, 3]. Backward weights exp(min(0, .)) are <= 1. Exp arguments are
-// also clamped from below (Lanes::exp_floor), see there.
+// log argument is in [1, 3]. Exp arguments are also clamped from below (Lanes::exp_floor).
+// The backward pass uses the forward's softmin probabilities (no exp of its own).
 //
 // Layouts: X (Bx, N, D), Y (By, M, D) contiguous; pair p compares X[ix[p], :xl[ix[p]]] with
 // Y[iy[p], :yl[iy[p]]]. Band: Sakoe-Chiba radius r >= 0 with tslearn's convention
@@ -28,6 +28,21 @@
 #ifndef EXP_FLOOR_D
 #define EXP_FLOOR_D -60.0
 #endif
+// Lanes per group: forward passes are latency-bound along a row (cell j needs cell j-1),
+// so they run several independent 512-bit registers per cell (32 pairs); the backward pass
+// streams its probability tables from memory and uses one register (8 / 16 pairs).
+#ifndef FWD_LANES_D
+#define FWD_LANES_D 32
+#endif
+#ifndef FWD_LANES_F
+#define FWD_LANES_F 32
+#endif
+#ifndef BWD_LANES_D
+#define BWD_LANES_D 8
+#endif
+#ifndef BWD_LANES_F
+#define BWD_LANES_F 16
+#endif
 
 namespace {
 
@@ -37,12 +52,14 @@ template <typename S> struct Lanes;
 // are unchanged at working precision while libmvec stays on its fast path (it falls back to
 // scalar code for lanes whose argument underflows).
 template <> struct Lanes<double> {
-  static constexpr int value = 8;
+  static constexpr int fwd = FWD_LANES_D;
+  static constexpr int bwd = BWD_LANES_D;
   static constexpr double big = 1e300;
   static constexpr double exp_floor = EXP_FLOOR_D;
 };
 template <> struct Lanes<float> {
-  static constexpr int value = 16;
+  static constexpr int fwd = FWD_LANES_F;
+  static constexpr int bwd = BWD_LANES_F;
   static constexpr float big = 1e30f;
   static constexpr float exp_floor = -30.0f;
 };
@@ -77,6 +94,7 @@ struct Group {
   int count = 0;            // real pairs in this group (<= L)
   int64_t nmax = 0, mmax = 0;
   int64_t n[L], m[L], pid[L];
+  S ns[L], ms[L];            // lengths as S, for vector compares
   S lo[L], hi[L];           // band limits on j - i, per lane
   std::vector<S> xp, yp;    // packed series: [i][d][lane]
 };
@@ -91,6 +109,7 @@ void pack(Group<S, L>& g, const std::vector<Pair>& pairs, int64_t start, int64_t
     if (l < g.count) {
       const Pair& q = pairs[start + l];
       g.n[l] = q.n; g.m[l] = q.m; g.pid[l] = q.p;
+      g.ns[l] = (S)q.n; g.ms[l] = (S)q.m;
       g.nmax = std::max(g.nmax, q.n);
       g.mmax = std::max(g.mmax, q.m);
       if (band >= 0) {
@@ -102,6 +121,7 @@ void pack(Group<S, L>& g, const std::vector<Pair>& pairs, int64_t start, int64_t
       }
     } else {
       g.n[l] = -1; g.m[l] = -1; g.pid[l] = -1;
+      g.ns[l] = (S)-1; g.ms[l] = (S)-1;
       g.lo[l] = (S)-1e9; g.hi[l] = (S)1e9;
     }
   }
@@ -185,26 +205,15 @@ __attribute__((always_inline)) inline void soft_cell_len(const S* __restrict pd,
   }
 }
 
-// Forward soft-DTW over one group, rows i = 1..nmax. With FULL the whole R table
-// ((nmax+1) x (mmax+1) x L) is written to `table`; otherwise two rows are kept.
-// With LEN the soft path length recursion P = 1 + sum p_pred P_pred runs alongside.
-template <typename S, int L, int DC, bool LEN, bool FULL>
-void soft_group(const Group<S, L>& g, S gamma, int64_t D, S* out_val, S* out_len,
-                std::vector<S>& table) {
+// Forward soft-DTW over one group, rows i = 1..nmax, keeping two rows of R. With LEN the
+// soft path length recursion P = 1 + sum p_pred P_pred runs alongside.
+template <typename S, int L, int DC, bool LEN>
+void soft_group(const Group<S, L>& g, S gamma, int64_t D, S* out_val, S* out_len) {
   constexpr S BIG = Lanes<S>::big;
   const int64_t W = g.mmax + 1;
-  std::vector<S> rows;
-  S* R0;
-  S* R1;
-  if (FULL) {
-    table.resize((size_t)(g.nmax + 1) * W * L);
-    R0 = table.data();
-    R1 = nullptr;
-  } else {
-    rows.resize((size_t)2 * W * L);
-    R0 = rows.data();
-    R1 = rows.data() + W * L;
-  }
+  std::vector<S> rows((size_t)2 * W * L);
+  S* R0 = rows.data();
+  S* R1 = rows.data() + W * L;
   std::vector<S> prow, pcur;
   if (LEN) { prow.assign(W * L, (S)0); pcur.assign(W * L, (S)0); }
   for (int l = 0; l < L; ++l) R0[l] = 0;
@@ -213,8 +222,8 @@ void soft_group(const Group<S, L>& g, S gamma, int64_t D, S* out_val, S* out_len
   const S inv_g = (S)1 / gamma;
   alignas(64) S cost[L];
   for (int64_t i = 1; i <= g.nmax; ++i) {
-    S* prev = FULL ? R0 + (i - 1) * W * L : ((i & 1) ? R0 : R1);
-    S* cur = FULL ? R0 + i * W * L : ((i & 1) ? R1 : R0);
+    S* prev = (i & 1) ? R0 : R1;
+    S* cur = (i & 1) ? R1 : R0;
     for (int l = 0; l < L; ++l) cur[l] = BIG;
     const S* xi = g.xp.data() + (i - 1) * D * L;
     for (int64_t j = 1; j < W; ++j) {
@@ -294,82 +303,169 @@ void hard_group(const Group<S, L>& g, int64_t D, S* out_val, S* out_len) {
   }
 }
 
-// Backward cell for all lanes: E(i, j) from its successors (i+1, j), (i, j+1), (i+1, j+1),
-// with weights exp((s_succ - R(i, j)) / gamma) <= 1, s = R - cost the successor's softmin.
+// Forward cell that also stores the softmin probabilities of the diagonal and upper
+// predecessors (the left one is 1 - both): pd_out, pu_out. Branch-free mapping of the sorted
+// (min, u, M1) exps back to (diag, up, left).
 template <typename S, int L>
-__attribute__((always_inline)) inline void back_cell(const S* __restrict rc, const S* __restrict ed, const S* __restrict sd,
-                      const S* __restrict er, const S* __restrict sr, const S* __restrict eg,
-                      const S* __restrict sg, const S* __restrict cost, const Group<S, L>& g,
-                      int64_t i, int64_t j, S inv_g, S* __restrict ec, S* __restrict sc) {
+__attribute__((always_inline)) inline void soft_cell_prob(
+    const S* __restrict pd, const S* __restrict pu, const S* __restrict pl,
+    const S* __restrict cost, const S* __restrict lo, const S* __restrict hi, S off, S gamma,
+    S inv_g, S* __restrict out, S* __restrict pd_out, S* __restrict pu_out) {
+  constexpr S BIG = Lanes<S>::big;
   constexpr S FLOOR = Lanes<S>::exp_floor;
-  const S off = (S)(j - i);
 #pragma omp simd
   for (int l = 0; l < L; ++l) {
-    const S r = rc[l];
-    const S wd = std::exp(std::min((S)0, std::max(FLOOR, (sd[l] - r) * inv_g)));
-    const S wr = std::exp(std::min((S)0, std::max(FLOOR, (sr[l] - r) * inv_g)));
-    const S wg = std::exp(std::min((S)0, std::max(FLOOR, (sg[l] - r) * inv_g)));
-    S e = ed[l] * wd + er[l] * wr + eg[l] * wg;
-    const bool inside = (i <= g.n[l]) & (j <= g.m[l]) & (off >= g.lo[l]) & (off <= g.hi[l]);
-    const bool end = (i == g.n[l]) & (j == g.m[l]);
-    e = end ? (S)1 : (inside ? e : (S)0);
-    ec[l] = e;
-    sc[l] = inside ? r - cost[l] : (S)0;
+    const S a = pd[l], b = pu[l], c = pl[l];
+    const bool ab = a <= b;
+    const S m1 = ab ? a : b, M1 = ab ? b : a;
+    const bool cm = c < m1;
+    const S mn = cm ? c : m1, u = cm ? m1 : c;
+    const S eu = std::exp(std::max(FLOOR, (mn - u) * inv_g));
+    const S ev = std::exp(std::max(FLOOR, (mn - M1) * inv_g));
+    const S tot = (S)1 + eu + ev;
+    const S v = mn - gamma * std::log(tot) + cost[l];
+    const bool in = (off >= lo[l]) & (off <= hi[l]);
+    out[l] = in ? std::min(v, BIG) : BIG;
+    const S w_m1 = cm ? eu : (S)1;  // weight of the smaller of (diag, up)
+    const S inv_tot = (S)1 / tot;
+    pd_out[l] = (ab ? w_m1 : ev) * inv_tot;
+    pu_out[l] = (ab ? ev : w_m1) * inv_tot;
   }
 }
 
-// d/dx_i += 2 gout E(i, j) (x_i - y_j), d/dy_j -= the same, for all lanes.
+// Backward cell for all lanes: E(i, j) = E(i+1, j) p_up(i+1, j) + E(i, j+1) p_left(i, j+1)
+// + E(i+1, j+1) p_diag(i+1, j+1), with the probabilities stored by the forward pass; 0
+// outside the lane's lengths and band, 1 at its end cell.
+template <typename S, int L>
+__attribute__((always_inline)) inline void back_cell(
+    const S* __restrict ed, const S* __restrict pu_d, const S* __restrict er,
+    const S* __restrict pd_r, const S* __restrict pu_r, const S* __restrict eg,
+    const S* __restrict pd_g, const Group<S, L>& g, S si, S sj, S* __restrict ec) {
+  const S off = sj - si;
+#pragma omp simd
+  for (int l = 0; l < L; ++l) {
+    S e = ed[l] * pu_d[l] + er[l] * ((S)1 - pd_r[l] - pu_r[l]) + eg[l] * pd_g[l];
+    const bool inside = (si <= g.ns[l]) & (sj <= g.ms[l]) & (off >= g.lo[l]) & (off <= g.hi[l]);
+    const bool end = (si == g.ns[l]) & (sj == g.ms[l]);
+    e = end ? (S)1 : (inside ? e : (S)0);
+    ec[l] = e;
+  }
+}
+
+// gacc += 2 gout E(i, j) (x_i - y_j) (the row's d/dx_i, kept in registers), d/dy_j -= the
+// same, for all lanes; DC > 0 is the compile-time feature count.
 template <typename S, int L, int DC>
-__attribute__((always_inline)) inline void grad_cell(const S* __restrict ec, const S* __restrict go, const S* __restrict xi,
-                      const S* __restrict yj, S* __restrict gxi, S* __restrict gyj,
-                      int64_t Drt) {
+__attribute__((always_inline)) inline void grad_cell(
+    const S* __restrict ec, const S* __restrict go, const S* __restrict xi,
+    const S* __restrict yj, S* __restrict gacc, S* __restrict gyj, int64_t Drt) {
   const int64_t D = DC > 0 ? DC : Drt;
   for (int64_t d = 0; d < D; ++d) {
 #pragma omp simd
     for (int l = 0; l < L; ++l) {
       const S t = ec[l] * go[l] * (xi[d * L + l] - yj[d * L + l]);
-      gxi[d * L + l] += t;
+      gacc[d * L + l] += t;
       gyj[d * L + l] -= t;
     }
   }
 }
 
-// Backward for one group: recompute R, then the expected alignment E row by row from the
-// end cell, accumulating d/dx and d/dy of sum_l gout_l * sdtw_l into packed gradients.
+// Backward for one group (Cuturi & Blondel 2017, Algorithm 2, in probability form).
+// Pass 1 runs the forward recursion and keeps every K-th row of R (checkpoints). Pass 2 walks
+// the blocks of K rows from the bottom up: it recomputes the block's rows from its checkpoint,
+// storing the softmin probabilities of the diagonal and upper predecessors (a table small
+// enough to stay in L2), then runs the expected-alignment recursion over the block (no exp)
+// and accumulates the gradients into packed [i][d][lane] buffers.
 template <typename S, int L, int DC>
 void soft_backward_group(const Group<S, L>& g, S gamma, int64_t D, const S* gout,
-                         std::vector<S>& table, std::vector<S>& gxp, std::vector<S>& gyp) {
-  S dummy_v[L], dummy_l[L];
-  soft_group<S, L, DC, false, true>(g, gamma, D, dummy_v, dummy_l, table);
-  const int64_t W = g.mmax + 1;
-  const S* R = table.data();
+                         std::vector<S>& gxp, std::vector<S>& gyp) {
+  constexpr S BIG = Lanes<S>::big;
+  const int64_t W = g.mmax + 2;
+  const int64_t rowsz = W * L;
+  const int64_t K = std::max<int64_t>(
+      2, (int64_t)(384 * 1024) / (int64_t)(2 * rowsz * sizeof(S)));
+  const int64_t nblocks = (g.nmax + K - 1) / K;
+  thread_local std::vector<S> ckpt, rows, pdt, put, pd_below, pu_below, e_next, e_cur;
+  ckpt.resize((size_t)nblocks * rowsz);
+  rows.resize((size_t)2 * rowsz);
+  pdt.resize((size_t)K * rowsz);
+  put.resize((size_t)K * rowsz);
   const S inv_g = (S)1 / gamma;
-  // rows of E and of the soft minimum s = R - cost, for rows i (cur) and i + 1 (next);
-  // index j in 0..mmax+1, entries beyond the lane's lengths stay 0.
-  std::vector<S> e_next((W + 1) * L, (S)0), e_cur((W + 1) * L, (S)0);
-  std::vector<S> s_next((W + 1) * L, (S)0), s_cur((W + 1) * L, (S)0);
+  alignas(64) S cost[L];
+
+  // pass 1: forward, checkpointing rows 0, K, 2K, ...
+  S* R0 = rows.data();
+  S* R1 = rows.data() + rowsz;
+  for (int l = 0; l < L; ++l) R0[l] = 0;
+  for (int64_t j = 1; j < W; ++j)
+    for (int l = 0; l < L; ++l) R0[j * L + l] = BIG;
+  std::copy(R0, R0 + rowsz, ckpt.begin());
+  for (int64_t i = 1; i <= g.nmax; ++i) {
+    S* prev = (i & 1) ? R0 : R1;
+    S* cur = (i & 1) ? R1 : R0;
+    for (int l = 0; l < L; ++l) cur[l] = BIG;
+    const S* xi = g.xp.data() + (i - 1) * D * L;
+    for (int64_t j = 1; j <= g.mmax; ++j) {
+      lane_cost<S, L, DC>(cost, xi, g.yp.data() + (j - 1) * D * L, D);
+      soft_cell<S, L>(prev + (j - 1) * L, prev + j * L, cur + (j - 1) * L, cost, g.lo, g.hi,
+                      (S)(j - i), gamma, inv_g, cur + j * L);
+    }
+    for (int l = 0; l < L; ++l) cur[(W - 1) * L + l] = BIG;
+    if (i % K == 0 && i / K < nblocks) std::copy(cur, cur + rowsz, ckpt.begin() + (i / K) * rowsz);
+  }
+
+  // pass 2: blocks from the bottom up
+  pd_below.assign((size_t)rowsz, (S)0);  // probabilities of the row below the block
+  pu_below.assign((size_t)rowsz, (S)0);
+  e_next.assign((size_t)rowsz, (S)0);
+  e_cur.assign((size_t)rowsz, (S)0);
   gxp.assign((size_t)g.nmax * D * L, (S)0);
   gyp.assign((size_t)g.mmax * D * L, (S)0);
-  alignas(64) S cost[L];
   alignas(64) S go[L];
   for (int l = 0; l < L; ++l) go[l] = l < g.count ? (S)2 * gout[l] : (S)0;
-  for (int64_t i = g.nmax; i >= 1; --i) {
-    const S* Ri = R + i * W * L;
-    const S* xi = g.xp.data() + (i - 1) * D * L;
-    S* gxi = gxp.data() + (i - 1) * D * L;
-    for (int l = 0; l < L; ++l) { e_cur[W * L + l] = 0; s_cur[W * L + l] = 0; }
-    for (int64_t j = g.mmax; j >= 1; --j) {
-      const S* yj = g.yp.data() + (j - 1) * D * L;
-      lane_cost<S, L, DC>(cost, xi, yj, D);
-      S* ec = e_cur.data() + j * L;
-      back_cell<S, L>(Ri + j * L, e_next.data() + j * L, s_next.data() + j * L,
-                      e_cur.data() + (j + 1) * L, s_cur.data() + (j + 1) * L,
-                      e_next.data() + (j + 1) * L, s_next.data() + (j + 1) * L, cost, g,
-                      i, j, inv_g, ec, s_cur.data() + j * L);
-      grad_cell<S, L, DC>(ec, go, xi, yj, gxi, gyp.data() + (j - 1) * D * L, D);
+  for (int64_t b = nblocks - 1; b >= 0; --b) {
+    const int64_t r0 = b * K, r1 = std::min(g.nmax, r0 + K);
+    std::copy(ckpt.begin() + b * rowsz, ckpt.begin() + (b + 1) * rowsz, R0);
+    for (int64_t i = r0 + 1; i <= r1; ++i) {
+      S* prev = ((i - r0) & 1) ? R0 : R1;
+      S* cur = ((i - r0) & 1) ? R1 : R0;
+      for (int l = 0; l < L; ++l) cur[l] = BIG;
+      const S* xi = g.xp.data() + (i - 1) * D * L;
+      S* pdi = pdt.data() + (i - r0 - 1) * rowsz;
+      S* pui = put.data() + (i - r0 - 1) * rowsz;
+      for (int64_t j = 1; j <= g.mmax; ++j) {
+        lane_cost<S, L, DC>(cost, xi, g.yp.data() + (j - 1) * D * L, D);
+        soft_cell_prob<S, L>(prev + (j - 1) * L, prev + j * L, cur + (j - 1) * L, cost, g.lo,
+                             g.hi, (S)(j - i), gamma, inv_g, cur + j * L, pdi + j * L,
+                             pui + j * L);
+      }
+      for (int l = 0; l < L; ++l) { pdi[(W - 1) * L + l] = 0; pui[(W - 1) * L + l] = 0; }
     }
-    std::swap(e_next, e_cur);
-    std::swap(s_next, s_cur);
+    for (int64_t i = r1; i > r0; --i) {
+      const S* xi = g.xp.data() + (i - 1) * D * L;
+      S* gxi = gxp.data() + (i - 1) * D * L;
+      const S* pdi = pdt.data() + (i - r0 - 1) * rowsz;
+      const S* pui = put.data() + (i - r0 - 1) * rowsz;
+      const S* pdn = i == r1 ? pd_below.data() : pdt.data() + (i - r0) * rowsz;
+      const S* pun = i == r1 ? pu_below.data() : put.data() + (i - r0) * rowsz;
+      for (int l = 0; l < L; ++l) e_cur[(W - 1) * L + l] = 0;
+      alignas(64) S gacc[(DC > 0 ? DC : 1) * L];
+      S* acc = DC > 0 ? gacc : gxi;  // runtime D: accumulate in place
+      if (DC > 0)
+        for (int k = 0; k < (DC > 0 ? DC : 1) * L; ++k) gacc[k] = 0;
+      for (int64_t j = g.mmax; j >= 1; --j) {
+        S* ec = e_cur.data() + j * L;
+        back_cell<S, L>(e_next.data() + j * L, pun + j * L, e_cur.data() + (j + 1) * L,
+                        pdi + (j + 1) * L, pui + (j + 1) * L, e_next.data() + (j + 1) * L,
+                        pdn + (j + 1) * L, g, (S)i, (S)j, ec);
+        grad_cell<S, L, DC>(ec, go, xi, g.yp.data() + (j - 1) * D * L, acc,
+                            gyp.data() + (j - 1) * D * L, D);
+      }
+      if (DC > 0)
+        for (int k = 0; k < (DC > 0 ? DC : 1) * L; ++k) gxi[k] = gacc[k];
+      std::swap(e_next, e_cur);
+    }
+    std::copy(pdt.begin(), pdt.begin() + rowsz, pd_below.begin());
+    std::copy(put.begin(), put.begin() + rowsz, pu_below.begin());
   }
 }
 
@@ -408,7 +504,7 @@ std::vector<torch::Tensor> soft_forward_impl(torch::Tensor X, torch::Tensor Y, t
                                              torch::Tensor yl, torch::Tensor ix,
                                              torch::Tensor iy, double gamma, int64_t band,
                                              bool want_len) {
-  constexpr int L = Lanes<S>::value;
+  constexpr int L = Lanes<S>::fwd;
   const auto pairs = make_pairs(xl, yl, ix, iy);
   const int64_t P = (int64_t)pairs.size(), N = X.size(1), M = Y.size(1), D = X.size(2);
   auto values = torch::zeros({P}, X.options());
@@ -421,10 +517,9 @@ std::vector<torch::Tensor> soft_forward_impl(torch::Tensor X, torch::Tensor Y, t
     Group<S, L> g;
     pack<S, L>(g, pairs, start, P, Xp, Yp, N, M, D, band);
     S v[L], ln[L];
-    std::vector<S> table;
     DISPATCH_D(D, DC, {
-      if (want_len) soft_group<S, L, DC, true, false>(g, (S)gamma, D, v, ln, table);
-      else soft_group<S, L, DC, false, false>(g, (S)gamma, D, v, ln, table);
+      if (want_len) soft_group<S, L, DC, true>(g, (S)gamma, D, v, ln);
+      else soft_group<S, L, DC, false>(g, (S)gamma, D, v, ln);
     });
     for (int l = 0; l < g.count; ++l) {
       vp[g.pid[l]] = v[l];
@@ -439,7 +534,7 @@ std::vector<torch::Tensor> soft_backward_impl(torch::Tensor X, torch::Tensor Y,
                                               torch::Tensor xl, torch::Tensor yl,
                                               torch::Tensor ix, torch::Tensor iy, double gamma,
                                               int64_t band, torch::Tensor gout) {
-  constexpr int L = Lanes<S>::value;
+  constexpr int L = Lanes<S>::bwd;
   const auto pairs = make_pairs(xl, yl, ix, iy);
   const int64_t P = (int64_t)pairs.size(), N = X.size(1), M = Y.size(1), D = X.size(2);
   auto gxp = torch::zeros({P, N, D}, X.options());  // per-pair gradients, reduced below
@@ -454,8 +549,8 @@ std::vector<torch::Tensor> soft_backward_impl(torch::Tensor X, torch::Tensor Y,
     pack<S, L>(g, pairs, start, P, Xp, Yp, N, M, D, band);
     S gol[L];
     for (int l = 0; l < L; ++l) gol[l] = l < g.count ? go[g.pid[l]] : (S)0;
-    std::vector<S> table, gxl, gyl;
-    DISPATCH_D(D, DC, soft_backward_group<S, L, DC>(g, (S)gamma, D, gol, table, gxl, gyl));
+    std::vector<S> gxl, gyl;
+    DISPATCH_D(D, DC, soft_backward_group<S, L, DC>(g, (S)gamma, D, gol, gxl, gyl));
     for (int l = 0; l < g.count; ++l) {
       S* ox = gx + g.pid[l] * N * D;
       S* oy = gy + g.pid[l] * M * D;
@@ -474,7 +569,7 @@ template <typename S>
 std::vector<torch::Tensor> hard_forward_impl(torch::Tensor X, torch::Tensor Y, torch::Tensor xl,
                                              torch::Tensor yl, torch::Tensor ix,
                                              torch::Tensor iy, int64_t band) {
-  constexpr int L = Lanes<S>::value;
+  constexpr int L = Lanes<S>::fwd;
   const auto pairs = make_pairs(xl, yl, ix, iy);
   const int64_t P = (int64_t)pairs.size(), N = X.size(1), M = Y.size(1), D = X.size(2);
   auto values = torch::zeros({P}, X.options());
