@@ -548,6 +548,12 @@ def test_bad_input_messages(blobs):
         fitted.condition([0, 1], [2])(t64([[np.inf, 0.0]]))
     with pytest.raises(ValueError, match=r"init="):
         GaussianMixture(2, 3).fit(t64(x), init="nope")
+    with pytest.raises(ValueError, match=r"has none yet"):
+        GaussianMixture(2, 3).fit(t64(x), init="params")
+    with pytest.raises(ValueError, match=r"sample_weight must have shape"):
+        GaussianMixture(2, 3).fit(t64(x), sample_weight=t64(np.ones(3)))
+    with pytest.raises(ValueError, match=r"criterion"):
+        select_n_components(t64(x), [1, 2], criterion="nope")
 
 
 def test_from_parameters_validation():

@@ -32,6 +32,8 @@ __all__ = [
     "GaussianMixtureRegression",
     "ConditionalMixture",
     "select_n_components",
+    "component_log_prob",
+    "mixture_log_prob",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -857,6 +859,10 @@ class GaussianMixture(nn.Module):
         if int(max_iter) < 0 or int(n_init) < 1:
             raise ValueError(f"max_iter must be >= 0 and n_init >= 1; got {max_iter}, {n_init}.")
         if init == "params":
+            if not self._has_params:
+                raise ValueError("init='params' starts EM from the module's parameters, but this "
+                                 "module has none yet: build it with from_parameters, fit it, or "
+                                 "load a state dict first (or use init='kmeans++').")
             if n_init != 1:
                 raise ValueError("init='params' starts from the current parameters: use "
                                  "n_init=1.")
@@ -1416,3 +1422,6 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
             models[k] = model
     best_k = min(scores, key=scores.get)
     return models[best_k], {k: scores[k] for k in cands}
+
+
+GaussianMixture.select_n_components = staticmethod(select_n_components)
