@@ -226,9 +226,11 @@ class _Features:
         unpack[cols, rows] = torch.arange(rows.numel(), device=x.device)
         self.unpack = unpack.reshape(-1)
         self.off_diagonal = (rows != cols).to(x.dtype)
+        # x'Px = sum_i P_ii x_i^2 + 2 sum_{i<j} P_ij x_i x_j, times -1/2
+        self.quad_scale = -0.5 - 0.5 * self.off_diagonal
 
 
-def _log_prob_coefficients(state: _EMState) -> tuple[Tensor, Tensor]:
+def _log_prob_coefficients(state: _EMState, feats: _Features) -> tuple[Tensor, Tensor]:
     """Coefficients (F, B*K) such that ``features @ coef`` is ``log w_k + log N(x | k)``, and
     the components (flat indices) that must be evaluated exactly instead.
 
@@ -243,26 +245,29 @@ def _log_prob_coefficients(state: _EMState) -> tuple[Tensor, Tensor]:
     prec_mu = (prec @ mu.unsqueeze(-1)).squeeze(-1)  # (BK, D)
     const = (state.log_weights.reshape(-1) + state.log_det_prec_chol
              - 0.5 * (d * _LOG_2PI + (prec_mu * mu).sum(-1)))  # (BK,)
-    rows, cols = torch.triu_indices(d, d, device=mu.device)
-    packed = prec[:, rows, cols] * torch.where(rows == cols, -0.5, -1.0).to(mu.dtype)  # (BK, P)
+    packed = prec[:, feats.rows, feats.cols] * feats.quad_scale  # (BK, P)
     coef = torch.cat([const.unsqueeze(0), prec_mu.T, packed.T], 0)  # (F, BK)
-    # cancellation bound: |x| <~ |mu| + 5 sigma for the points this component explains
-    eps = torch.finfo(mu.dtype).eps
+    # cancellation bound sum_ij |x_i| |P_ij| |x_j| <= max_i |x_i|^2 sum_ij |P_ij|, for
+    # |x| <~ |mu| + 5 sigma (the points this component explains)
     sigma = state.covariances.reshape(b * k, d, d).diagonal(dim1=-2, dim2=-1).sqrt()
-    magnitude = mu.abs() + 5.0 * sigma  # (BK, D)
-    bound = (magnitude.unsqueeze(-1) * prec.abs() * magnitude.unsqueeze(-2)).sum((-2, -1))
-    risky = ((bound * eps > 1e-9) & state.valid.reshape(-1)).nonzero()[:, 0]
-    return coef, risky
+    reach = (mu.abs() + 5.0 * sigma).amax(-1)  # (BK,)
+    bound = prec.abs().sum((-2, -1)) * reach.square()
+    risky = ((bound > 1e-9 / torch.finfo(mu.dtype).eps) & state.valid.reshape(-1)).nonzero()
+    return coef, risky[:, 0]
 
 
 def _exact_log_prob(x: Tensor, state: _EMState, idx: Tensor) -> Tensor:
     """``log w_k + log N(x | k)`` from differences ``x - mu_k``, for flat components idx (R,).
     Returns (N, R)."""
     d = x.shape[1]
-    mu = state.means.reshape(-1, d)[idx]
-    z = torch.einsum("nrd,red->nre", x.unsqueeze(1) - mu, state.inv_chol[idx])
-    return (state.log_weights.reshape(-1)[idx] + state.log_det_prec_chol[idx]
-            - 0.5 * (d * _LOG_2PI + z.square().sum(-1)))
+    mu = state.means.reshape(-1, d)[idx]  # (R, D)
+    whiten = state.inv_chol[idx].mT  # (R, D, D): z = (x - mu) @ L^-T
+    const = state.log_weights.reshape(-1)[idx] + state.log_det_prec_chol[idx] - 0.5 * d * _LOG_2PI
+    if idx.numel() <= 4:  # the usual case: one or two narrow components, no batched matmul
+        cols = [((x - mu[r]) @ whiten[r]).square().sum(-1) for r in range(idx.numel())]
+        return const - 0.5 * torch.stack(cols, -1)
+    z = torch.bmm((x.unsqueeze(0) - mu.unsqueeze(1)), whiten)  # (R, N, D)
+    return const - 0.5 * z.square().sum(-1).T
 
 
 def _log_likelihood(feats: _Features, state: _EMState) -> Tensor:
@@ -270,14 +275,14 @@ def _log_likelihood(feats: _Features, state: _EMState) -> Tensor:
     x = feats.x
     n = x.shape[0]
     b, k, _ = state.means.shape
-    coef, risky = _log_prob_coefficients(state)
+    coef, risky = _log_prob_coefficients(state, feats)
     out = torch.empty(n, b, dtype=x.dtype, device=x.device)
     step = _chunk_rows(n, b * k)
     for start in range(0, n, step):
         stop = min(n, start + step)
         block = feats.matrix[start:stop] @ coef
         if risky.numel():
-            block[:, risky] = _exact_log_prob(x[start:stop], state, risky)
+            block.index_copy_(1, risky, _exact_log_prob(x[start:stop], state, risky))
         out[start:stop] = _normalize(block.view(stop - start, b, k))[0]
     return out
 
@@ -364,7 +369,7 @@ def _em_iteration(feats: _Features, state: _EMState, reg_covar: float,
     n = x.shape[0]
     b, k, _ = state.means.shape
     width = b * k
-    coef, risky = _log_prob_coefficients(state)
+    coef, risky = _log_prob_coefficients(state, feats)
     sums = torch.zeros(coef.shape[0], width, dtype=x.dtype, device=x.device)
     log_norm = torch.empty(n, b, dtype=x.dtype, device=x.device)
     step = _chunk_rows(n, width)
@@ -373,7 +378,7 @@ def _em_iteration(feats: _Features, state: _EMState, reg_covar: float,
         m = stop - start
         block = torch.mm(feats.matrix[start:stop], coef, out=work[:m * width].view(m, width))
         if risky.numel():
-            block[:, risky] = _exact_log_prob(x[start:stop], state, risky)
+            block.index_copy_(1, risky, _exact_log_prob(x[start:stop], state, risky))
         norm, e, inv_total = _normalize(block.view(m, b, k))
         log_norm[start:stop] = norm
         weighted_t = feats.weighted_t[:, start:stop]
