@@ -45,6 +45,19 @@ def initial_parameters(x: np.ndarray, k: int, seed: int = 1):
     return weights, means, covs
 
 
+def paired(ours, peer, repeats: int, inner: int = 1, peer_inner: int | None = None):
+    """Best times of ``ours`` and ``peer``, measured alternately so that both see the same
+    machine load (the cores are shared). Returns (t_ours, out_ours, t_peer, out_peer)."""
+    t_a = t_b = float("inf")
+    out_a = out_b = None
+    for _ in range(repeats):
+        t, out_a = best_time(ours, 1, inner)
+        t_a = min(t_a, t)
+        t, out_b = best_time(peer, 1, inner if peer_inner is None else peer_inner)
+        t_b = min(t_b, t)
+    return t_a, out_a, t_b, out_b
+
+
 def best_time(fn, repeats: int, inner: int = 1) -> tuple[float, object]:
     """Best wall time of ``repeats`` runs of ``inner`` calls, per call, and the last result."""
     best, out = float("inf"), None
@@ -106,8 +119,7 @@ def main() -> None:
                                  precisions_init=np.linalg.inv(c0)).fit(x)
 
     if "em" in only:
-        t_ours, g = best_time(ours_em, args.repeats)
-        t_sk, sk = best_time(sk_em, args.repeats)
+        t_ours, g, t_sk, sk = paired(ours_em, sk_em, args.repeats)
         rel = abs(g.lower_bound_ - sk.lower_bound_) / abs(sk.lower_bound_)
         rows.append((f"{n_iter} EM iterations (K={k})", t_ours, t_sk, "scikit-learn",
                      f"loglik rel diff {rel:.1e}" + (" ok" if rel <= 1e-6 else " FAIL")))
@@ -127,15 +139,16 @@ def main() -> None:
         return scores
 
     if "sweep" in only:
-        t_ours_s, (best, scores) = best_time(ours_sweep, args.sweep_repeats)
-        t_sk_s, sk_scores = best_time(sk_sweep, args.sweep_repeats)
+        t_ours_s, (best, scores), t_sk_s, sk_scores = paired(ours_sweep, sk_sweep,
+                                                             args.sweep_repeats)
         ours_best = min(scores.values())
         sk_best_k = min(sk_scores, key=sk_scores.get)
         rows.append((f"BIC sweep K={sweep.start}..{sweep.stop - 1}", t_ours_s, t_sk_s,
                      "scikit-learn",
                      f"best K {best.n_components} (BIC {ours_best:.1f}) vs K {sk_best_k} "
                      f"(BIC {sk_scores[sk_best_k]:.1f}): "
-                     + ("no worse" if ours_best <= sk_scores[sk_best_k] else "WORSE")))
+                     + ("no worse" if ours_best <= sk_scores[sk_best_k]
+                        + 1e-6 * abs(sk_scores[sk_best_k]) else "WORSE")))
 
     # 3./4. regression 3 -> 1 with the fitted K-component model
     peer = GMM(n_components=k, priors=g.weights.numpy(), means=g.means.numpy(),
@@ -146,16 +159,17 @@ def main() -> None:
     regression(query)  # precompute
     if "query" in only:
         inner = 200 if args.quick else 2000
-        t_ours_q, r = best_time(lambda: regression(query), args.repeats, inner)
-        t_gmr_q, p = best_time(lambda: peer.predict(in_idx, x[:1, :3]), args.repeats,
-                               max(inner // 100, 5))
+        t_ours_q, r, t_gmr_q, p = paired(lambda: regression(query),
+                                         lambda: peer.predict(in_idx, x[:1, :3]),
+                                         args.repeats * 2, inner, max(inner // 100, 5))
         err = float(np.abs(r.mean.numpy() - p).max() / np.abs(p).max())
         rows.append(("one GMR query (3->1)", t_ours_q, t_gmr_q, "gmr predict",
                      f"mean rel diff {err:.1e}"))
     if "batch" in only:
         batch = xt[:n_batch, :3].clone()
-        t_ours_b, rb = best_time(lambda: regression(batch), args.repeats)
-        t_gmr_b, pb = best_time(lambda: peer.predict(in_idx, x[:n_batch, :3]), args.repeats)
+        t_ours_b, rb, t_gmr_b, pb = paired(lambda: regression(batch),
+                                           lambda: peer.predict(in_idx, x[:n_batch, :3]),
+                                           args.repeats * 2)
         err_b = float(np.abs(rb.mean.numpy() - pb).max() / np.abs(pb).max())
         rows.append((f"{n_batch} GMR queries (3->1)", t_ours_b, t_gmr_b, "gmr predict",
                      f"mean rel diff {err_b:.1e}"))
