@@ -10,8 +10,10 @@ Two implementations compute the same numbers:
   accumulated-cost matrix one anti-diagonal at a time through strided views, so every step
   is a handful of element-wise kernels over all pairs of the batch;
 * an optional C++ CPU kernel (``torchmosaic/csrc/dtw_kernel.cpp``), built on first use with
-  ``torch.utils.cpp_extension.load`` and cached, that runs 8 pairs in SIMD lanes. If the
-  build fails, a warning is shown once and the pure-torch code is used.
+  ``torch.utils.cpp_extension.load`` and cached (see ``torchmosaic/_dtw_ext.py``), that runs
+  groups of pairs in SIMD lanes (32 pairs per group in the forward pass, 8/16 in the
+  backward). If the build fails, a warning is shown once and the pure-torch code is used.
+  Set ``TORCHMOSAIC_NO_EXT=1`` to never build it.
 
 ``backend="auto"`` (the default) uses the C++ kernel for CPU tensors when it is available,
 ``"torch"`` forces the reference implementation and ``"cpp"`` forces the kernel.
@@ -406,8 +408,8 @@ def soft_dtw(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_lengths=No
         Valid lengths (>= 2) of the padded series; the padding never enters values or
         gradients (NaN padding is allowed).
     band : int, optional
-        Sakoe-Chiba radius, with tslearn's convention for unequal lengths: cell (i, j) is
-        allowed when ``min(0, n-m... ) - band <= j - i <= max(0, m - n) + band``.
+        Sakoe-Chiba radius, with tslearn's convention for unequal lengths n, m: cell (i, j)
+        is allowed when ``min(0, m - n) - band <= j - i <= max(0, m - n) + band``.
     backend : {"auto", "torch", "cpp"}
 
     Returns
@@ -634,7 +636,9 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
     band : int, optional
         Sakoe-Chiba radius.
     chunk_size : int, optional
-        Pairs per batch (bounds memory); default picks about 256 MiB of DP tables per batch.
+        Pairs per batch of the pure-torch path (bounds memory); default picks about 256 MiB
+        of DP tables per batch. The C++ kernel needs no chunking: it keeps two DP rows per
+        group of pairs, so its memory is O(number of pairs) for the results.
     progress : bool
         Show a progress bar over the batches.
     lengths : Tensor, shape (N,), optional
@@ -752,6 +756,8 @@ def barycenter(series, *, gamma: float, init: Tensor | None = None, max_iter: in
         L-BFGS iterations.
     weights : Tensor, shape (N,), optional
         Non-negative weights (default: all 1).
+    lengths : Tensor, shape (N,), optional
+        Lengths for a padded ``series`` tensor.
     return_objective : bool
         Also return the final objective value.
 
