@@ -348,6 +348,21 @@ def test_gmr_far_narrow_components_and_cache_refresh():
     assert rel_err(single2.mean[0], ref2[3][3]) < 1e-8
 
 
+def test_gmr_forward_hooks_still_run():
+    rng = np.random.default_rng(16)
+    w, m, c = random_gmm(rng, 2, 2)
+    regression = GaussianMixture.from_parameters(t64(w), t64(m), t64(c)).condition([0], [1])
+    seen = []
+    handle = regression.register_forward_hook(lambda mod, args, out: seen.append(out.mean))
+    with torch.no_grad():
+        out = regression(t64([[0.3]]))
+    handle.remove()
+    assert len(seen) == 1 and torch.equal(seen[0], out.mean)
+    with torch.no_grad():
+        regression(t64([[0.3]]))
+    assert len(seen) == 1
+
+
 def test_gmr_is_a_module_that_moves_with_its_parent():
     rng = np.random.default_rng(8)
     w, m, c = random_gmm(rng, 3, 3)

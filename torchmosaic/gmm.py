@@ -24,6 +24,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.nn.modules import module as _nn_module
 
 from torchmosaic.progress import bar
 
@@ -1012,6 +1013,13 @@ class GaussianMixture(nn.Module):
 # --------------------------------------------------------------------------------------------
 
 
+def _module_hooks_active() -> bool:
+    """Whether any global nn.Module hook is registered (torch keeps them module-level)."""
+    m = _nn_module
+    return bool(m._global_forward_hooks or m._global_forward_pre_hooks
+                or m._global_backward_hooks or m._global_backward_pre_hooks)
+
+
 class ConditionalMixture:
     """The conditional mixture p(x_out | x_in) for N queries, returned by
     `GaussianMixtureRegression`.
@@ -1158,9 +1166,8 @@ class GaussianMixtureRegression(nn.Module):
         return params["raw_logits"], params["raw_means"], params["raw_scale_tril"]
 
     def _key(self, raw: tuple[Tensor, Tensor, Tensor]):
-        a, b, c = raw
-        return (a._version, b._version, c._version, a.data_ptr(), b.data_ptr(), c.data_ptr(),
-                b.dtype, b.device)
+        a, b, c = raw  # a dtype or device change moves the data, so data_ptr covers it
+        return (a._version, b._version, c._version, a.data_ptr(), b.data_ptr(), c.data_ptr())
 
     def _cached(self, raw: tuple[Tensor, Tensor, Tensor] | None = None) -> dict:
         key = self._key(self._raw() if raw is None else raw)
@@ -1199,8 +1206,8 @@ class GaussianMixtureRegression(nn.Module):
         p = raw[1]
         grad = torch.is_grad_enabled()
         needs_graph = grad and (raw[0].requires_grad or p.requires_grad or raw[2].requires_grad)
-        if (not needs_graph and type(x_in) is Tensor and x_in.is_cpu and p.is_cpu
-                and x_in.dtype == p.dtype and x_in.shape == self._single_shape
+        if (not needs_graph and type(x_in) is Tensor and x_in.shape == self._single_shape
+                and x_in.is_cpu and p.is_cpu and x_in.dtype == p.dtype
                 and not (grad and x_in.requires_grad)):
             result = self._single_query(x_in, raw)
             if result is not None:
@@ -1282,6 +1289,14 @@ class GaussianMixtureRegression(nn.Module):
                 spread = torch.bmm((dev * beta.unsqueeze(-1)).mT, dev)
             cov = within.add_(spread) if inplace else within + spread
         return beta, means, mean, cov
+
+    def __call__(self, *args, **kwargs):
+        # nn.Module.__call__ costs a few microseconds of hook bookkeeping, a tenth of a single
+        # query's time; go straight to forward when no hook of any kind is registered
+        if (self._forward_hooks or self._forward_pre_hooks or self._backward_hooks
+                or self._backward_pre_hooks or _module_hooks_active()):
+            return super().__call__(*args, **kwargs)
+        return self.forward(*args, **kwargs)
 
     def _single_query(self, x_in: Tensor, raw) -> ConditionalMixture | None:
         """The same computation for one CPU query, in numpy (per-op overhead dominates, so the
