@@ -170,23 +170,35 @@ def mixture_log_prob(x: Tensor, log_weights: Tensor, means: Tensor, scale_tril: 
 # --------------------------------------------------------------------------------------------
 
 
+_EYES: dict = {}
+
+
+def _eye(d: int, like: Tensor) -> Tensor:
+    key = (d, like.dtype, like.device)
+    if key not in _EYES:
+        _EYES[key] = torch.eye(d, dtype=like.dtype, device=like.device)
+    return _EYES[key]
+
+
 class _EMState:
     """Parameters of B mixtures of at most K components, in data coordinates shifted by
     ``center``. ``valid`` (B, K) marks real (unpadded) components."""
 
-    def __init__(self, log_weights: Tensor, means: Tensor, covariances: Tensor, valid: Tensor):
+    def __init__(self, log_weights: Tensor, means: Tensor, covariances: Tensor, valid: Tensor,
+                 padded: bool | None = None):
         self.log_weights = log_weights  # (B, K)
         self.means = means  # (B, K, D)
         self.covariances = covariances  # (B, K, D, D)
         self.valid = valid  # (B, K)
+        self.padded = bool((~valid).any()) if padded is None else padded
         self.refresh()
 
     def refresh(self) -> None:
         b, k, d = self.means.shape
         cov = self.covariances.reshape(b * k, d, d)
         chol = _cholesky(cov)
-        eye = torch.eye(d, dtype=cov.dtype, device=cov.device)
-        inv_chol = torch.linalg.solve_triangular(chol, eye.expand(b * k, d, d), upper=False)
+        inv_chol = torch.linalg.solve_triangular(chol, _eye(d, cov).expand(b * k, d, d),
+                                                 upper=False)
         self.inv_chol = inv_chol  # (BK, D, D), L^-1
         self.precisions = inv_chol.mT @ inv_chol  # (BK, D, D)
         self.log_det_prec_chol = -chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)  # (BK,)
@@ -198,6 +210,7 @@ class _EMState:
         s.means = self.means[rows]
         s.covariances = self.covariances[rows]
         s.valid = self.valid[rows]
+        s.padded = self.padded
         s.inv_chol = self.inv_chol.view(b, k, d, d)[rows].reshape(-1, d, d)
         s.precisions = self.precisions.view(b, k, d, d)[rows].reshape(-1, d, d)
         s.log_det_prec_chol = self.log_det_prec_chol.view(b, k)[rows].reshape(-1)
@@ -253,8 +266,10 @@ def _log_prob_coefficients(state: _EMState, feats: _Features) -> tuple[Tensor, T
     sigma = state.covariances.reshape(b * k, d, d).diagonal(dim1=-2, dim2=-1).sqrt()
     reach = (mu.abs() + 5.0 * sigma).amax(-1)  # (BK,)
     bound = prec.abs().sum((-2, -1)) * reach.square()
-    risky = ((bound > 1e-9 / torch.finfo(mu.dtype).eps) & state.valid.reshape(-1)).nonzero()
-    return coef, risky[:, 0]
+    risky = bound > 1e-9 / torch.finfo(mu.dtype).eps
+    if state.padded:
+        risky &= state.valid.reshape(-1)
+    return coef, risky.nonzero()[:, 0]
 
 
 def _exact_log_prob(x: Tensor, state: _EMState, idx: Tensor) -> Tensor:
@@ -308,11 +323,13 @@ def _chunk_rows(n: int, width: int) -> int:
     """Rows per block so that an (rows, width) float64 block stays within ~2 MB (L2): the
     E-step's passes over the responsibilities then run from cache, 3-4x faster than
     streaming the whole (N, B*K) array from memory several times."""
+    if n * width * 8 <= 2 * _BLOCK_BYTES:  # small enough: one block, fewer small ops
+        return n
     return max(64, min(n, _BLOCK_BYTES // (8 * max(width, 1))))
 
 
 def _params_from_sums(feats: _Features, sums: Tensor, valid: Tensor, reg_covar: float,
-                      resp_columns) -> tuple[Tensor, Tensor, Tensor]:
+                      resp_columns, padded: bool | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """scikit-learn's ``_estimate_gaussian_parameters`` from the responsibility-weighted
     feature sums (F, B*K) = sum_n r_nk [1, x_n, x_n x_n'].
 
@@ -327,20 +344,25 @@ def _params_from_sums(feats: _Features, sums: Tensor, valid: Tensor, reg_covar: 
     sums = sums.T  # (BK, F)
     eps = torch.finfo(x.dtype).eps
     nk = sums[:, 0] + 10 * eps  # (BK,)  as scikit-learn
-    means = sums[:, 1:1 + d] / nk.unsqueeze(-1)  # (BK, D)
-    second = sums[:, 1 + d:][:, feats.unpack].view(b * k, d, d) / nk.view(-1, 1, 1)
+    inv_nk = nk.reciprocal().unsqueeze(-1)
+    means = sums[:, 1:1 + d] * inv_nk  # (BK, D)
+    second = (sums[:, 1 + d:][:, feats.unpack] * inv_nk).view(b * k, d, d)
     cov = second - means.unsqueeze(-1) * means.unsqueeze(-2)  # (BK, D, D)
+    # cancellation guard (a negative variance counts as risky too)
     var = cov.diagonal(dim1=-2, dim2=-1)
-    risky = ((means.square() * eps > 1e-10 * (var.clamp_min(0) + reg_covar)).any(-1)
-             & valid.reshape(-1))
+    risky = (means.square() > (var + reg_covar) * (1e-10 / eps)).any(-1)
     if bool(risky.any()):
         idx = risky.nonzero()[:, 0]
         weights = resp_columns(idx)  # (N, R)
         diff = x.unsqueeze(0) - means[idx].unsqueeze(1)  # (R, N, D)
         cov[idx] = ((diff * weights.T.unsqueeze(-1)).mT @ diff) / nk[idx].view(-1, 1, 1)
-    cov.diagonal(dim1=-2, dim2=-1).add_(reg_covar)
-    nk = nk.view(b, k).masked_fill(~valid, 0.0)
-    log_weights = (nk / nk.sum(-1, keepdim=True)).log().masked_fill(~valid, -math.inf)
+    var.add_(reg_covar)
+    nk = nk.view(b, k)
+    if bool((~valid).any()) if padded is None else padded:
+        nk = nk.masked_fill(~valid, 0.0)
+        log_weights = (nk / nk.sum(-1, keepdim=True)).log().masked_fill(~valid, -math.inf)
+    else:
+        log_weights = nk.log() - nk.sum(-1, keepdim=True).log()
     return log_weights, means.view(b, k, d), cov.view(b, k, d, d)
 
 
@@ -394,7 +416,8 @@ def _em_iteration(feats: _Features, state: _EMState, reg_covar: float,
         resp = (_exact_log_prob(x, state, idx) - log_norm[:, model]).exp()
         return resp if feats.weighted is feats.matrix else resp * feats.weighted[:, :1]
 
-    return (lb, *_params_from_sums(feats, sums, state.valid, reg_covar, resp_columns))
+    return (lb, *_params_from_sums(feats, sums, state.valid, reg_covar, resp_columns,
+                                   state.padded))
 
 
 def _weighted_mean_loglik(log_norm: Tensor, sample_weight: Tensor | None) -> Tensor:
@@ -418,7 +441,7 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     feats = _Features(x, sample_weight)
     width = b * state.means.shape[1]
     # blocks only grow in rows as converged models leave the batch: size for the worst case
-    work = torch.empty(min(n * width, max(_BLOCK_BYTES // 8, 64 * width)), dtype=x.dtype,
+    work = torch.empty(min(n * width, max(_BLOCK_BYTES // 4, 64 * width)), dtype=x.dtype,
                        device=x.device)
     out_lw = state.log_weights.clone()
     out_mu = state.means.clone()
@@ -433,7 +456,7 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     try:
         for it in range(1, max_iter + 1):
             lb, lw, mu, cov = _em_iteration(feats, state, reg_covar, sample_weight, work)
-            state = _EMState(lw, mu, cov, state.valid)
+            state = _EMState(lw, mu, cov, state.valid, state.padded)
             change = lb - prev
             prev = lb
             lb_cpu = lb.cpu()
