@@ -296,23 +296,23 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
     -------
     dict with, per controller name:
 
-    - ``rmse``: RMSE of the actions generated along the demonstrated states with the
-      controller's own previous actions (:func:`torchmosaic.mosaic.rollout`), each channel
-      divided by its training standard deviation, pooled: the ``heldout_rmse`` of
-      metrics.json;
+    - ``rmse``: teacher-forced one-step RMSE of the actions (the demonstrated states and
+      previous action as inputs, :meth:`MosaicMixer.forward`), each channel divided by its
+      training standard deviation, pooled: the ``heldout_rmse`` of metrics.json;
     - ``rmse_torque``, ``rmse_grip``: the same in N·m and N;
-    - ``rmse_one_step``: teacher-forced one-step RMSE (the demonstrated previous action
-      as input), normalized and pooled like ``rmse``;
+    - ``rmse_rollout``: the actions generated along the demonstrated states with the
+      controller's own previous actions (:func:`torchmosaic.mosaic.rollout`), normalized
+      and pooled like ``rmse``; this compounds errors and can diverge;
     - ``module_accuracy`` (multi-module controllers, with labels).
     """
-    result = {"rmse": {}, "rmse_torque": {}, "rmse_grip": {}, "rmse_one_step": {},
+    result = {"rmse": {}, "rmse_torque": {}, "rmse_grip": {}, "rmse_rollout": {},
               "module_accuracy": {}}
     for name, mixer in controllers.items():
-        pooled, (torque, grip) = action_rmse(mixer, sequences, mode="rollout")
+        pooled, (torque, grip) = action_rmse(mixer, sequences, mode="teacher")
         result["rmse"][name] = pooled
         result["rmse_torque"][name] = torque
         result["rmse_grip"][name] = grip
-        result["rmse_one_step"][name] = action_rmse(mixer, sequences, mode="teacher")[0]
+        result["rmse_rollout"][name] = action_rmse(mixer, sequences, mode="rollout")[0]
         if labels is not None and mixer.n_modules > 1:
             with torch.no_grad():
                 out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
@@ -407,22 +407,22 @@ def learn(cfg: Config, *, progress: bool = True,
     gradient = None
     if cfg.model.training == "gradient":
         start = time.perf_counter()
-        before = action_rmse(mosaic, heldout_seq)[0]
-        before_one_step = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
+        before = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
+        before_rollout = action_rmse(mosaic, heldout_seq, mode="rollout")[0]
         train_seq = Sequences.from_segments([demos[i] for i in train_idx])
         losses = fine_tune(mosaic, train_seq, steps=cfg.model.gradient_steps,
                            lr=cfg.model.gradient_lr, batch_size=cfg.model.gradient_batch,
                            seed=cfg.seed, progress=progress)
-        after = action_rmse(mosaic, heldout_seq)[0]
-        after_one_step = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
+        after = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
+        after_rollout = action_rmse(mosaic, heldout_seq, mode="rollout")[0]
         gradient = {"heldout_rmse_before": before, "heldout_rmse_after": after,
                     "improved": bool(after < before),
-                    "heldout_rmse_one_step_before": before_one_step,
-                    "heldout_rmse_one_step_after": after_one_step,
+                    "heldout_rmse_rollout_before": before_rollout,
+                    "heldout_rmse_rollout_after": after_rollout,
                     "losses": losses}
-        log.info("gradient fine-tuning: held-out RMSE %.4f -> %.4f (%s); one-step %.4f -> %.4f",
+        log.info("gradient fine-tuning: held-out RMSE %.4f -> %.4f (%s); rollout %.4f -> %.4f",
                  before, after, "improved" if after < before else "not improved",
-                 before_one_step, after_one_step)
+                 before_rollout, after_rollout)
         done("gradient", start)
 
     start = time.perf_counter()

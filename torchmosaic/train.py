@@ -85,7 +85,7 @@ def metrics_from_result(result: LearningResult) -> dict:
         "heldout_rmse": dict(result.heldout["rmse"]),
         "stage_seconds": dict(result.stage_seconds),
         "robot": None,
-        "heldout_rmse_one_step": result.heldout["rmse_one_step"],
+        "heldout_rmse_rollout": result.heldout["rmse_rollout"],
         "heldout_rmse_torque": result.heldout["rmse_torque"],
         "heldout_rmse_grip": result.heldout["rmse_grip"],
         "heldout_module_accuracy": result.heldout["module_accuracy"],
