@@ -28,14 +28,21 @@
 #ifndef EXP_FLOOR_D
 #define EXP_FLOOR_D -60.0
 #endif
-// Lanes per group: forward passes are latency-bound along a row (cell j needs cell j-1),
-// so they run several independent 512-bit registers per cell (32 pairs); the backward pass
-// streams its probability tables from memory and uses one register (8 / 16 pairs).
+// Lanes per group, tuned on this project's 2-core AVX-512 machine: forward passes are
+// latency-bound along a row (cell j needs cell j-1), so they run several independent
+// 512-bit registers per cell (32 pairs; 16 was 2-5x slower, 64 2x slower). The backward
+// was fastest with one register (8 / 16 pairs); 16 and 32 lanes were measured slower.
 #ifndef FWD_LANES_D
 #define FWD_LANES_D 32
 #endif
 #ifndef FWD_LANES_F
 #define FWD_LANES_F 32
+#endif
+#ifndef LEN_LANES_D
+#define LEN_LANES_D 32
+#endif
+#ifndef LEN_LANES_F
+#define LEN_LANES_F 32
 #endif
 #ifndef BWD_LANES_D
 #define BWD_LANES_D 8
@@ -53,12 +60,14 @@ template <typename S> struct Lanes;
 // scalar code for lanes whose argument underflows).
 template <> struct Lanes<double> {
   static constexpr int fwd = FWD_LANES_D;
+  static constexpr int len = LEN_LANES_D;
   static constexpr int bwd = BWD_LANES_D;
   static constexpr double big = 1e300;
   static constexpr double exp_floor = EXP_FLOOR_D;
 };
 template <> struct Lanes<float> {
   static constexpr int fwd = FWD_LANES_F;
+  static constexpr int len = LEN_LANES_F;
   static constexpr int bwd = BWD_LANES_F;
   static constexpr float big = 1e30f;
   static constexpr float exp_floor = -30.0f;
@@ -499,12 +508,27 @@ void check_inputs(const torch::Tensor& X, const torch::Tensor& Y, const torch::T
     default: { constexpr int NAME = 0; __VA_ARGS__; break; } \
   }
 
+template <typename S, int L, bool LEN>
+void soft_forward_lanes(const std::vector<Pair>& pairs, const S* Xp, const S* Yp, int64_t N,
+                        int64_t M, int64_t D, double gamma, int64_t band, S* vp, S* lp) {
+  const int64_t P = (int64_t)pairs.size();
+  for_groups<S, L>(pairs, [&](int64_t start) {
+    Group<S, L> g;
+    pack<S, L>(g, pairs, start, P, Xp, Yp, N, M, D, band);
+    S v[L], ln[L];
+    DISPATCH_D(D, DC, soft_group<S, L, DC, LEN>(g, (S)gamma, D, v, ln));
+    for (int l = 0; l < g.count; ++l) {
+      vp[g.pid[l]] = v[l];
+      if (LEN) lp[g.pid[l]] = ln[l];
+    }
+  });
+}
+
 template <typename S>
 std::vector<torch::Tensor> soft_forward_impl(torch::Tensor X, torch::Tensor Y, torch::Tensor xl,
                                              torch::Tensor yl, torch::Tensor ix,
                                              torch::Tensor iy, double gamma, int64_t band,
                                              bool want_len) {
-  constexpr int L = Lanes<S>::fwd;
   const auto pairs = make_pairs(xl, yl, ix, iy);
   const int64_t P = (int64_t)pairs.size(), N = X.size(1), M = Y.size(1), D = X.size(2);
   auto values = torch::zeros({P}, X.options());
@@ -513,19 +537,10 @@ std::vector<torch::Tensor> soft_forward_impl(torch::Tensor X, torch::Tensor Y, t
   S* lp = want_len ? lengths.data_ptr<S>() : nullptr;
   const S* Xp = X.data_ptr<S>();
   const S* Yp = Y.data_ptr<S>();
-  for_groups<S, L>(pairs, [&](int64_t start) {
-    Group<S, L> g;
-    pack<S, L>(g, pairs, start, P, Xp, Yp, N, M, D, band);
-    S v[L], ln[L];
-    DISPATCH_D(D, DC, {
-      if (want_len) soft_group<S, L, DC, true>(g, (S)gamma, D, v, ln);
-      else soft_group<S, L, DC, false>(g, (S)gamma, D, v, ln);
-    });
-    for (int l = 0; l < g.count; ++l) {
-      vp[g.pid[l]] = v[l];
-      if (want_len) lp[g.pid[l]] = ln[l];
-    }
-  });
+  if (want_len)  // more live values per lane: fewer lanes keep them in registers
+    soft_forward_lanes<S, Lanes<S>::len, true>(pairs, Xp, Yp, N, M, D, gamma, band, vp, lp);
+  else
+    soft_forward_lanes<S, Lanes<S>::fwd, false>(pairs, Xp, Yp, N, M, D, gamma, band, vp, lp);
   return {values, lengths};
 }
 
