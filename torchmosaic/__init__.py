@@ -1,3 +1,45 @@
-"""torchmosaic: learn a modular (MOSAIC) manipulation strategy from human demonstrations."""
+"""torchmosaic: learn a modular (MOSAIC) manipulation strategy from human demonstrations.
+
+The pipeline, one layer per module (lower layers never import higher ones)::
+
+    torchmosaic.data        raw sensor streams -> 100 Hz turning segments (DemoSet)
+    torchmosaic.dtw         soft-DTW, DTW, pairwise distance matrices, barycenters
+    torchmosaic.cluster     Algorithm 1 (threshold agglomerative clustering)
+    torchmosaic.gmm         GaussianMixture (EM or gradient), GMR, BIC selection
+    torchmosaic.mosaic      forward/inverse module pairs and the MOSAIC mixer
+    torchmosaic.robot       the KUKA iiwa bottle-cap loop in MuJoCo (imported on demand)
+
+Entry points: ``python -m torchmosaic.train``, ``python -m torchmosaic.evaluate``,
+``python -m torchmosaic.play`` and ``python -m torchmosaic.data.synthesize``.
+"""
 
 __version__ = "0.1.0"
+
+from torchmosaic.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
+from torchmosaic.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_controllers,
+    save_checkpoint,
+)
+from torchmosaic.cluster import (
+    Clustering,
+    adjusted_rand_index,
+    agglomerative,
+    threshold_from_groups,
+)
+from torchmosaic.data import DemoSet, RecordingError, Segment, preprocess, read_dataset, synthesize
+from torchmosaic.dtw import barycenter, dtw, pairwise, soft_dtw, soft_dtw_divergence
+from torchmosaic.gmm import GaussianMixture, GaussianMixtureRegression, select_n_components
+from torchmosaic.mosaic import ForwardModel, InternalModel, InverseModel, MosaicMixer
+
+__all__ = [
+    "__version__",
+    "Bottle", "Cap", "CAPS", "CapFriction", "load_bottle",
+    "DemoSet", "Segment", "RecordingError", "synthesize", "preprocess", "read_dataset",
+    "soft_dtw", "soft_dtw_divergence", "dtw", "pairwise", "barycenter",
+    "Clustering", "agglomerative", "threshold_from_groups", "adjusted_rand_index",
+    "GaussianMixture", "GaussianMixtureRegression", "select_n_components",
+    "ForwardModel", "InverseModel", "InternalModel", "MosaicMixer",
+    "CheckpointError", "save_checkpoint", "load_checkpoint", "load_controllers",
+]
