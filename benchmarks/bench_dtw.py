@@ -13,6 +13,7 @@ Peak memory is the increase of the process's peak RSS (VmHWM, reset through
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import time
 import warnings
@@ -20,7 +21,9 @@ import warnings
 import numpy as np
 import torch
 
-from torchmosaic import dtw as tdtw
+# the package exports a function named dtw, which shadows the submodule attribute
+tdtw = importlib.import_module("torchmosaic.dtw")
+
 
 
 def _rss_kib(field: str) -> int:

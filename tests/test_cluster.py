@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import importlib
+
 import numpy as np
 import pytest
 import torch
 from scipy.cluster.hierarchy import dendrogram, is_valid_linkage
 
-from torchmosaic import dtw as tdtw
 from torchmosaic.cluster import adjusted_rand_index, agglomerative, threshold_from_groups
+
+# the package exports a function named dtw, which shadows the submodule attribute
+tdtw = importlib.import_module("torchmosaic.dtw")
 
 
 def _warped_copies(n_prototypes=5, copies=6, seed=0):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import math
 import warnings
 
@@ -9,7 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from torchmosaic import dtw as tdtw
+# the package exports a function named dtw, which shadows the submodule attribute
+tdtw = importlib.import_module("torchmosaic.dtw")
+
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore")

@@ -378,6 +378,67 @@ __attribute__((always_inline)) inline void grad_cell(
   }
 }
 
+// Forward rows r0+1..r1 of one group from row r0 (in rows[r0 % 3]), two rows at a time in a
+// skewed wavefront: cell (i+1, j-1) does not depend on cell (i, j), so the two dependency
+// chains along j overlap (the recursion is latency-bound). With PROB the softmin
+// probabilities of row i go to pdt/put row (i - r0 - 1). on_row(i, row) sees each finished
+// row; the three row buffers rotate (row i lives in rows[i % 3]).
+template <typename S, int L, int DC, bool PROB, typename F>
+void sweep_rows(const Group<S, L>& g, S gamma, int64_t D, int64_t r0, int64_t r1,
+                S* const rows[3], S* pdt, S* put, F&& on_row) {
+  constexpr S BIG = Lanes<S>::big;
+  const int64_t W = g.mmax + 2;
+  const int64_t rowsz = W * L;
+  const S inv_g = (S)1 / gamma;
+  alignas(64) S c1[L];
+  alignas(64) S c2[L];
+  auto cell = [&](int64_t i, int64_t j, const S* prev, const S* cur_left, S* out, S* cost) {
+    lane_cost<S, L, DC>(cost, g.xp.data() + (i - 1) * D * L, g.yp.data() + (j - 1) * D * L, D);
+    if (PROB) {
+      S* pdi = pdt + (i - r0 - 1) * rowsz;
+      S* pui = put + (i - r0 - 1) * rowsz;
+      soft_cell_prob<S, L>(prev + (j - 1) * L, prev + j * L, cur_left, cost, g.lo, g.hi,
+                           (S)(j - i), gamma, inv_g, out, pdi + j * L, pui + j * L);
+    } else {
+      soft_cell<S, L>(prev + (j - 1) * L, prev + j * L, cur_left, cost, g.lo, g.hi,
+                      (S)(j - i), gamma, inv_g, out);
+    }
+  };
+  auto finish = [&](int64_t i) {
+    S* row = rows[i % 3];
+    for (int l = 0; l < L; ++l) row[(W - 1) * L + l] = BIG;
+    if (PROB) {
+      S* pdi = pdt + (i - r0 - 1) * rowsz;
+      S* pui = put + (i - r0 - 1) * rowsz;
+      for (int l = 0; l < L; ++l) { pdi[(W - 1) * L + l] = 0; pui[(W - 1) * L + l] = 0; }
+    }
+    on_row(i, row);
+  };
+  const int64_t m = g.mmax;
+  int64_t i = r0 + 1;
+  for (; i + 1 <= r1; i += 2) {
+    const S* A = rows[(i - 1) % 3];
+    S* B = rows[i % 3];
+    S* C = rows[(i + 1) % 3];
+    for (int l = 0; l < L; ++l) { B[l] = BIG; C[l] = BIG; }
+    cell(i, 1, A, B, B + L, c1);
+    for (int64_t j = 2; j <= m; ++j) {
+      cell(i, j, A, B + (j - 1) * L, B + j * L, c1);
+      cell(i + 1, j - 1, B, C + (j - 2) * L, C + (j - 1) * L, c2);
+    }
+    cell(i + 1, m, B, C + (m - 1) * L, C + m * L, c2);
+    finish(i);
+    finish(i + 1);
+  }
+  if (i == r1) {
+    const S* A = rows[(i - 1) % 3];
+    S* B = rows[i % 3];
+    for (int l = 0; l < L; ++l) B[l] = BIG;
+    for (int64_t j = 1; j <= m; ++j) cell(i, j, A, B + (j - 1) * L, B + j * L, c1);
+    finish(i);
+  }
+}
+
 // Backward for one group (Cuturi & Blondel 2017, Algorithm 2, in probability form).
 // Pass 1 runs the forward recursion and keeps every K-th row of R (checkpoints). Pass 2 walks
 // the blocks of K rows from the bottom up: it recomputes the block's rows from its checkpoint,
@@ -395,32 +456,22 @@ void soft_backward_group(const Group<S, L>& g, S gamma, int64_t D, const S* gout
   const int64_t nblocks = (g.nmax + K - 1) / K;
   thread_local std::vector<S> ckpt, rows, pdt, put, pd_below, pu_below, e_next, e_cur;
   ckpt.resize((size_t)nblocks * rowsz);
-  rows.resize((size_t)2 * rowsz);
   pdt.resize((size_t)K * rowsz);
   put.resize((size_t)K * rowsz);
-  const S inv_g = (S)1 / gamma;
-  alignas(64) S cost[L];
 
   // pass 1: forward, checkpointing rows 0, K, 2K, ...
-  S* R0 = rows.data();
-  S* R1 = rows.data() + rowsz;
+  rows.resize((size_t)3 * rowsz);
+  S* const rbuf[3] = {rows.data(), rows.data() + rowsz, rows.data() + 2 * rowsz};
+  S* R0 = rbuf[0];
   for (int l = 0; l < L; ++l) R0[l] = 0;
   for (int64_t j = 1; j < W; ++j)
     for (int l = 0; l < L; ++l) R0[j * L + l] = BIG;
   std::copy(R0, R0 + rowsz, ckpt.begin());
-  for (int64_t i = 1; i <= g.nmax; ++i) {
-    S* prev = (i & 1) ? R0 : R1;
-    S* cur = (i & 1) ? R1 : R0;
-    for (int l = 0; l < L; ++l) cur[l] = BIG;
-    const S* xi = g.xp.data() + (i - 1) * D * L;
-    for (int64_t j = 1; j <= g.mmax; ++j) {
-      lane_cost<S, L, DC>(cost, xi, g.yp.data() + (j - 1) * D * L, D);
-      soft_cell<S, L>(prev + (j - 1) * L, prev + j * L, cur + (j - 1) * L, cost, g.lo, g.hi,
-                      (S)(j - i), gamma, inv_g, cur + j * L);
-    }
-    for (int l = 0; l < L; ++l) cur[(W - 1) * L + l] = BIG;
-    if (i % K == 0 && i / K < nblocks) std::copy(cur, cur + rowsz, ckpt.begin() + (i / K) * rowsz);
-  }
+  sweep_rows<S, L, DC, false>(g, gamma, D, 0, g.nmax, rbuf, nullptr, nullptr,
+                              [&](int64_t i, const S* row) {
+                                if (i % K == 0 && i / K < nblocks)
+                                  std::copy(row, row + rowsz, ckpt.begin() + (i / K) * rowsz);
+                              });
 
   // pass 2: blocks from the bottom up
   pd_below.assign((size_t)rowsz, (S)0);  // probabilities of the row below the block
@@ -433,22 +484,9 @@ void soft_backward_group(const Group<S, L>& g, S gamma, int64_t D, const S* gout
   for (int l = 0; l < L; ++l) go[l] = l < g.count ? (S)2 * gout[l] : (S)0;
   for (int64_t b = nblocks - 1; b >= 0; --b) {
     const int64_t r0 = b * K, r1 = std::min(g.nmax, r0 + K);
-    std::copy(ckpt.begin() + b * rowsz, ckpt.begin() + (b + 1) * rowsz, R0);
-    for (int64_t i = r0 + 1; i <= r1; ++i) {
-      S* prev = ((i - r0) & 1) ? R0 : R1;
-      S* cur = ((i - r0) & 1) ? R1 : R0;
-      for (int l = 0; l < L; ++l) cur[l] = BIG;
-      const S* xi = g.xp.data() + (i - 1) * D * L;
-      S* pdi = pdt.data() + (i - r0 - 1) * rowsz;
-      S* pui = put.data() + (i - r0 - 1) * rowsz;
-      for (int64_t j = 1; j <= g.mmax; ++j) {
-        lane_cost<S, L, DC>(cost, xi, g.yp.data() + (j - 1) * D * L, D);
-        soft_cell_prob<S, L>(prev + (j - 1) * L, prev + j * L, cur + (j - 1) * L, cost, g.lo,
-                             g.hi, (S)(j - i), gamma, inv_g, cur + j * L, pdi + j * L,
-                             pui + j * L);
-      }
-      for (int l = 0; l < L; ++l) { pdi[(W - 1) * L + l] = 0; pui[(W - 1) * L + l] = 0; }
-    }
+    std::copy(ckpt.begin() + b * rowsz, ckpt.begin() + (b + 1) * rowsz, rbuf[r0 % 3]);
+    sweep_rows<S, L, DC, true>(g, gamma, D, r0, r1, rbuf, pdt.data(), put.data(),
+                               [](int64_t, const S*) {});
     for (int64_t i = r1; i > r0; --i) {
       const S* xi = g.xp.data() + (i - 1) * D * L;
       S* gxi = gxp.data() + (i - 1) * D * L;
