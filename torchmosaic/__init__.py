@@ -11,6 +11,9 @@ The pipeline, one layer per module (lower layers never import higher ones)::
 
 Entry points: ``python -m torchmosaic.train``, ``python -m torchmosaic.evaluate``,
 ``python -m torchmosaic.play`` and ``python -m torchmosaic.data.synthesize``.
+
+Exact DTW is ``torchmosaic.dtw.dtw``; it is not re-exported here, so that the name
+``torchmosaic.dtw`` stays the module.
 """
 
 __version__ = "0.1.0"
@@ -29,7 +32,7 @@ from torchmosaic.cluster import (
     threshold_from_groups,
 )
 from torchmosaic.data import DemoSet, RecordingError, Segment, preprocess, read_dataset, synthesize
-from torchmosaic.dtw import barycenter, dtw, pairwise, soft_dtw, soft_dtw_divergence
+from torchmosaic.dtw import barycenter, pairwise, soft_dtw, soft_dtw_divergence
 from torchmosaic.gmm import GaussianMixture, GaussianMixtureRegression, select_n_components
 from torchmosaic.mosaic import ForwardModel, InternalModel, InverseModel, MosaicMixer
 
@@ -37,7 +40,7 @@ __all__ = [
     "__version__",
     "Bottle", "Cap", "CAPS", "CapFriction", "load_bottle",
     "DemoSet", "Segment", "RecordingError", "synthesize", "preprocess", "read_dataset",
-    "soft_dtw", "soft_dtw_divergence", "dtw", "pairwise", "barycenter",
+    "soft_dtw", "soft_dtw_divergence", "pairwise", "barycenter",
     "Clustering", "agglomerative", "threshold_from_groups", "adjusted_rand_index",
     "GaussianMixture", "GaussianMixtureRegression", "select_n_components",
     "ForwardModel", "InverseModel", "InternalModel", "MosaicMixer",
