@@ -263,6 +263,47 @@ def _soft_backward_torch(r: Tensor, cost: Tensor, xl: Tensor, yl: Tensor, gamma:
     return e[:, 1:n + 1, 1:m + 1]
 
 
+def _soft_backward_tangent_torch(r: Tensor, plen: Tensor, cost: Tensor, xl: Tensor, yl: Tensor,
+                                 gamma: float) -> tuple[Tensor, Tensor]:
+    """Expected alignment ``E`` and its forward-mode derivative ``Edot``, both (B, T1, T2).
+
+    ``Edot`` is the derivative of ``E`` along the all-ones cost perturbation ``V`` (1 on the
+    valid cells, inside the lengths and the band), i.e. the Hessian-vector product
+    ``H V`` of soft-DTW with ``H = d^2 sdtw / dC^2``. Since ``H`` is symmetric, ``H V`` is
+    also the gradient of the soft path length ``L = sum_ij E[i, j] V[i, j]`` with respect to
+    the cost matrix. It is the dual-number version of Algorithm 2 of Cuturi & Blondel:
+    with the weight ``w = exp((R[succ] - cost[succ] - R[i, j]) / gamma)`` (a softmin
+    probability) and the forward tangents ``Rdot = plen`` (from :func:`_soft_forward_torch`),
+    ``wdot = w (Rdot[succ] - V[succ] - Rdot[i, j]) / gamma`` and
+    ``Edot[i, j] = sum_succ Edot[succ] w + E[succ] wdot``. Cells outside the lengths or the
+    band get 0 in both, so padding never receives a gradient.
+    """
+    n, m = cost.shape[1] - 2, cost.shape[2] - 2
+    floor = _exp_floor(cost.dtype)
+    inside, end = _valid_frame(cost, xl, yl)
+    soft_min = r - cost  # min_gamma of each cell's predecessors
+    soft_min_dot = plen - 1.0  # its tangent (plen adds 1 on every cell; only valid ones matter)
+    e = torch.zeros_like(cost)
+    ed = torch.zeros_like(cost)
+    for k in range(n + m, 1, -1):
+        i0, i1 = max(1, k - m), min(n, k - 1)
+        L = i1 - i0 + 1
+        here = _diag(r, k, i0, L)
+        here_dot = _diag(plen, k, i0, L)
+        acc = torch.zeros_like(here)
+        acc_dot = torch.zeros_like(here)
+        for kk, ii in ((k + 1, i0 + 1), (k + 1, i0), (k + 2, i0 + 1)):
+            w = torch.exp(((_diag(soft_min, kk, ii, L) - here) / gamma).clamp(floor, 0.0))
+            w_dot = w * ((_diag(soft_min_dot, kk, ii, L) - here_dot) / gamma)
+            e_succ = _diag(e, kk, ii, L)
+            acc = acc + e_succ * w
+            acc_dot = acc_dot + _diag(ed, kk, ii, L) * w + e_succ * w_dot
+        mask = _diag(inside, k, i0, L)
+        _diag(e, k, i0, L).copy_(acc * mask + _diag(end, k, i0, L))
+        _diag(ed, k, i0, L).copy_(acc_dot * mask)
+    return e[:, 1:n + 1, 1:m + 1], ed[:, 1:n + 1, 1:m + 1]
+
+
 def _cost_grad(g: Tensor, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     """Gradients of ``sum_ij g[b, i, j] ||x_i - y_j||^2`` in x (B, T1, D) and y (B, T2, D)."""
     gx = 2.0 * (g.sum(2)[..., None] * x - torch.bmm(g, y))
@@ -386,11 +427,84 @@ class _SoftDTWFunction(torch.autograd.Function):
         return gx, gy, None, None, None, None, None
 
 
+class _SoftDTWLengthFunction(torch.autograd.Function):
+    """Soft-DTW values and soft path lengths, (B,) and (B,), both differentiable.
+
+    Pure torch (any device). The backward combines ``grad_value * E + grad_length * Edot``
+    (:func:`_soft_backward_tangent_torch`) and chains it to x and y through the squared
+    Euclidean cost. With ``recompute`` the DP tables are not kept between forward and
+    backward but recomputed in the backward (bounded memory for many chunks, e.g. in
+    :func:`pairwise`). Private: use ``soft_dtw(..., normalize="path")``.
+    """
+
+    @staticmethod
+    def forward(ctx, x, y, xl, yl, gamma, band, recompute):
+        cost = _padded_cost(x, y, xl, yl, band)
+        r, plen = _soft_forward_torch(cost, gamma, band is not None, True)
+        values, lengths = _end_values(r, xl, yl), _end_values(plen, xl, yl)
+        if recompute:
+            ctx.save_for_backward(x, y, xl, yl)
+        else:
+            ctx.save_for_backward(x, y, xl, yl, r, plen, cost)
+        ctx.gamma, ctx.band, ctx.recompute = gamma, band, recompute
+        return values, lengths
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_values, grad_lengths):
+        if ctx.recompute:
+            x, y, xl, yl = ctx.saved_tensors
+            cost = _padded_cost(x, y, xl, yl, ctx.band)
+            r, plen = _soft_forward_torch(cost, ctx.gamma, ctx.band is not None, True)
+        else:
+            x, y, xl, yl, r, plen, cost = ctx.saved_tensors
+        # grads are materialised (zeros for an unused output); skip Edot when L is unused
+        if not bool((grad_lengths != 0).any()):
+            g = _soft_backward_torch(r, cost, xl, yl, ctx.gamma) * grad_values[:, None, None]
+        else:
+            e, ed = _soft_backward_tangent_torch(r, plen, cost, xl, yl, ctx.gamma)
+            g = e * grad_values[:, None, None] + ed * grad_lengths[:, None, None]
+        gx, gy = _cost_grad(g, x, y)
+        gx = gx if ctx.needs_input_grad[0] else None
+        gy = gy if ctx.needs_input_grad[1] else None
+        return gx, gy, None, None, None, None, None
+
+
+def _wants_grad(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _value_and_length(x: Tensor, y: Tensor, xl: Tensor, yl: Tensor, gamma: float,
+                      band: int | None, backend: str) -> tuple[Tensor, Tensor]:
+    """Soft-DTW values and soft path lengths of checked inputs, (B,) each.
+
+    Differentiable (pure torch, :class:`_SoftDTWLengthFunction`) when x or y requires grad;
+    otherwise computed without a graph, by the C++ kernel where ``backend`` allows it.
+    """
+    if _wants_grad(x, y):
+        return _SoftDTWLengthFunction.apply(x, y, xl, yl, gamma, band, False)
+    with torch.no_grad():
+        if _use_cpp(backend, x):
+            idx = torch.arange(x.shape[0], dtype=torch.long)
+            return _extension().soft_forward(x.contiguous(), y.contiguous(), xl.cpu(), yl.cpu(),
+                                             idx, idx, gamma, _band_arg(band), True)
+        cost = _padded_cost(x, y, xl, yl, band)
+        r, plen = _soft_forward_torch(cost, gamma, band is not None, True)
+        return _end_values(r, xl, yl), _end_values(plen, xl, yl)
+
+
+def _check_normalize(normalize) -> str | None:
+    if normalize not in _NORMALIZE:
+        raise ValueError(f"normalize must be 'path' or None, got {normalize!r}")
+    return "path" if normalize == "path" else None
+
+
 # --------------------------------------------------------------------------- public API
 
 
 def soft_dtw(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_lengths=None,
-             band: int | None = None, backend: str = "auto") -> Tensor:
+             band: int | None = None, backend: str = "auto",
+             normalize: str | None = None) -> Tensor:
     """Soft-DTW between the pairs of a batch (Cuturi & Blondel, 2017).
 
     ``sdtw(x, y) = min_gamma over alignment paths A of <A, C(x, y)>`` with the squared
@@ -411,6 +525,16 @@ def soft_dtw(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_lengths=No
         Sakoe-Chiba radius, with tslearn's convention for unequal lengths n, m: cell (i, j)
         is allowed when ``min(0, m - n) - band <= j - i <= max(0, m - n) + band``.
     backend : {"auto", "torch", "cpp"}
+    normalize : {None, "path"}
+        ``"path"``: return ``sdtw(x, y) / L(x, y)`` with the soft path length
+        ``L = sum_ij E[i, j]`` (:func:`soft_path_length`), the paper's "average distance
+        between corresponding points" (sec. 3.2.2). It is differentiable, exactly: the
+        gradient of ``L`` is the Hessian-vector product ``H 1``, obtained by forward-mode
+        differentiation of the forward and backward recursions, so that
+        ``d(S / L) = E / L - (S / L^2) H 1`` (no finite differences). That gradient is
+        computed by the pure-torch code: when x or y requires grad, ``normalize="path"``
+        runs on the torch path whatever ``backend`` says (the C++ kernel has no such
+        backward); without grad the kernel is used as usual.
 
     Returns
     -------
@@ -419,11 +543,15 @@ def soft_dtw(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_lengths=No
     gamma = _check_gamma(gamma)
     band = _check_band(band)
     backend = _check_backend(backend)
+    normalize = _check_normalize(normalize)
     xl, yl = _prepare(x, y, x_lengths, y_lengths)
     x = _check_series(x, xl, "x")
     y = _check_series(y, yl, "y")
     if x.shape[0] == 0:
         return x.new_zeros((0,))
+    if normalize == "path":
+        values, lengths = _value_and_length(x, y, xl, yl, gamma, band, backend)
+        return values / lengths
     use_cpp = _use_cpp(backend, x)
     return _SoftDTWFunction.apply(x, y, xl.cpu() if use_cpp else xl,
                                   yl.cpu() if use_cpp else yl, gamma, band, use_cpp)
@@ -435,7 +563,8 @@ def _rounding_tol(values: Sequence[Tensor], steps: int, dtype) -> Tensor:
 
 
 def soft_dtw_divergence(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_lengths=None,
-                        band: int | None = None, backend: str = "auto") -> Tensor:
+                        band: int | None = None, backend: str = "auto",
+                        normalize: str | None = None) -> Tensor:
     """Soft-DTW divergence ``sdtw(x, y) - (sdtw(x, x) + sdtw(y, y)) / 2`` (Blondel et al. 2021).
 
     Equals tslearn's ``soft_dtw_normalized`` for equal lengths; 0 for ``x == y`` and
@@ -444,21 +573,36 @@ def soft_dtw_divergence(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y
     |sdtw(x, x)| + |sdtw(y, y)|)``, are set to exactly 0 (gradient 0 there); larger negative
     values would be returned unchanged (they are not expected).
 
+    With ``normalize="path"`` the divergence is divided by the soft path length of the
+    cross alignment (x, y) only, ``D(x, y) / L(x, y)`` (as in :func:`pairwise`), and stays
+    differentiable (see ``normalize`` in :func:`soft_dtw`; the gradient runs on the torch
+    path).
+
     Parameters and returns as :func:`soft_dtw`: x (B, T1, D), y (B, T2, D) -> (B,).
     """
     kw = dict(gamma=gamma, band=band, backend=backend)
+    normalize = _check_normalize(normalize)
     xl, yl = _prepare(x, y, x_lengths, y_lengths)
-    xy = soft_dtw(x, y, x_lengths=xl, y_lengths=yl, **kw)
+    if normalize == "path":
+        g, b = _check_gamma(gamma), _check_band(band)
+        xc, yc = _check_series(x, xl, "x"), _check_series(y, yl, "y")
+        if x.shape[0] == 0:
+            return x.new_zeros((0,))
+        xy, length = _value_and_length(xc, yc, xl, yl, g, b, _check_backend(backend))
+    else:
+        xy = soft_dtw(x, y, x_lengths=xl, y_lengths=yl, **kw)
     xx = soft_dtw(x, x, x_lengths=xl, y_lengths=xl, **kw)
     yy = soft_dtw(y, y, x_lengths=yl, y_lengths=yl, **kw)
     div = xy - 0.5 * (xx + yy)
     tol = _rounding_tol((xy, xx, yy), x.shape[1] + y.shape[1], x.dtype)
-    return torch.where((div < 0) & (div >= -tol), torch.zeros_like(div), div)
+    div = torch.where((div < 0) & (div >= -tol), torch.zeros_like(div), div)
+    return div / length if normalize == "path" else div
 
 
 def soft_path_length(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_lengths=None,
                      band: int | None = None, backend: str = "auto") -> Tensor:
-    """Soft alignment path length ``sum_ij E[i, j]`` (E: expected alignment matrix), no grad.
+    """Soft alignment path length ``sum_ij E[i, j]`` (E: expected alignment matrix), no grad
+    (for a differentiable ``sdtw / L`` use ``soft_dtw(..., normalize="path")``).
 
     Computed by forward-mode differentiation of the recursion along an all-ones cost
     perturbation, so no backward pass is needed. Between ``max(T1, T2)`` and ``T1 + T2 - 1``.
@@ -648,15 +792,26 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
     Returns
     -------
     Tensor, shape (N, N)
-        Symmetric; zero diagonal for ``"divergence"`` and ``"dtw"``. The matrix carries no
-        gradient (use :func:`soft_dtw` / :func:`soft_dtw_divergence` for losses).
+        Symmetric; zero diagonal for ``"divergence"`` and ``"dtw"``.
+
+    Gradients
+    ---------
+    When grad mode is on and ``series`` requires grad, ``"soft"`` and ``"divergence"``
+    (raw or ``normalize="path"``, so also the default call) return a matrix that is
+    differentiable in the series, exactly: the soft path length's gradient is the
+    Hessian-vector product ``H 1`` of soft-DTW, from forward-mode differentiation of the
+    forward and backward recursions (see :func:`soft_dtw`). That route is the pure-torch
+    implementation, vectorised over chunks of pairs, whatever ``backend`` says (the C++
+    kernel has no backward for it); its DP tables are recomputed in the backward, so memory
+    stays bounded by ``chunk_size``. It is slower than the no-grad path, which is unchanged
+    (C++ kernel, no graph). ``"dtw"`` is never differentiable: its matrix carries no
+    gradient.
     """
     from torchmosaic.progress import bar
 
     if method not in _METHODS:
         raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
-    if normalize not in _NORMALIZE:
-        raise ValueError(f"normalize must be 'path' or None, got {normalize!r}")
+    normalize = _check_normalize(normalize)
     if method != "dtw":
         gamma = _check_gamma(gamma)
     band = _check_band(band)
@@ -664,6 +819,9 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
     if chunk_size is not None and (not isinstance(chunk_size, int) or chunk_size < 1):
         raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
     padded, ln = _stack_series(series, lengths)
+    if method != "dtw" and _wants_grad(padded):
+        return _pairwise_soft_grad(padded, ln, method, gamma, normalize, band, chunk_size,
+                                   progress)
     with torch.no_grad():
         padded = _check_series(padded.detach(), ln, "series")
         n = padded.shape[0]
@@ -718,18 +876,63 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
                     plen[a, b] = pl
                 pb.update(1)
             pb.close()
-        if method == "divergence":
-            diag = out.diagonal().clone()
-            div = out - 0.5 * (diag[:, None] + diag[None, :])
-            tol = _rounding_tol((out, diag[:, None], diag[None, :]), 2 * padded.shape[1],
-                                padded.dtype)
-            div = torch.where((div < 0) & (div >= -tol), torch.zeros_like(div), div)
-            out = torch.triu(div, diagonal=1)
-        out = torch.triu(out / plen) if normalize == "path" else torch.triu(out)
-        out = out + torch.triu(out, diagonal=1).transpose(0, 1)
-        if method != "soft":
-            out.fill_diagonal_(0.0)
-        return out
+        return _finish_pairwise(out, plen, method, normalize, padded.shape[1])
+
+
+def _finish_pairwise(out: Tensor, plen: Tensor, method: str, normalize, t: int) -> Tensor:
+    """Upper triangles (N, N) of raw values and path lengths -> the symmetric result matrix.
+
+    Works with and without autograd (only out-of-place ops up to the final diagonal fill).
+    """
+    if method == "divergence":
+        diag = out.diagonal().clone()
+        div = out - 0.5 * (diag[:, None] + diag[None, :])
+        tol = _rounding_tol((out, diag[:, None], diag[None, :]), 2 * t, out.dtype)
+        div = torch.where((div < 0) & (div >= -tol), torch.zeros_like(div), div)
+        out = torch.triu(div, diagonal=1)
+    out = torch.triu(out / plen) if normalize == "path" else torch.triu(out)
+    out = out + torch.triu(out, diagonal=1).transpose(0, 1)
+    if method != "soft":
+        out.fill_diagonal_(0.0)
+    return out
+
+
+def _pairwise_soft_grad(padded: Tensor, ln: Tensor, method: str, gamma: float, normalize,
+                        band: int | None, chunk_size: int | None, progress: bool) -> Tensor:
+    """Differentiable :func:`pairwise` for "soft"/"divergence": pure torch, chunked.
+
+    padded (N, T, D) requiring grad, ln (N,) -> (N, N) with a graph back to ``padded``. Each
+    chunk's DP tables are recomputed in the backward instead of being kept, so memory stays
+    bounded by the chunk size in both passes.
+    """
+    from torchmosaic.progress import bar
+
+    padded = _check_series(padded, ln, "series")  # differentiable; padding -> 0
+    n, t = padded.shape[0], padded.shape[1]
+    iu, ju = torch.triu_indices(n, n, offset=0, device=padded.device)
+    order = torch.argsort(ln[iu] * (ln.max() + 1) + ln[ju])
+    iu, ju = iu[order], ju[order]
+    if chunk_size is None:
+        per_pair = (t + 2) ** 2 * padded.element_size() * 8  # tables alive in the backward
+        chunk_size = max(1, (256 << 20) // per_pair)
+    starts = range(0, iu.numel(), chunk_size)
+    vals, lens = [], []
+    pb = bar(len(starts), enabled=progress, desc=f"pairwise {method} (grad)")
+    for s in starts:
+        a, b = iu[s:s + chunk_size], ju[s:s + chunk_size]
+        la, lb = ln[a], ln[b]
+        v, pl = _SoftDTWLengthFunction.apply(padded[a, : int(la.max())],
+                                             padded[b, : int(lb.max())], la, lb, gamma, band,
+                                             True)
+        vals.append(v)
+        lens.append(pl)
+        pb.update(1)
+    pb.close()
+    out = padded.new_zeros((n, n)).index_put((iu, ju), torch.cat(vals))
+    plen = padded.new_ones((n, n))
+    if normalize == "path":
+        plen = plen.index_put((iu, ju), torch.cat(lens))
+    return _finish_pairwise(out, plen, method, normalize, t)
 
 
 # --------------------------------------------------------------------------- barycenter
