@@ -432,3 +432,210 @@ def test_cuda_matches_cpu():
         results[device] = [t.detach().cpu() for t in (v, xd.grad, yd.grad, d, p)]
     for a, b in zip(results["cpu"], results["cuda"]):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+# ----------------------------------------------------------------- differentiable path normalization
+
+
+def _brute_normalized_torch(x, y, gamma):
+    """Soft-DTW S and soft path length L = sum_ij E_ij by enumerating every alignment path,
+    in differentiable torch ops: x (n, D), y (m, D) -> (S, L), scalars with a graph."""
+    n, m = x.shape[0], y.shape[0]
+    cost = ((x[:, None, :] - y[None, :, :]) ** 2).sum(-1)
+    paths = _paths(n, m)
+    totals = torch.stack([sum(cost[i, j] for i, j in p) for p in paths])
+    z = -totals / gamma
+    value = -gamma * torch.logsumexp(z, 0)
+    prob = torch.softmax(z, 0)
+    onpath = torch.zeros((len(paths), n, m), dtype=x.dtype)
+    for k, p in enumerate(paths):
+        for i, j in p:
+            onpath[k, i, j] = 1.0
+    e = (prob[:, None, None] * onpath).sum(0)  # E_ij = sum_paths p(path) [cell on path]
+    return value, e.sum()
+
+
+def _brute_divergence_normalized_torch(x, y, gamma):
+    sxy, lxy = _brute_normalized_torch(x, y, gamma)
+    sxx, _ = _brute_normalized_torch(x, x, gamma)
+    syy, _ = _brute_normalized_torch(y, y, gamma)
+    return (sxy - 0.5 * (sxx + syy)) / lxy
+
+
+_TINY = ((2, 3), (3, 3), (4, 3), (3, 5), (4, 4))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("gamma", [1e-2, 0.1, 1.0, 10.0])
+@pytest.mark.parametrize("kind", ["soft", "divergence"])
+def test_path_normalized_gradient_matches_brute_force(kind, gamma, backend):
+    rng = _rng(20)
+    xs = [rng.normal(size=(n, 2)) for n, _ in _TINY]
+    ys = [rng.normal(size=(m, 2)) for _, m in _TINY]
+    x, xl = _pad(xs)  # NaN padding: it must not leak
+    y, yl = _pad(ys)
+    x.requires_grad_(True)
+    y.requires_grad_(True)
+    fn = tdtw.soft_dtw if kind == "soft" else tdtw.soft_dtw_divergence
+    v = fn(x, y, gamma=gamma, x_lengths=xl, y_lengths=yl, normalize="path", backend=backend)
+    weights = torch.linspace(0.5, 2.0, len(_TINY), dtype=torch.float64)
+    (v * weights).sum().backward()
+    for b, (xa, ya) in enumerate(zip(xs, ys)):
+        xt = torch.tensor(xa, requires_grad=True)
+        yt = torch.tensor(ya, requires_grad=True)
+        if kind == "soft":
+            s, length = _brute_normalized_torch(xt, yt, gamma)
+            ref = s / length
+        else:
+            ref = _brute_divergence_normalized_torch(xt, yt, gamma)
+        gx, gy = torch.autograd.grad(ref * weights[b], (xt, yt))
+        assert v[b].item() == pytest.approx(ref.item(), rel=1e-9, abs=1e-12)
+        np.testing.assert_allclose(x.grad[b, : len(xa)].numpy(), gx.numpy(), rtol=1e-8, atol=1e-8)
+        np.testing.assert_allclose(y.grad[b, : len(ya)].numpy(), gy.numpy(), rtol=1e-8, atol=1e-8)
+        assert torch.all(x.grad[b, len(xa):] == 0) and torch.all(y.grad[b, len(ya):] == 0)
+
+
+@pytest.mark.parametrize("band", [None, 1])
+@pytest.mark.parametrize("gamma", [1e-2, 0.1, 1.0, 10.0])
+@pytest.mark.parametrize("kind", ["soft", "divergence"])
+def test_path_normalized_gradcheck_float64(kind, gamma, band):
+    gen = torch.Generator().manual_seed(21)
+    x = torch.randn(3, 6, 2, dtype=torch.float64, generator=gen).requires_grad_(True)
+    y = torch.randn(3, 5, 2, dtype=torch.float64, generator=gen).requires_grad_(True)
+    xl, yl = torch.tensor([6, 3, 4]), torch.tensor([4, 5, 2])
+    fn = tdtw.soft_dtw if kind == "soft" else tdtw.soft_dtw_divergence
+
+    def f(a, b):
+        return fn(a, b, gamma=gamma, x_lengths=xl, y_lengths=yl, band=band, normalize="path")
+
+    assert torch.autograd.gradcheck(f, (x, y), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_path_normalized_padding_does_not_leak():
+    rng = _rng(22)
+    xs = [rng.normal(size=(n, 3)) for n in (7, 4, 9)]
+    ys = [rng.normal(size=(m, 3)) for m in (5, 8, 3)]
+    results = []
+    for fill in (float("nan"), 1e6, -3.0):
+        x, xl = _pad(xs)
+        y, yl = _pad(ys)
+        for t, lens in ((x, xl), (y, yl)):
+            for b, n in enumerate(lens.tolist()):
+                t[b, n:] = fill
+        x.requires_grad_(True)
+        y.requires_grad_(True)
+        v = tdtw.soft_dtw_divergence(x, y, gamma=0.1, x_lengths=xl, y_lengths=yl,
+                                     normalize="path")
+        v.sum().backward()
+        for b in range(3):
+            assert torch.all(x.grad[b, int(xl[b]):] == 0)
+            assert torch.all(y.grad[b, int(yl[b]):] == 0)
+        results.append((v.detach(), x.grad.clone(), y.grad.clone()))
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            assert torch.equal(a, b)
+    # one pair at a time, unpadded, gives the same values and gradients
+    for b, (xa, ya) in enumerate(zip(xs, ys)):
+        xt = torch.tensor(xa)[None].requires_grad_(True)
+        yt = torch.tensor(ya)[None].requires_grad_(True)
+        v = tdtw.soft_dtw_divergence(xt, yt, gamma=0.1, normalize="path")
+        v.backward()
+        torch.testing.assert_close(v[0], results[0][0][b], rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(xt.grad[0], results[0][1][b, : len(xa)], rtol=1e-10,
+                                   atol=1e-12)
+        torch.testing.assert_close(yt.grad[0], results[0][2][b, : len(ya)], rtol=1e-10,
+                                   atol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("gamma", [1e-3, 1e3])
+def test_path_normalized_gradient_finite_for_extreme_gamma(gamma, dtype):
+    gen = torch.Generator().manual_seed(23)
+    for scale in (1e-2, 30.0):
+        x = (scale * torch.randn(2, 40, 3, generator=gen)).to(dtype).requires_grad_(True)
+        y = (scale * torch.randn(2, 30, 3, generator=gen)).to(dtype).requires_grad_(True)
+        xl, yl = torch.tensor([40, 17]), torch.tensor([30, 25])
+        for fn in (tdtw.soft_dtw, tdtw.soft_dtw_divergence):
+            for band in (None, 4):
+                v = fn(x, y, gamma=gamma, x_lengths=xl, y_lengths=yl, band=band,
+                       normalize="path")
+                gx, gy = torch.autograd.grad(v.sum(), (x, y))
+                for t in (v, gx, gy):
+                    assert bool(torch.isfinite(t).all())
+                assert torch.all(gx[1, 17:] == 0) and torch.all(gy[1, 25:] == 0)
+
+
+@pytest.mark.parametrize("method", ["divergence", "soft"])
+def test_pairwise_path_normalized_is_differentiable(method):
+    rng = _rng(24)
+    arrays = [rng.normal(size=(n, 2)) for n in (2, 4, 3, 4)]
+    series = [torch.tensor(a, requires_grad=True) for a in arrays]
+    weights = torch.tensor(rng.uniform(0.5, 1.5, size=(4, 4)))
+    kw = {} if method == "divergence" else dict(method="soft")  # default call for divergence
+    out = tdtw.pairwise(series, gamma=0.1, chunk_size=3, **kw)
+    assert out.requires_grad
+    (weights * out).sum().backward()
+    # brute-force matrix over all alignment paths, differentiated by autograd
+    ref_series = [torch.tensor(a, requires_grad=True) for a in arrays]
+    rows = []
+    for i in range(4):
+        row = []
+        for j in range(4):
+            if method == "soft":
+                s, length = _brute_normalized_torch(ref_series[i], ref_series[j], 0.1)
+                row.append(s / length)
+            elif i == j:
+                row.append(torch.zeros((), dtype=torch.float64))
+            else:
+                row.append(_brute_divergence_normalized_torch(ref_series[i], ref_series[j],
+                                                              0.1))
+        rows.append(torch.stack(row))
+    ref = torch.stack(rows)
+    (weights * ref).sum().backward()
+    np.testing.assert_allclose(out.detach().numpy(), ref.detach().numpy(), rtol=1e-9,
+                               atol=1e-12)
+    for s, r in zip(series, ref_series):
+        np.testing.assert_allclose(s.grad.numpy(), r.grad.numpy(), rtol=1e-8, atol=1e-8)
+    # the no-grad path (C++ kernel where built) gives the same matrix
+    with torch.no_grad():
+        plain = tdtw.pairwise([s.detach() for s in series], gamma=0.1, **kw)
+    np.testing.assert_allclose(plain.numpy(), out.detach().numpy(), rtol=1e-10, atol=1e-13)
+    # padded input: same gradients, none in the padding
+    padded, lengths = _pad(arrays)
+    padded.requires_grad_(True)
+    out2 = tdtw.pairwise(padded, lengths=lengths, gamma=0.1, **kw)
+    (weights * out2).sum().backward()
+    for b, s in enumerate(series):
+        torch.testing.assert_close(padded.grad[b, : len(arrays[b])], s.grad, rtol=1e-10,
+                                   atol=1e-12)
+        assert torch.all(padded.grad[b, len(arrays[b]):] == 0)
+
+
+def test_pairwise_hard_dtw_stays_non_differentiable():
+    series = [torch.randn(n, 2, dtype=torch.float64, requires_grad=True) for n in (3, 5, 4)]
+    out = tdtw.pairwise(series, method="dtw")
+    assert not out.requires_grad
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_path_normalized_gradient_matches_cpu():
+    rng = _rng(25)
+    xs = [rng.normal(size=(int(rng.integers(10, 40)), 3)) for _ in range(5)]
+    ys = [rng.normal(size=(int(rng.integers(10, 40)), 3)) for _ in range(5)]
+    x, xl = _pad(xs)
+    y, yl = _pad(ys)
+    results = {}
+    for device in ("cpu", "cuda"):
+        xd = x.to(device).requires_grad_(True)
+        yd = y.to(device).requires_grad_(True)
+        v = tdtw.soft_dtw_divergence(xd, yd, gamma=0.1, x_lengths=xl, y_lengths=yl, band=8,
+                                     normalize="path", backend="torch")
+        v.sum().backward()
+        series = [torch.tensor(s, device=device, requires_grad=True) for s in xs]
+        p = tdtw.pairwise(series, gamma=0.1)
+        p.sum().backward()
+        results[device] = [t.detach().cpu() for t in (v, xd.grad, yd.grad, p)]
+        results[device] += [s.grad.cpu() for s in series]
+    for a, b in zip(results["cpu"], results["cuda"]):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
