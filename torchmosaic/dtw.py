@@ -23,6 +23,16 @@ minimum ``min_gamma(a) = -gamma log sum exp(-a / gamma)``; its gradient with res
 cost matrix is the *expected alignment matrix* ``E``, computed by the analytic backward
 recursion (their Algorithm 2) in a custom autograd Function.
 
+The path-normalized value ``sdtw / L`` (``normalize="path"`` in :func:`soft_dtw`,
+:func:`soft_dtw_divergence` and :func:`pairwise`), with the soft path length
+``L = sum_ij E[i, j]``, is differentiable too. ``dL/dC = H 1`` (``H``: the symmetric Hessian
+of soft-DTW in the cost matrix) is the forward-mode derivative of ``E`` along the all-ones
+cost perturbation of the valid cells, computed exactly by dual-number versions of the
+forward recursion (``R``, ``Rdot``) and of the backward recursion (``E``, ``Edot``), so
+``d(S / L)/dC = E / L - (S / L^2) Edot``. This gradient exists only in the pure-torch code:
+calls that need it run there whatever ``backend`` says; calls without grad keep using the
+C++ kernel.
+
 Infinite boundary values are replaced by a large finite sentinel (``_big(dtype)``) so that no
 ``inf - inf`` can appear, including in the ``-ffast-math`` C++ kernel.
 """
