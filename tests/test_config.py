@@ -107,6 +107,7 @@ INVALID = [
     ("mixer.desired=oracle", "mixer.desired", "one of"),
     ("mixer.dt=0", "mixer.dt", "> 0"),
     ("model.reg_covar=0", "model.reg_covar", "> 0"),
+    ("model.inverse_reg_per_demo=-1", "model.inverse_reg_per_demo", ">= 0"),
     ("model.forward_candidates=[]", "model.forward_candidates", "non-empty"),
     ("model.inverse_candidates=[0,2]", "model.inverse_candidates", "integers >= 1"),
     ("model.single_candidates=[]", "model.single_candidates", "non-empty"),

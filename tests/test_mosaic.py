@@ -18,6 +18,7 @@ from torchmosaic.mosaic import (
     action_rmse,
     fine_tune,
     fit_forward_model,
+    fit_internal_model,
     fit_inverse_model,
     rollout,
 )
@@ -416,6 +417,17 @@ def test_bic_selects_planted_number_of_components():
     model, bic = fit_forward_model(x, [1, 2, 3, 4, 6], differences=False, max_iter=200)
     assert model.n_components == 3
     assert min(bic, key=bic.get) == 3 and set(bic) == {1, 2, 3, 4, 6}
+
+
+def test_inverse_reg_covar_applies_to_the_inverse_model_only():
+    f, i = _rows(_segments("stiff", 2, 0))
+    module, _ = fit_internal_model(f, i, forward_candidates=[2], inverse_candidates=[2],
+                                   reg_covar=1e-6, inverse_reg_covar=0.05, max_iter=20)
+    assert module.forward_model.gmm.reg_covar == pytest.approx(1e-6)
+    assert module.inverse_model.gmm.reg_covar == pytest.approx(0.05)
+    # the floor is in the standardized features: every latent variance is at least 0.05
+    variances = torch.diagonal(module.inverse_model.gmm.covariances, dim1=-2, dim2=-1)
+    assert (variances >= 0.05 - 1e-9).all()
 
 
 def test_modular_mixer_beats_single_and_fine_tuning_reduces_loss():

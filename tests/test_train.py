@@ -85,10 +85,19 @@ def test_end_to_end_default_data(default_run, cache_dir):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "Known, not solved: on the synthetic default data MOSAIC's held-out one-step RMSE is "
-    "not reliably below the single GMM's (default seed: 0.0183 vs 0.0180); the margin "
-    "changes sign with the EM seed and is lost mainly on the b4 phase I module, which has "
-    "only 2 training segments"))
+    "Known, not solved. Metric: teacher-forced one-step action RMSE on held-out repetition 3 "
+    "(each channel / its training std, pooled). Default seed: MOSAIC 0.0183 vs single 0.0180; "
+    "over EM seeds 0-4 MOSAIC wins 2/5. Causes measured: (1) the b4 phase I module "
+    "(2 training segments) overfits the unload/release transients: its own inverse model "
+    "scores 0.032-0.044 on its held-out segment vs the single's 0.027-0.034 "
+    "(model.inverse_reg_per_demo=0.02 fixes that part: 0.022 on all 5 seeds, and MOSAIC "
+    "then wins 4/5 seeds against a single fitted with the same rule, 3/5 against a single "
+    "at reg_covar=1e-6, by margins (<0.002) below the EM-seed spread of the single itself, "
+    "0.0169-0.0201, and it costs the largest cluster 5-15 %); (2) the forward models "
+    "misassign 10-30 % of the samples of the two large clusters (raw argmax accuracy 0.82), "
+    "mostly at the stroke end and release, where the inputs do not identify the context; "
+    "with oracle responsibilities MOSAIC would win (per-cluster own-module RMSE 0.0108 / "
+    "0.0217 vs single 0.0139 / 0.0224)"))
 def test_mosaic_heldout_rmse_below_single(default_run):
     run, _ = default_run
     metrics = json.loads((run / "metrics.json").read_text())

@@ -150,6 +150,15 @@ class ModelConfig:
         EM restarts per candidate.
     reg_covar : float
         Added to every covariance diagonal (in the models' standardized features), > 0.
+    inverse_reg_per_demo : float
+        Size-aware variance floor of the inverse models, >= 0 (0, the default, disables it):
+        an inverse model fitted on n demonstration segments uses
+        ``max(reg_covar, inverse_reg_per_demo / n)``. Samples within one segment are strongly
+        autocorrelated (100 Hz, smooth), so the independent evidence grows with the number of
+        segments, not of samples, and a module of 2 segments overfits the transients with
+        ``reg_covar`` alone. On the default data 0.02 brings the b4 phase I module's held-out
+        one-step RMSE from 0.032-0.044 to about 0.022 over EM seeds 0-4, but costs the
+        largest module 5-15 %, so it is off by default (see tests/test_train.py).
     differences : bool
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
@@ -171,6 +180,7 @@ class ModelConfig:
     tol: float = 1e-4
     n_init: int = 1
     reg_covar: float = 1e-6
+    inverse_reg_per_demo: float = 0.0
     differences: bool = True
     training: str = "em"
     gradient_steps: int = 100
@@ -382,6 +392,9 @@ def validate(cfg: Any) -> Any:
         fail("model.tol", "must be >= 0", "set model.tol=1e-4")
     integer("model.n_init", 1)
     positive("model.reg_covar")
+    if number("model.inverse_reg_per_demo") < 0:
+        fail("model.inverse_reg_per_demo", "must be >= 0",
+             "set model.inverse_reg_per_demo=0 (off) or e.g. 0.02")
     choice("model.training", ("em", "gradient"))
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")

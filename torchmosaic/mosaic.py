@@ -1025,7 +1025,8 @@ def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: b
 
 def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        forward_candidates: Sequence[int], inverse_candidates: Sequence[int],
-                       reference: Tensor | None = None, name: str = "", **fit_kwargs
+                       reference: Tensor | None = None, name: str = "",
+                       inverse_reg_covar: float | None = None, **fit_kwargs
                        ) -> tuple[InternalModel, dict[str, dict[int, float]]]:
     """Fit one module's forward and inverse models by EM + BIC.
 
@@ -1034,6 +1035,8 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
     forward_data : Tensor, shape (M, 4)
     inverse_data : Tensor, shape (M', 6)
     reference : Tensor, shape (T, 3), optional
+    inverse_reg_covar : float, optional
+        ``reg_covar`` of the inverse model only (default: the shared ``reg_covar``).
 
     Returns
     -------
@@ -1041,7 +1044,10 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
     bic : dict with ``"forward"`` and ``"inverse"`` BIC curves.
     """
     forward_model, bic_f = fit_forward_model(forward_data, forward_candidates, **fit_kwargs)
-    inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates, **fit_kwargs)
+    inverse_kwargs = dict(fit_kwargs)
+    if inverse_reg_covar is not None:
+        inverse_kwargs["reg_covar"] = float(inverse_reg_covar)
+    inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates, **inverse_kwargs)
     return InternalModel(forward_model, inverse_model, reference, name), \
         {"forward": bic_f, "inverse": bic_i}
 

@@ -231,6 +231,16 @@ def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: Mode
     return modules, fits
 
 
+def inverse_reg_covar(model: ModelConfig, n_segments: int) -> float:
+    """The inverse models' ``reg_covar`` for a module fitted on ``n_segments`` segments.
+
+    ``max(reg_covar, inverse_reg_per_demo / n_segments)`` (see
+    :class:`~torchmosaic.config.ModelConfig`); the single baseline gets the same rule with
+    all training segments.
+    """
+    return max(float(model.reg_covar), float(model.inverse_reg_per_demo) / max(n_segments, 1))
+
+
 def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=None):
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
@@ -238,6 +248,7 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         inverse_candidates=model.inverse_candidates if name != "single"
         else model.single_candidates,
         reference=_reference(demos, members, cluster, distances), name=name,
+        inverse_reg_covar=inverse_reg_covar(model, len(members)),
         **_fit_kwargs(model, seed, progress))
     info = {
         "bic": bic,
@@ -246,6 +257,7 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         "n_components": {"forward": module.forward_model.n_components,
                          "inverse": module.inverse_model.n_components},
         "segments": len(members),
+        "inverse_reg_covar": inverse_reg_covar(model, len(members)),
     }
     return module, info
 
