@@ -158,7 +158,8 @@ class ModelConfig:
         segments, not of samples, and a module of 2 segments overfits the transients with
         ``reg_covar`` alone. On the default data 0.02 brings the b4 phase I module's held-out
         one-step RMSE from 0.032-0.044 to about 0.022 over EM seeds 0-4, but costs the
-        largest module 5-15 %, so it is off by default (see tests/test_train.py).
+        largest module 5-15 % and does not make MOSAIC reliably beat the single GMM, so it
+        is off by default (see the xfail in tests/test_train.py).
     differences : bool
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
