@@ -272,3 +272,22 @@ def test_model_path_loads_another_arm_file_and_names_a_missing_one(tmp_path):
         Scene(load_bottle("b1"), CAPS["c3"], arm_path=tmp_path / "missing.xml")
     with pytest.raises(ValueError, match="model_path"):
         RobotConfig(model_path="arm.urdf")
+
+
+def test_offscreen_video_is_written_atomically(tmp_path):
+    """render=true's recorder: offscreen frames (MUJOCO_GL=egl) to an MP4 (or GIF) via a
+    temporary file, so no half-written video or temporary is left behind."""
+    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.robot.config import RobotConfig
+    from torchmosaic.robot.episodes import _VideoRecorder
+    from torchmosaic.robot.scene import Scene
+
+    scene = Scene(load_bottle("b1"), CAPS["c3"])
+    recorder = _VideoRecorder(scene, RobotConfig(render_fps=50))
+    for _ in range(8):
+        recorder(scene)
+    assert len(recorder.frames) == 4 and recorder.frames[0].shape == (240, 320, 3)
+    written = Path(recorder.write(str(tmp_path / "episode.mp4")))
+    assert written.exists() and written.stat().st_size > 1000
+    assert written.suffix in (".mp4", ".gif")
+    assert [p.name for p in tmp_path.iterdir()] == [written.name]

@@ -180,15 +180,20 @@ class _VideoRecorder:
         try:
             import imageio_ffmpeg  # noqa: F401
 
-            writer = imageio.get_writer(path, fps=self.fps, codec="libx264", quality=7,
+            # written beside the target, then renamed: a crash never leaves half a video
+            tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+            writer = imageio.get_writer(tmp, fps=self.fps, codec="libx264", quality=7,
                                         macro_block_size=8)
             for frame in self.frames:
                 writer.append_data(frame)
             writer.close()
+            os.replace(tmp, path)
             return str(path)
         except ImportError:
             gif = path.with_suffix(".gif")
-            imageio.mimsave(gif, self.frames[::2], duration=2.0 / self.fps)
+            tmp = gif.with_name(f".{gif.stem}.tmp.gif")
+            imageio.mimsave(tmp, self.frames[::2], duration=2.0 / self.fps)
+            os.replace(tmp, gif)
             return str(gif)
 
 
