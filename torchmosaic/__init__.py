@@ -31,7 +31,7 @@ from torchmosaic.cluster import (
     agglomerative,
     threshold_from_groups,
 )
-from torchmosaic.data import DemoSet, RecordingError, Segment, preprocess, read_dataset, synthesize
+from torchmosaic.data import DemoSet, RecordingError, Segment, preprocess, read_dataset
 from torchmosaic.dtw import barycenter, pairwise, soft_dtw, soft_dtw_divergence
 from torchmosaic.gmm import GaussianMixture, GaussianMixtureRegression, select_n_components
 from torchmosaic.mosaic import ForwardModel, InternalModel, InverseModel, MosaicMixer
@@ -46,3 +46,13 @@ __all__ = [
     "ForwardModel", "InverseModel", "InternalModel", "MosaicMixer",
     "CheckpointError", "save_checkpoint", "load_checkpoint", "load_controllers",
 ]
+
+
+def __getattr__(name):
+    # ``synthesize`` is resolved on first use, so that ``python -m torchmosaic.data.synthesize``
+    # does not find its own module imported already (runpy warns about that).
+    if name == "synthesize":
+        from torchmosaic import data
+
+        return data.synthesize
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
