@@ -254,6 +254,13 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
             writer.close()
     objective = _lookup(metrics, cfg.objective)
     log.info("wrote %s (objective %s = %s)", run_dir, cfg.objective, objective)
+    log.info("  metrics: %s", run_dir / "metrics.json")
+    log.info("  checkpoint: %s", run_dir / "checkpoint.pt")
+    if cfg.logger.figures:
+        log.info("  plots: %s/*.png, table2.md%s", run_dir,
+                 ", robot/*.png" if (run_dir / "robot").is_dir() else "")
+    if cfg.logger.tensorboard:
+        log.info("  TensorBoard: tensorboard --logdir %s", run_dir / "tensorboard")
     value = float(objective)
     return value if math.isfinite(value) else float("inf")
 
