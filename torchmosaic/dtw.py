@@ -620,12 +620,8 @@ def soft_path_length(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_le
     x (B, T1, D), y (B, T2, D) -> Tensor, shape (B,)
     """
     gamma = _check_gamma(gamma)
-    band = _check_band(band)
-    backend = _check_backend(backend)
-    xl, yl = _prepare(x, y, x_lengths, y_lengths)
+    x, y, xl, yl, band, backend = _checked_constants(x, y, x_lengths, y_lengths, band, backend)
     with torch.no_grad():
-        x = _check_series(x.detach(), xl, "x")
-        y = _check_series(y.detach(), yl, "y")
         if _use_cpp(backend, x):
             idx = torch.arange(x.shape[0], dtype=torch.long)
             return _extension().soft_forward(x.contiguous(), y.contiguous(), xl.cpu(), yl.cpu(),
@@ -633,6 +629,17 @@ def soft_path_length(x: Tensor, y: Tensor, *, gamma: float, x_lengths=None, y_le
         cost = _padded_cost(x, y, xl, yl, band)
         _, plen = _soft_forward_torch(cost, gamma, band is not None, True)
         return _end_values(plen, xl, yl)
+
+
+def _checked_constants(x, y, x_lengths, y_lengths, band, backend):
+    """Validated, detached inputs of the functions that return no gradient."""
+    band = _check_band(band)
+    backend = _check_backend(backend)
+    xl, yl = _prepare(x, y, x_lengths, y_lengths)
+    with torch.no_grad():
+        x = _check_series(x.detach(), xl, "x")
+        y = _check_series(y.detach(), yl, "y")
+    return x, y, xl, yl, band, backend
 
 
 def _dtw_torch(x, y, xl, yl, band):
@@ -680,12 +687,8 @@ def dtw(x: Tensor, y: Tensor, *, x_lengths=None, y_lengths=None, band: int | Non
     -------
     Tensor, shape (B,), or (Tensor, list[Tensor]) with ``return_path``.
     """
-    band = _check_band(band)
-    backend = _check_backend(backend)
-    xl, yl = _prepare(x, y, x_lengths, y_lengths)
+    x, y, xl, yl, band, backend = _checked_constants(x, y, x_lengths, y_lengths, band, backend)
     with torch.no_grad():
-        x = _check_series(x.detach(), xl, "x")
-        y = _check_series(y.detach(), yl, "y")
         if _use_cpp(backend, x) and not return_path:
             idx = torch.arange(x.shape[0], dtype=torch.long)
             value = _extension().hard_forward(x.contiguous(), y.contiguous(), xl.cpu(),
@@ -703,12 +706,8 @@ def dtw_path_length(x: Tensor, y: Tensor, *, x_lengths=None, y_lengths=None,
                     band: int | None = None, backend: str = "auto") -> Tensor:
     """Number of cells on the optimal DTW path (ties as in :func:`dtw`). (B, T1, D), (B, T2, D)
     -> (B,)."""
-    band = _check_band(band)
-    backend = _check_backend(backend)
-    xl, yl = _prepare(x, y, x_lengths, y_lengths)
+    x, y, xl, yl, band, backend = _checked_constants(x, y, x_lengths, y_lengths, band, backend)
     with torch.no_grad():
-        x = _check_series(x.detach(), xl, "x")
-        y = _check_series(y.detach(), yl, "y")
         if _use_cpp(backend, x):
             idx = torch.arange(x.shape[0], dtype=torch.long)
             return _extension().hard_forward(x.contiguous(), y.contiguous(), xl.cpu(), yl.cpu(),
