@@ -455,3 +455,46 @@ def test_modular_mixer_beats_single_and_fine_tuning_reduces_loss():
     losses = fine_tune(mosaic, train_seq, steps=15, lr=1e-3, batch_size=12)
     assert all(np.isfinite(losses))
     assert np.mean(losses[-3:]) < losses[0]
+
+
+# ---------------------------------------------------------------------------------------
+# held-out diagnostics (pipeline.evaluate_heldout)
+# ---------------------------------------------------------------------------------------
+
+def test_heldout_breakdown_and_oracle_against_direct_commands():
+    """The per-cluster RMSE equals action_rmse on that cluster's sequences, and the oracle
+    equals each segment's own inverse model queried directly (InverseModel.command)."""
+    from torchmosaic.pipeline import evaluate_heldout
+
+    mixer = MosaicMixer(random_models(5), smoothing=0.5,
+                        action_scale=torch.tensor([0.7, 3.0]))
+    single = MosaicMixer(random_models(6, sizes=((2, 3),)), action_scale=mixer.action_scale)
+    hard = mixer.with_options(hard_switch=True)
+    segments = _segments("stiff", 3, seed=1) + _segments("free", 2, seed=2)
+    labels = torch.tensor([0, 2, 0, 2, 0])         # cluster 1 has no held-out segment
+    seq = Sequences.from_segments(segments)
+    result = evaluate_heldout({"mosaic": mixer, "single": single, "hard_switch": hard}, seq,
+                              labels)
+
+    errors = []
+    for b, n in enumerate(seq.mask.sum(1).tolist()):
+        model = mixer.internal_models[int(labels[b])].inverse_model
+        with torch.no_grad():
+            command = model.command(seq.s_t[b, :n], seq.s_next[b, :n], seq.a_prev[b, :n])
+        errors.append(((command - seq.a_t[b, :n]) / mixer.action_scale).numpy())
+    errors = np.concatenate(errors)
+    assert result["rmse_oracle"]["mosaic"] == pytest.approx(np.sqrt((errors ** 2).mean()),
+                                                            rel=1e-10)
+    assert set(result["rmse_oracle"]) == {"mosaic"}    # hard switching shares the modules
+
+    for name, ctrl in (("mosaic", mixer), ("single", single), ("hard_switch", hard)):
+        per = result["rmse_by_cluster"][name]
+        assert per[1] is None and len(per) == 3
+        for j in (0, 2):
+            expected = action_rmse(ctrl, seq.subset(labels == j), mode="teacher")[0]
+            assert per[j] == pytest.approx(expected, rel=1e-10)
+        # the pooled RMSE is the sample-weighted mean of the per-cluster squares
+        counts = [int(seq.mask[labels == j].sum()) for j in (0, 2)]
+        pooled = sum(c * per[j] ** 2 for c, j in zip(counts, (0, 2))) / sum(counts)
+        assert result["rmse"][name] == pytest.approx(np.sqrt(pooled), rel=1e-10)
+    assert set(result["module_accuracy"]) == {"mosaic", "hard_switch"}

@@ -62,6 +62,10 @@ def test_end_to_end_default_data(default_run, cache_dir):
     assert all(set(n) == {"forward", "inverse"} for n in metrics["n_components"])
     for key in ("heldout_rmse", "heldout_rmse_rollout"):
         assert set(metrics[key]) == {"mosaic", "single", "hard_switch"}
+    by_cluster = metrics["heldout_rmse_by_cluster"]
+    assert set(by_cluster) == {"mosaic", "single", "hard_switch", "mosaic_oracle"}
+    assert all(len(v) == 3 and all(x > 0 for x in v) for v in by_cluster.values())
+    assert set(metrics["heldout_rmse_oracle"]) == {"mosaic"}
     assert {"data", "cluster", "model", "evaluate", "save"} <= set(metrics["stage_seconds"])
     assert metrics["robot"] is None                      # robot.evaluate=false
     for name in ("dtw_heatmap", "dendrogram", "bic", "profiles", "responsibilities"):

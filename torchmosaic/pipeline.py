@@ -292,6 +292,15 @@ def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
 # stage 4: evaluation
 # ----------------------------------------------------------------------------------------
 
+def _normalized_rmse(actions: Tensor, sequences: Sequences, scale: Tensor,
+                     rows: Tensor | None = None) -> float | None:
+    """Pooled RMSE of ``actions`` (B, T, 2), each channel divided by ``scale``, over the
+    valid samples of the sequences ``rows`` (bool (B,); all if None); None if none."""
+    mask = sequences.mask if rows is None else sequences.mask & rows.unsqueeze(-1)
+    err = ((actions - sequences.a_t) / scale)[mask]
+    return float(err.pow(2).mean().sqrt()) if err.numel() else None
+
+
 def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
                      labels: Tensor | None = None) -> dict:
     """Action RMSE of each controller on the held-out sequences.
@@ -301,8 +310,8 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
     controllers : dict name -> MosaicMixer
     sequences : Sequences
     labels : Tensor, shape (B,), optional
-        Cluster of each held-out sequence; adds how often the time-averaged
-        responsibilities pick the segment's own cluster.
+        Cluster of each held-out sequence; adds the per-cluster breakdown, the oracle and
+        how often the time-averaged responsibilities pick the segment's own cluster.
 
     Returns
     -------
@@ -315,23 +324,48 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
     - ``rmse_rollout``: the actions generated along the demonstrated states with the
       controller's own previous actions (:func:`torchmosaic.mosaic.rollout`), normalized
       and pooled like ``rmse``; this compounds errors and can diverge;
-    - ``module_accuracy`` (multi-module controllers, with labels).
+
+    and, with labels:
+
+    - ``rmse_by_cluster``: ``rmse`` over the held-out segments of each cluster (a list in
+      cluster order; None for a cluster without held-out segments);
+    - ``rmse_oracle`` (multi-module controllers that blend, not hard-switching ones, which
+      share their modules): ``rmse`` when every segment is given its own cluster's inverse
+      model (one-hot responsibilities from the true labels), the error the modules would
+      reach with perfect responsibilities; per cluster in ``rmse_by_cluster`` under
+      ``"<name>_oracle"``;
+    - ``module_accuracy`` (multi-module controllers).
     """
     result = {"rmse": {}, "rmse_torque": {}, "rmse_grip": {}, "rmse_rollout": {},
-              "module_accuracy": {}}
+              "module_accuracy": {}, "rmse_by_cluster": {}, "rmse_oracle": {}}
+    labels = None if labels is None else torch.as_tensor(labels).long()
+    n_clusters = 0 if labels is None else int(labels.max()) + 1
     for name, mixer in controllers.items():
         pooled, (torque, grip) = action_rmse(mixer, sequences, mode="teacher")
         result["rmse"][name] = pooled
         result["rmse_torque"][name] = torque
         result["rmse_grip"][name] = grip
         result["rmse_rollout"][name] = action_rmse(mixer, sequences, mode="rollout")[0]
-        if labels is not None and mixer.n_modules > 1:
-            with torch.no_grad():
-                out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
+        if labels is None:
+            continue
+        with torch.no_grad():
+            out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
+        scale = mixer.action_scale
+        result["rmse_by_cluster"][name] = [
+            _normalized_rmse(out.actions, sequences, scale, labels == j)
+            for j in range(n_clusters)]
+        if mixer.n_modules > 1:
             mask = sequences.mask.unsqueeze(-1).to(out.responsibilities)
             mean = (out.responsibilities * mask).sum(1) / mask.sum(1)
-            result["module_accuracy"][name] = float(
-                (mean.argmax(-1) == torch.as_tensor(labels)).double().mean())
+            result["module_accuracy"][name] = float((mean.argmax(-1) == labels).double().mean())
+            if n_clusters == mixer.n_modules and not mixer.hard_switch:
+                # each segment gets its own cluster's command: out.module_actions (B, T, K, 2)
+                own = out.module_actions[torch.arange(len(labels)), :, labels]  # (B, T, 2)
+                own = own + own.new_tensor([mixer.compensation_torque, 0.0])
+                result["rmse_oracle"][name] = _normalized_rmse(own, sequences, scale)
+                result["rmse_by_cluster"][f"{name}_oracle"] = [
+                    _normalized_rmse(own, sequences, scale, labels == j)
+                    for j in range(n_clusters)]
     return result
 
 

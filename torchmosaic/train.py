@@ -89,6 +89,8 @@ def metrics_from_result(result: LearningResult) -> dict:
         "heldout_rmse_torque": result.heldout["rmse_torque"],
         "heldout_rmse_grip": result.heldout["rmse_grip"],
         "heldout_module_accuracy": result.heldout["module_accuracy"],
+        "heldout_rmse_by_cluster": result.heldout["rmse_by_cluster"],
+        "heldout_rmse_oracle": result.heldout["rmse_oracle"],
         "single_n_components": result.single_fit["n_components"],
         "threshold": result.threshold,
         "clustering_passes": result.clustering.n_passes,
