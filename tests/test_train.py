@@ -89,21 +89,20 @@ def test_end_to_end_default_data(default_run, cache_dir):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "Known, not solved. Metric: teacher-forced one-step action RMSE on held-out repetition 3 "
-    "(each channel / its training std, pooled). Default seed: MOSAIC 0.0183 vs single 0.0180; "
-    "over EM seeds 0-4 MOSAIC wins 2/5. Causes measured: (1) the b4 phase I module "
-    "(2 training segments) overfits the unload/release transients: its own inverse model "
-    "scores 0.032-0.044 on its held-out segment vs the single's 0.027-0.034 "
-    "(model.inverse_reg_per_demo=0.02 fixes that part: 0.022 on all 5 seeds, and MOSAIC "
-    "then wins 4/5 seeds against a single fitted with the same rule, 3/5 against a single "
-    "at reg_covar=1e-6, by margins (<0.002) below the EM-seed spread of the single itself, "
-    "0.0169-0.0201, and it costs the largest cluster 5-15 %; with n_init=3 EM restarts "
-    "MOSAIC wins only 2/5 and the small module can relapse (0.038 on seed 3): a better EM "
-    "optimum overfits more); (2) the forward models "
-    "misassign 10-30 % of the samples of the two large clusters (raw argmax accuracy 0.82), "
-    "mostly at the stroke end and release, where the inputs do not identify the context; "
-    "with oracle responsibilities MOSAIC would win (per-cluster own-module RMSE 0.0108 / "
-    "0.0217 vs single 0.0139 / 0.0224)"))
+    "Known, not solved (issue 5 is blocked on it). Metric: teacher-forced one-step action RMSE "
+    "on held-out repetition 3, each channel / its training std, pooled. "
+    "benchmarks/heldout_study.py over EM seeds 0-3 and data seeds 1-3: with these test "
+    "settings (model=fast) MOSAIC is below the single GMM in 3/7 runs (default seed 0.0183 "
+    "vs 0.0180), with the default model in 1/7 (0.0226 vs 0.0152). Even the oracle (each "
+    "segment given its own cluster's inverse model) is below in only 5/7 and 4/7. Causes "
+    "measured per cluster: (1) the b4 phase I cluster has 2 training segments and its "
+    "inverse model is worse than the single GMM on its held-out segment in 7/7 default runs "
+    "(0.038-0.12 vs 0.021-0.052); (2) the forward models misassign 10-30 % of samples at the "
+    "stroke end and release, which raises the largest cluster's error by 19-69 % "
+    "(0.0096-0.0127 gated against 0.0071-0.0085 with its own module). Tried: MAP adaptation from the all-data "
+    "GMM, responsibility-weighted inverse training, background-weighted training, "
+    "cross-validated numbers of Gaussians, evidence filtering of the log-likelihoods, the "
+    "inverse_reg_per_demo floor; the best reached 3/7 with the default model"))
 def test_mosaic_heldout_rmse_below_single(default_run):
     run, _ = default_run
     metrics = json.loads((run / "metrics.json").read_text())
