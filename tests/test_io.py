@@ -42,3 +42,19 @@ def test_progress_disabled_is_passthrough():
     assert list(progress(range(3), enabled=True, desc="t")) == [0, 1, 2]
     with bar(2, enabled=False) as b:
         b.update(1)
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_permissions_follow_the_umask_and_leave_it_unchanged(tmp_path, umask):
+    """The umask is read (from /proc on Linux), not set to another value and restored."""
+    from torchmosaic import _io
+
+    previous = os.umask(umask)
+    try:
+        assert _io._current_umask() == umask
+        with atomic_open(tmp_path / "a.txt") as handle:
+            handle.write("x")
+        assert os.umask(umask) == umask
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~umask
+    finally:
+        os.umask(previous)
