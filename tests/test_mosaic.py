@@ -179,6 +179,57 @@ def test_low_pass_filter_is_first_order():
     np.testing.assert_allclose(out.responsibilities[0].sum(-1).detach().numpy(), 1.0, atol=1e-12)
 
 
+def test_low_pass_on_log_likelihoods_is_first_order():
+    """filter_domain="log_likelihood": softmax of the exponentially smoothed scipy
+    log-densities; the raw responsibilities stay eq. 13."""
+    alpha = 0.9
+    mixer = two_module_mixer(smoothing=alpha, filter_domain="log_likelihood")
+    stuck, turning = (0.0, 0.0, 1.0, 5.0), (0.52, 0.02, 1.0, 5.0)
+    queries = [stuck] * 5 + [turning] * 40
+    x = torch.tensor(queries)[None]
+    out = mixer(x[..., 0], x[..., 1], x[..., 2:], x[..., 0])
+    logs = np.stack([scipy_mixture_pdf_log(m.forward_model, np.array(queries))
+                     for m in mixer.internal_models], -1)                  # (T, 2)
+    smoothed = [logs[0]]
+    for t in range(1, len(queries)):
+        smoothed.append(alpha * smoothed[-1] + (1 - alpha) * logs[t])
+    smoothed = np.array(smoothed)
+    expected = np.exp(smoothed - smoothed.max(-1, keepdims=True))
+    expected /= expected.sum(-1, keepdims=True)
+    np.testing.assert_allclose(out.responsibilities[0].detach().numpy(), expected, atol=1e-12)
+    np.testing.assert_allclose(out.raw_responsibilities[0].detach().numpy(),
+                               expected_responsibilities(mixer, np.array(queries)), atol=1e-12)
+    # evidence accumulates: after the switch the filtered log-odds move as alpha^n
+    gap = smoothed[:, 1] - smoothed[:, 0]
+    final = logs[-1, 1] - logs[-1, 0]
+    np.testing.assert_allclose((gap[6:25] - final) / (gap[5:24] - final), alpha, rtol=1e-9)
+
+
+def test_log_likelihood_floor_bounds_one_outlier():
+    """One step far below the best module moves the filtered log-odds by at most
+    (1 - alpha) * LOG_LIKELIHOOD_FLOOR, and a step where every module is -inf gives no NaN."""
+    from torchmosaic.mosaic import LOG_LIKELIHOOD_FLOOR
+
+    alpha = 0.9
+    mixer = two_module_mixer(smoothing=alpha, filter_domain="log_likelihood")
+    log_lik = torch.zeros(1, 12, 2)
+    log_lik[0, 3, 1] = -1e9
+    log_lik[0, 6] = -torch.inf
+    resp = mixer.filtered_responsibilities(log_lik)
+    gap = (1 - alpha) * LOG_LIKELIHOOD_FLOOR * alpha ** torch.arange(3.0)
+    expected = torch.sigmoid(-gap)                       # module 1 at steps 3, 4, 5
+    torch.testing.assert_close(resp[0, 3:6, 1], expected, rtol=1e-9, atol=1e-300)
+    assert torch.isfinite(resp).all()
+    torch.testing.assert_close(resp.sum(-1), torch.ones(1, 12))
+    with pytest.raises(ValueError, match="filter_domain"):
+        MosaicMixer(list(mixer.internal_models), filter_domain="evidence")
+    # a spec saved before the option existed rebuilds the paper's filter
+    spec = mixer.spec()
+    assert spec["filter_domain"] == "log_likelihood"
+    del spec["filter_domain"]
+    assert MosaicMixer.from_spec(spec).filter_domain == "responsibility"
+
+
 def test_blended_command_is_eq14_with_gmr_and_compensation():
     modules = random_models(2, differences=True)
     mixer = MosaicMixer(modules, smoothing=0.0, compensation_torque=0.25)
@@ -235,10 +286,12 @@ def test_forward_model_likelihood_and_prediction_against_references():
 @pytest.mark.parametrize("responsibility", ["joint", "conditional"])
 @pytest.mark.parametrize("hard_switch", [False, True])
 @pytest.mark.parametrize("desired_given", [True, False])
-def test_step_equals_batched_forward(responsibility, hard_switch, desired_given):
+@pytest.mark.parametrize("filter_domain", ["responsibility", "log_likelihood"])
+def test_step_equals_batched_forward(responsibility, hard_switch, desired_given, filter_domain):
     modules = random_models(4)
     mixer = MosaicMixer(modules, smoothing=0.7, responsibility=responsibility,
-                        hard_switch=hard_switch, compensation_torque=0.1)
+                        hard_switch=hard_switch, compensation_torque=0.1,
+                        filter_domain=filter_domain)
     g = torch.Generator().manual_seed(4)
     b, t = 3, 40                                       # longer than every reference
     s = torch.randn(b, t, generator=g)

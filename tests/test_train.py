@@ -88,22 +88,11 @@ def test_end_to_end_default_data(default_run, cache_dir):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "Known, not solved (issue 5 is blocked on it). Metric: teacher-forced one-step action RMSE "
-    "on held-out repetition 3, each channel / its training std, pooled. "
-    "benchmarks/heldout_study.py over EM seeds 0-3 and data seeds 1-3: with these test "
-    "settings (model=fast) MOSAIC is below the single GMM in 3/7 runs (default seed 0.0183 "
-    "vs 0.0180), with the default model in 1/7 (0.0226 vs 0.0152). Even the oracle (each "
-    "segment given its own cluster's inverse model) is below in only 5/7 and 4/7. Causes "
-    "measured per cluster: (1) the b4 phase I cluster has 2 training segments and its "
-    "inverse model is worse than the single GMM on its held-out segment in 7/7 default runs "
-    "(0.038-0.12 vs 0.021-0.052); (2) the forward models misassign 10-30 % of samples at the "
-    "stroke end and release, which raises the largest cluster's error by 19-69 % "
-    "(0.0096-0.0127 gated against 0.0071-0.0085 with its own module). Tried: MAP adaptation from the all-data "
-    "GMM, responsibility-weighted inverse training, background-weighted training, "
-    "cross-validated numbers of Gaussians, evidence filtering of the log-likelihoods, the "
-    "inverse_reg_per_demo floor; the best reached 3/7 with the default model"))
 def test_mosaic_heldout_rmse_below_single(default_run):
+    """Teacher-forced one-step action RMSE on held-out repetition 3 (issue 5's check).
+
+    One run on one seed; benchmarks/heldout_study.py gives the spread over seeds (README.md,
+    "Held-out action error")."""
     run, _ = default_run
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["heldout_rmse"]["mosaic"] < metrics["heldout_rmse"]["single"]

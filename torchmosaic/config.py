@@ -151,15 +151,19 @@ class ModelConfig:
     reg_covar : float
         Added to every covariance diagonal (in the models' standardized features), > 0.
     inverse_reg_per_demo : float
-        Size-aware variance floor of the inverse models, >= 0 (0, the default, disables it):
-        an inverse model fitted on n demonstration segments uses
-        ``max(reg_covar, inverse_reg_per_demo / n)``. Samples within one segment are strongly
-        autocorrelated (100 Hz, smooth), so the independent evidence grows with the number of
-        segments, not of samples, and a module of 2 segments overfits the transients with
-        ``reg_covar`` alone. On the default data 0.02 brings the b4 phase I module's held-out
-        one-step RMSE from 0.032-0.044 to about 0.022 over EM seeds 0-4, but costs the
-        largest module 5-15 % and does not make MOSAIC reliably beat the single GMM, so it
-        is off by default (see the xfail in tests/test_train.py).
+        Size-aware variance floor of the inverse models, >= 0 (0 disables it): an inverse
+        model fitted on n demonstration segments uses
+        ``max(reg_covar, inverse_reg_per_demo / n)`` (in its standardized features).
+        Samples within one segment are strongly autocorrelated (100 Hz, smooth), so the
+        independent evidence grows with the number of segments, not of samples, and a
+        module of 2 segments overfits the load and release transients with ``reg_covar``
+        alone. The single baseline gets the same rule with all training segments.
+    forward_reg_per_demo : float
+        The same floor for the forward models, >= 0. It smooths their densities, so the
+        responsibilities (eq. 13) are less overconfident on samples unlike the training
+        ones. The default 0.02 for both (with ``mixer.filter_domain=log_likelihood``) is
+        what makes MOSAIC's held-out error lower than the single GMM's; README.md, "Held-out
+        action error", gives the measurements.
     differences : bool
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
@@ -181,7 +185,8 @@ class ModelConfig:
     tol: float = 1e-4
     n_init: int = 1
     reg_covar: float = 1e-6
-    inverse_reg_per_demo: float = 0.0
+    inverse_reg_per_demo: float = 0.02
+    forward_reg_per_demo: float = 0.02
     differences: bool = True
     training: str = "em"
     gradient_steps: int = 100
@@ -196,9 +201,14 @@ class MixerConfig:
     Parameters
     ----------
     smoothing : float
-        Coefficient ``alpha`` of the first-order low-pass filter on the responsibilities,
-        ``lambda_bar_t = alpha * lambda_bar_{t-1} + (1 - alpha) * lambda_t``, in ``[0, 1)``;
-        0 disables the filter.
+        Coefficient ``alpha`` of the first-order low-pass filter, in ``[0, 1)``; 0 disables
+        the filter. On the responsibilities (``filter_domain=responsibility``, the paper's)
+        ``lambda_bar_t = alpha * lambda_bar_{t-1} + (1 - alpha) * lambda_t``; on the
+        log-likelihoods (``filter_domain=log_likelihood``, the default) the same recursion
+        runs before the softmax, and 0.95 averages the evidence over about 0.2 s at 100 Hz.
+    filter_domain : str
+        ``"log_likelihood"`` (default) or ``"responsibility"`` (the paper's sec. 4.4); see
+        :class:`torchmosaic.mosaic.MosaicMixer`.
     responsibility : str
         ``"joint"``: eq. 13, the joint likelihood ``p(s_t, s_{t-1}, a_{t-1})``;
         ``"conditional"``: ``p(s_t | s_{t-1}, a_{t-1})`` as in the original MOSAIC.
@@ -214,7 +224,8 @@ class MixerConfig:
         Control period (s) used by ``desired="constant"``.
     """
 
-    smoothing: float = 0.8
+    smoothing: float = 0.95
+    filter_domain: str = "log_likelihood"
     responsibility: str = "joint"
     compensation_torque: float = 0.0
     desired: str = "reference"
@@ -393,9 +404,9 @@ def validate(cfg: Any) -> Any:
         fail("model.tol", "must be >= 0", "set model.tol=1e-4")
     integer("model.n_init", 1)
     positive("model.reg_covar")
-    if number("model.inverse_reg_per_demo") < 0:
-        fail("model.inverse_reg_per_demo", "must be >= 0",
-             "set model.inverse_reg_per_demo=0 (off) or e.g. 0.02")
+    for key in ("model.inverse_reg_per_demo", "model.forward_reg_per_demo"):
+        if number(key) < 0:
+            fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
     choice("model.training", ("em", "gradient"))
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")
@@ -404,7 +415,8 @@ def validate(cfg: Any) -> Any:
     smoothing = number("mixer.smoothing")
     if not 0.0 <= smoothing < 1.0:
         fail("mixer.smoothing", "the low-pass filter coefficient must lie in [0, 1)",
-             "set mixer.smoothing=0.8 (0 disables the filter)")
+             "set mixer.smoothing=0.95 (0 disables the filter)")
+    choice("mixer.filter_domain", ("log_likelihood", "responsibility"))
     choice("mixer.responsibility", ("joint", "conditional"))
     number("mixer.compensation_torque")
     choice("mixer.desired", ("reference", "constant"))

@@ -9,6 +9,9 @@ the turning cycle.
 
 :class:`MosaicMixer` blends the modules' commands by their responsibilities (eq. 13),
 low-pass filtered (sec. 4.4), plus an optional compensation torque (Algorithm 2, line 16).
+The filter runs on the responsibilities, as in the paper (``filter_domain="responsibility"``),
+or on the log-likelihoods before the softmax (``"log_likelihood"``); see
+:class:`MosaicMixer`.
 It has two paths that compute the same numbers:
 
 - ``forward(...)``: batched and teacher-forced over whole sequences ``(B, T)``, in torch,
@@ -62,6 +65,10 @@ __all__ = [
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+# With filter_domain="log_likelihood", one step's log-likelihood counts at most this many
+# nats below the best module's: a single outlier sample cannot shut a module out for long.
+LOG_LIKELIHOOD_FLOOR = 1000.0
+FILTER_DOMAINS = ("responsibility", "log_likelihood")
 
 
 # ----------------------------------------------------------------------------------------
@@ -402,6 +409,16 @@ class MosaicMixer(nn.Module):
         ``lambda_bar_t = alpha * lambda_bar_{t-1} + (1 - alpha) * lambda_t``, with
         ``lambda_bar`` starting at the first step's unfiltered value after ``reset()``.
         0 disables the filter (sec. 4.4).
+    filter_domain : {"responsibility", "log_likelihood"}
+        What the low-pass filter smooths. ``"responsibility"`` (the paper's sec. 4.4 and
+        Algorithm 2) filters the responsibilities as above. ``"log_likelihood"`` filters the
+        per-module log-likelihoods, ``L_t = alpha L_{t-1} + (1 - alpha) l_t`` (each step's
+        ``l_t`` floored at ``LOG_LIKELIHOOD_FLOOR`` nats below the best module's), and the
+        responsibilities are ``softmax(L_t)``: the posterior under the geometric mean of each
+        module's likelihoods over about ``1 / (1 - alpha)`` steps. Evidence then accumulates
+        over a stroke, so samples that fit every module alike (the stroke end, the release)
+        keep the module that the stroke's earlier samples identified, where a filter on the
+        responsibilities follows each sample's own posterior after ``1 / (1 - alpha)`` steps.
     responsibility : {"joint", "conditional"}
         ``"joint"`` is eq. 13, ``lambda^j ∝ p(s_t, s_{t-1}, a_{t-1} | Omega_f^j)``. It also
         weighs how typical the *inputs* ``(s_{t-1}, a_{t-1})`` are for module j.
@@ -426,7 +443,8 @@ class MosaicMixer(nn.Module):
                  responsibility: str = "joint", compensation_torque: float = 0.0,
                  hard_switch: bool = False, desired: str = "reference",
                  desired_velocity: float = 1.0, dt: float = 0.01,
-                 action_scale: Tensor | None = None) -> None:
+                 action_scale: Tensor | None = None,
+                 filter_domain: str = "responsibility") -> None:
         super().__init__()
         if not internal_models:
             raise ValueError("MosaicMixer needs at least one internal model")
@@ -438,8 +456,12 @@ class MosaicMixer(nn.Module):
                              f"got {responsibility!r}")
         if desired not in ("reference", "constant"):
             raise ValueError(f"desired must be 'reference' or 'constant', got {desired!r}")
+        if filter_domain not in FILTER_DOMAINS:
+            raise ValueError(f"filter_domain must be 'responsibility' or 'log_likelihood', "
+                             f"got {filter_domain!r}")
         self.internal_models = nn.ModuleList(internal_models)
         self.smoothing = float(smoothing)
+        self.filter_domain = filter_domain
         self.responsibility = responsibility
         self.compensation_torque = float(compensation_torque)
         self.hard_switch = bool(hard_switch)
@@ -464,6 +486,7 @@ class MosaicMixer(nn.Module):
         return {
             "modules": [m.spec() for m in self.internal_models],
             "smoothing": self.smoothing,
+            "filter_domain": self.filter_domain,
             "responsibility": self.responsibility,
             "compensation_torque": self.compensation_torque,
             "hard_switch": self.hard_switch,
@@ -477,6 +500,7 @@ class MosaicMixer(nn.Module):
         """An unfitted mixer with the shapes of ``spec``; fill it with ``load_state_dict``."""
         modules = [InternalModel.from_spec(s) for s in spec["modules"]]
         options = {k: v for k, v in spec.items() if k != "modules"}
+        options.setdefault("filter_domain", "responsibility")  # checkpoints before the option
         options.update(overrides)
         return cls(modules, **options)
 
@@ -522,6 +546,35 @@ class MosaicMixer(nn.Module):
         Tensor, shape (..., K), sums to 1 over the last axis.
         """
         return torch.softmax(log_likelihoods, dim=-1)  # eq. 13
+
+    @staticmethod
+    def floor_log_likelihoods(log_likelihoods: Tensor) -> Tensor:
+        """Each value at least ``LOG_LIKELIHOOD_FLOOR`` below the best module's (finite).
+
+        Parameters
+        ----------
+        log_likelihoods : Tensor, shape (..., K)
+        """
+        finite = torch.nan_to_num(log_likelihoods, nan=-torch.inf)
+        finite = finite.clamp(min=torch.finfo(finite.dtype).min)
+        best = finite.max(-1, keepdim=True).values
+        return torch.maximum(finite, best - LOG_LIKELIHOOD_FLOOR)
+
+    def filtered_responsibilities(self, log_likelihoods: Tensor) -> Tensor:
+        """The responsibilities after the low-pass filter of ``filter_domain``.
+
+        Parameters
+        ----------
+        log_likelihoods : Tensor, shape (B, T, K)
+
+        Returns
+        -------
+        Tensor, shape (B, T, K), sums to 1 over the last axis.
+        """
+        if self.filter_domain == "log_likelihood":
+            smoothed = self.low_pass(self.floor_log_likelihoods(log_likelihoods))
+            return self.responsibilities(smoothed)
+        return self.low_pass(self.responsibilities(log_likelihoods))
 
     def low_pass(self, raw: Tensor) -> Tensor:
         """First-order low-pass filter along time (sec. 4.4).
@@ -583,7 +636,7 @@ class MosaicMixer(nn.Module):
                              f"{tuple(s_t.shape)}, {tuple(s_prev.shape)}, {tuple(a_prev.shape)}")
         log_lik = self.log_likelihoods(s_t, s_prev, a_prev)                # (B, T, K)
         raw = self.responsibilities(log_lik)
-        filtered = self.low_pass(raw)
+        filtered = self.filtered_responsibilities(log_lik)
         if self.hard_switch:
             filtered = nn.functional.one_hot(filtered.argmax(-1), self.n_modules).to(dtype)
         if s_next_desired is None:
@@ -641,11 +694,21 @@ class MosaicMixer(nn.Module):
         else:
             tau_prev, grip_prev = a_prev
         s_t = float(s_t)
-        raw = fast.responsibilities(s_t, float(s_prev), float(tau_prev), float(grip_prev))
         alpha = self.smoothing
-        state = raw if self._state is None or alpha == 0.0 else alpha * self._state + (1 - alpha) * raw
-        self._state = state
-        used = state
+        if self.filter_domain == "log_likelihood":
+            log_lik = fast.log_likelihoods(s_t, float(s_prev), float(tau_prev), float(grip_prev))
+            log_lik = np.maximum(log_lik, log_lik.max() - LOG_LIKELIHOOD_FLOOR)
+            state = (log_lik if self._state is None or alpha == 0.0
+                     else alpha * self._state + (1 - alpha) * log_lik)
+            self._state = state
+            used = np.exp(state - state.max())
+            used /= used.sum()
+        else:
+            raw = fast.responsibilities(s_t, float(s_prev), float(tau_prev), float(grip_prev))
+            state = (raw if self._state is None or alpha == 0.0
+                     else alpha * self._state + (1 - alpha) * raw)
+            self._state = state
+            used = state
         if self.hard_switch:
             used = fast.one_hot[int(state.argmax())]
         if s_next_desired is None:
@@ -816,6 +879,20 @@ class _FastPath:
             peak = part.max()
             out[j] = peak + np.log(np.exp(part - peak).sum())
         return out
+
+    def log_likelihoods(self, s_t: float, s_prev: float, tau_prev: float,
+                        grip_prev: float) -> np.ndarray:
+        """Per-module log-likelihoods (K,), joint (eq. 13) or conditional."""
+        log_terms = self._features(s_t, s_prev, tau_prev, grip_prev) @ self.f_matrix
+        n = int(self.f_offsets[-1])
+        if not self.conditional:
+            peak = log_terms.max()
+            sums = self.f_indicator @ np.exp(log_terms - peak)
+            if sums.min() > 0.0:
+                return np.log(sums) + peak
+            return self._log_sums(log_terms, self.f_offsets)
+        return (self._log_sums(log_terms[:n], self.f_offsets)
+                - self._log_sums(log_terms[n:], self.f_offsets))
 
     def responsibilities(self, s_t: float, s_prev: float, tau_prev: float,
                          grip_prev: float) -> np.ndarray:
@@ -1026,7 +1103,8 @@ def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: b
 def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        forward_candidates: Sequence[int], inverse_candidates: Sequence[int],
                        reference: Tensor | None = None, name: str = "",
-                       inverse_reg_covar: float | None = None, **fit_kwargs
+                       inverse_reg_covar: float | None = None,
+                       forward_reg_covar: float | None = None, **fit_kwargs
                        ) -> tuple[InternalModel, dict[str, dict[int, float]]]:
     """Fit one module's forward and inverse models by EM + BIC.
 
@@ -1037,13 +1115,18 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
     reference : Tensor, shape (T, 3), optional
     inverse_reg_covar : float, optional
         ``reg_covar`` of the inverse model only (default: the shared ``reg_covar``).
+    forward_reg_covar : float, optional
+        ``reg_covar`` of the forward model only (default: the shared ``reg_covar``).
 
     Returns
     -------
     module : InternalModel
     bic : dict with ``"forward"`` and ``"inverse"`` BIC curves.
     """
-    forward_model, bic_f = fit_forward_model(forward_data, forward_candidates, **fit_kwargs)
+    forward_kwargs = dict(fit_kwargs)
+    if forward_reg_covar is not None:
+        forward_kwargs["reg_covar"] = float(forward_reg_covar)
+    forward_model, bic_f = fit_forward_model(forward_data, forward_candidates, **forward_kwargs)
     inverse_kwargs = dict(fit_kwargs)
     if inverse_reg_covar is not None:
         inverse_kwargs["reg_covar"] = float(inverse_reg_covar)

@@ -241,6 +241,11 @@ def inverse_reg_covar(model: ModelConfig, n_segments: int) -> float:
     return max(float(model.reg_covar), float(model.inverse_reg_per_demo) / max(n_segments, 1))
 
 
+def forward_reg_covar(model: ModelConfig, n_segments: int) -> float:
+    """The forward models' ``reg_covar``: ``max(reg_covar, forward_reg_per_demo / n)``."""
+    return max(float(model.reg_covar), float(model.forward_reg_per_demo) / max(n_segments, 1))
+
+
 def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=None):
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
@@ -249,6 +254,7 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         else model.single_candidates,
         reference=_reference(demos, members, cluster, distances), name=name,
         inverse_reg_covar=inverse_reg_covar(model, len(members)),
+        forward_reg_covar=forward_reg_covar(model, len(members)),
         **_fit_kwargs(model, seed, progress))
     info = {
         "bic": bic,
@@ -258,6 +264,7 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
                          "inverse": module.inverse_model.n_components},
         "segments": len(members),
         "inverse_reg_covar": inverse_reg_covar(model, len(members)),
+        "forward_reg_covar": forward_reg_covar(model, len(members)),
     }
     return module, info
 
@@ -282,6 +289,7 @@ def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
                action_scale: Tensor | None = None, hard_switch: bool = False) -> MosaicMixer:
     """A :class:`MosaicMixer` with the options of ``mixer``."""
     return MosaicMixer(list(modules), smoothing=mixer.smoothing,
+                       filter_domain=mixer.filter_domain,
                        responsibility=mixer.responsibility,
                        compensation_torque=mixer.compensation_torque, hard_switch=hard_switch,
                        desired=mixer.desired, desired_velocity=mixer.desired_velocity,

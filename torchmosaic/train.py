@@ -165,10 +165,13 @@ def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: d
     writer.add_text("config", "```yaml\n" + OmegaConf.to_yaml(cfg, resolve=True) + "```")
     hparams = {
         "mixer.smoothing": cfg.mixer.smoothing,
+        "mixer.filter_domain": cfg.mixer.filter_domain,
         "mixer.responsibility": cfg.mixer.responsibility,
         "mixer.compensation_torque": cfg.mixer.compensation_torque,
         "model.training": cfg.model.training,
         "model.reg_covar": cfg.model.reg_covar,
+        "model.inverse_reg_per_demo": cfg.model.inverse_reg_per_demo,
+        "model.forward_reg_per_demo": cfg.model.forward_reg_per_demo,
         "model.max_iter": cfg.model.max_iter,
         "cluster.gamma": cfg.cluster.gamma,
         "cluster.margin": cfg.cluster.margin,

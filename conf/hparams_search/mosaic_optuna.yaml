@@ -23,6 +23,7 @@ hydra:
       seed: 1234
       n_startup_trials: 8
     params:
-      mixer.smoothing: interval(0.0, 0.97)
+      mixer.smoothing: interval(0.0, 0.995)
+      mixer.filter_domain: choice(log_likelihood, responsibility)
       mixer.responsibility: choice(joint, conditional)
       model.reg_covar: tag(log, interval(1e-8, 1e-3))

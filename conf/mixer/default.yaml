@@ -1,5 +1,6 @@
 # MOSAIC mixer (paper sec. 3.3, 4.4, Algorithm 2)
-smoothing: 0.8          # low-pass coefficient on the responsibilities, in [0, 1)
+smoothing: 0.95         # low-pass coefficient, in [0, 1); 0: no filter
+filter_domain: log_likelihood   # what is filtered: log_likelihood | responsibility (the paper's sec. 4.4)
 responsibility: joint   # joint (eq. 13) | conditional (original MOSAIC)
 compensation_torque: 0.0
 desired: reference      # s*_{t+1}: reference (barycenter velocity) | constant

@@ -6,7 +6,8 @@ max_iter: 100
 tol: 1.0e-4
 n_init: 1
 reg_covar: 1.0e-6
-inverse_reg_per_demo: 0.0   # inverse models: reg_covar >= this / n_segments (0: off)
+inverse_reg_per_demo: 0.02  # inverse models: reg_covar >= this / n_segments (0: off)
+forward_reg_per_demo: 0.02  # forward models: the same floor
 differences: true
 training: em            # em | gradient (EM, then joint fine-tuning through the mixer)
 gradient_steps: 100
