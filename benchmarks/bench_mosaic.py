@@ -48,7 +48,8 @@ def build_mixer(rng) -> MosaicMixer:
         inv = InverseModel(random_gmm(k, 6, rng), loc=torch.zeros(6), scale=torch.ones(6))
         reference = torch.from_numpy(np.cumsum(rng.random((200, 3)) * 0.01, 0))
         modules.append(InternalModel(fwd, inv, reference))
-    return MosaicMixer(modules, smoothing=0.8)
+    # the app's default filter (conf/mixer/default.yaml)
+    return MosaicMixer(modules, smoothing=0.95, filter_domain="log_likelihood")
 
 
 def time_per_call(fn, n: int, repeats: int = 5) -> float:
@@ -83,6 +84,15 @@ def bench_step() -> list[tuple[str, float]]:
     tq = torch.from_numpy(queries)
     step = time_per_call(one_step, 5000)
     step_tensor = time_per_call(one_step_tensor_inputs, 5000)
+    paper_filter = mixer.with_options(filter_domain="responsibility", smoothing=0.8)
+    paper_filter.reset()
+
+    def one_step_paper_filter():
+        i = state["i"] = (state["i"] + 1) % 1000
+        q = queries[i]
+        paper_filter.step(q[0], q[1], (q[2], q[3]))
+
+    step_paper = time_per_call(one_step_paper_filter, 5000)
     # the batched torch path for a single time step, for comparison
     s = torch.zeros(1, 1, dtype=torch.float64)
     a = torch.zeros(1, 1, 2, dtype=torch.float64)
@@ -102,6 +112,7 @@ def bench_step() -> list[tuple[str, float]]:
     rows = [
         ("step() floats in (3 modules: 25/40/15 Gaussians)", step),
         ("step() tensor inputs", step_tensor),
+        ("step() floats in, filter on the responsibilities", step_paper),
         ("forward() batched torch path, one step", batched),
         ("peer: gmr GMM.predict, 1 point, K=40, 4 -> 2", gmr_time),
     ]

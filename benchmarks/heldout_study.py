@@ -15,7 +15,7 @@ benchmark: no peer library takes part.
 
 Usage::
 
-    python benchmarks/heldout_study.py                         # default model, 7 runs
+    python benchmarks/heldout_study.py                         # default model, 12 runs
     python benchmarks/heldout_study.py --overrides model=fast  # the test suite's settings
     python benchmarks/heldout_study.py --seeds 0,1 --data-seeds "" --json study.json
 """
@@ -60,8 +60,8 @@ def run_once(overrides: list[str]) -> dict:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", default="0,1,2,3", help="EM seeds (data seed 0)")
-    parser.add_argument("--data-seeds", default="1,2,3", help="data seeds (EM seed 0)")
+    parser.add_argument("--seeds", default="0,1,2,3,4,5,6", help="EM seeds (data seed 0)")
+    parser.add_argument("--data-seeds", default="1,2,3,4,5", help="data seeds (EM seed 0)")
     parser.add_argument("--overrides", nargs="*", default=[],
                         help="extra Hydra overrides for every run, e.g. model=fast")
     parser.add_argument("--json", type=Path, help="also write the runs to this JSON file")
