@@ -34,6 +34,10 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
+def _num(value) -> str:
+    return "  -   " if value is None else f"{value:.4f}"
+
+
 def run_once(overrides: list[str]) -> dict:
     """The learning half with ``overrides``; returns the held-out numbers."""
     from hydra import compose, initialize_config_dir
@@ -51,7 +55,9 @@ def run_once(overrides: list[str]) -> dict:
     result = learn(plain, progress=False)
     held = result.heldout
     return {"overrides": overrides,
-            "teacher": {**held["rmse"], "oracle": held["rmse_oracle"]["mosaic"]},
+            # with one module, perfect responsibilities are the mixer itself
+            "teacher": {**held["rmse"], "oracle": held["rmse_oracle"].get("mosaic",
+                                                                        held["rmse"]["mosaic"])},
             "rollout": dict(held["rmse_rollout"]),
             "by_cluster": held["rmse_by_cluster"],
             "cluster_sizes": [int((result.clustering.labels == j).sum())
@@ -80,9 +86,9 @@ def main(argv=None) -> dict:
         run["seconds"] = time.perf_counter() - start
         runs.append(run)
         t, r, c = run["teacher"], run["rollout"], run["by_cluster"]
+        oracle = c.get("mosaic_oracle", c["mosaic"])
         clusters = "  ".join(
-            f"c{j + 1}({n}) {c['mosaic'][j] or float('nan'):.4f}/"
-            f"{c['single'][j] or float('nan'):.4f}/{c['mosaic_oracle'][j] or float('nan'):.4f}"
+            f"c{j + 1}({n}) {_num(c['mosaic'][j])}/{_num(c['single'][j])}/{_num(oracle[j])}"
             for j, n in enumerate(run["cluster_sizes"]))
         print(f"{' '.join(extra):13s} {t['mosaic']:7.4f} {t['single']:7.4f} "
               f"{t['hard_switch']:7.4f} {t['oracle']:7.4f} | {r['mosaic']:7.3f} "

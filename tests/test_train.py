@@ -181,3 +181,22 @@ def test_gradient_training_on_a_recorded_folder(tmp_path, cache_dir):
     assert "gradient" in metrics["stage_seconds"]
     # the same recordings give the same clustering as the synthetic run
     assert metrics["clusters"] == json.loads((first / "metrics.json").read_text())["clusters"]
+
+
+@pytest.mark.slow
+def test_heldout_study_script(tmp_path, cache_dir):
+    """benchmarks/heldout_study.py runs, and its JSON agrees with its own per-run numbers."""
+    out = tmp_path / "study.json"
+    args = [sys.executable, str(ROOT / "benchmarks" / "heldout_study.py"), "--seeds", "0,1",
+            "--data-seeds", "", "--json", str(out), "--overrides", *SMALL,
+            f"data.cache_dir={cache_dir}"]
+    done = subprocess.run(args, capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert done.returncode == 0, done.stderr[-2000:]
+    study = json.loads(out.read_text())
+    runs = study["runs"]
+    assert [r["overrides"][-1] for r in runs] == ["seed=0", "seed=1"]
+    wins = sum(r["teacher"]["mosaic"] < r["teacher"]["single"] for r in runs)
+    assert study["summary"]["teacher_below_single"]["mosaic"] == wins
+    assert study["summary"]["runs"] == 2
+    assert "below the single GMM in 2 runs" in done.stdout
