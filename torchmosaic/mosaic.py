@@ -61,6 +61,7 @@ __all__ = [
     "fit_internal_model",
     "fine_tune",
     "action_rmse",
+    "sequence_rmse",
     "rollout",
 ]
 
@@ -897,15 +898,13 @@ class _FastPath:
     def responsibilities(self, s_t: float, s_prev: float, tau_prev: float,
                          grip_prev: float) -> np.ndarray:
         """Unfiltered responsibilities (K,) from the forward models (eq. 13)."""
-        log_terms = self._features(s_t, s_prev, tau_prev, grip_prev) @ self.f_matrix
         if not self.conditional:
+            log_terms = self._features(s_t, s_prev, tau_prev, grip_prev) @ self.f_matrix
             # one global maximum: the best module's sum is >= 1, a module whose sum
             # underflows has a responsibility below 1e-300 anyway
             sums = self.f_indicator @ np.exp(log_terms - log_terms.max())
             return sums / sums.sum()                                       # eq. 13
-        n = int(self.f_offsets[-1])
-        scores = (self._log_sums(log_terms[:n], self.f_offsets)
-                  - self._log_sums(log_terms[n:], self.f_offsets))
+        scores = self.log_likelihoods(s_t, s_prev, tau_prev, grip_prev)
         scores = np.exp(scores - scores.max())
         return scores / scores.sum()
 
@@ -1035,10 +1034,32 @@ def action_rmse(mixer: MosaicMixer, sequences: Sequences, *, mode: str = "rollou
                             sequences.s_next).actions
     else:
         raise ValueError(f"mode must be 'rollout' or 'teacher', got {mode!r}")
-    err = (actions - sequences.a_t)[sequences.mask]                       # (N, 2)
+    return sequence_rmse(actions, sequences, mixer.action_scale if normalized else None)
+
+
+def sequence_rmse(actions: Tensor, sequences: Sequences, scale: Tensor | None = None,
+                  rows: Tensor | None = None) -> tuple[float | None, list[float]]:
+    """RMSE of ``actions`` (B, T, 2) against ``sequences.a_t`` over the valid samples.
+
+    Parameters
+    ----------
+    scale : Tensor, shape (2,), optional
+        Divide each channel's error by it before pooling.
+    rows : Tensor of bool, shape (B,), optional
+        Only these sequences.
+
+    Returns
+    -------
+    rmse : float or None
+        Pooled over both channels (scaled if asked); None if no sample is selected.
+    per_channel : list of 2 floats
+        Torque and grip RMSE in physical units (NaN if no sample is selected).
+    """
+    mask = sequences.mask if rows is None else sequences.mask & rows.unsqueeze(-1)
+    err = (actions - sequences.a_t)[mask]                                 # (N, 2)
     per_channel = err.pow(2).mean(0).sqrt().tolist()
-    pooled = (err / mixer.action_scale) if normalized else err
-    return float(pooled.pow(2).mean().sqrt()), per_channel
+    pooled = err if scale is None else err / scale
+    return (float(pooled.pow(2).mean().sqrt()) if err.numel() else None), per_channel
 
 
 def _standardization(z_raw: Tensor) -> tuple[Tensor, Tensor]:
@@ -1123,14 +1144,13 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
     module : InternalModel
     bic : dict with ``"forward"`` and ``"inverse"`` BIC curves.
     """
-    forward_kwargs = dict(fit_kwargs)
-    if forward_reg_covar is not None:
-        forward_kwargs["reg_covar"] = float(forward_reg_covar)
-    forward_model, bic_f = fit_forward_model(forward_data, forward_candidates, **forward_kwargs)
-    inverse_kwargs = dict(fit_kwargs)
-    if inverse_reg_covar is not None:
-        inverse_kwargs["reg_covar"] = float(inverse_reg_covar)
-    inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates, **inverse_kwargs)
+    def with_reg(reg: float | None) -> dict:
+        return fit_kwargs if reg is None else {**fit_kwargs, "reg_covar": float(reg)}
+
+    forward_model, bic_f = fit_forward_model(forward_data, forward_candidates,
+                                             **with_reg(forward_reg_covar))
+    inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates,
+                                             **with_reg(inverse_reg_covar))
     return InternalModel(forward_model, inverse_model, reference, name), \
         {"forward": bic_f, "inverse": bic_i}
 

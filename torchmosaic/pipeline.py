@@ -41,6 +41,7 @@ from torchmosaic.mosaic import (
     action_rmse,
     fine_tune,
     fit_internal_model,
+    sequence_rmse,
 )
 
 __all__ = [
@@ -231,30 +232,24 @@ def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: Mode
     return modules, fits
 
 
-def inverse_reg_covar(model: ModelConfig, n_segments: int) -> float:
-    """The inverse models' ``reg_covar`` for a module fitted on ``n_segments`` segments.
-
-    ``max(reg_covar, inverse_reg_per_demo / n_segments)`` (see
-    :class:`~torchmosaic.config.ModelConfig`); the single baseline gets the same rule with
-    all training segments.
-    """
-    return max(float(model.reg_covar), float(model.inverse_reg_per_demo) / max(n_segments, 1))
-
-
-def forward_reg_covar(model: ModelConfig, n_segments: int) -> float:
-    """The forward models' ``reg_covar``: ``max(reg_covar, forward_reg_per_demo / n)``."""
-    return max(float(model.reg_covar), float(model.forward_reg_per_demo) / max(n_segments, 1))
+def size_aware_reg_covar(model: ModelConfig, per_demo: float, n_segments: int) -> float:
+    """``max(reg_covar, per_demo / n_segments)``: the variance floor of a model fitted on
+    ``n_segments`` segments, with ``per_demo`` one of ``model.forward_reg_per_demo`` and
+    ``model.inverse_reg_per_demo`` (see :class:`~torchmosaic.config.ModelConfig`). The
+    single baseline gets the same rule with all training segments."""
+    return max(float(model.reg_covar), float(per_demo) / max(n_segments, 1))
 
 
 def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=None):
+    regs = {kind: size_aware_reg_covar(model, getattr(model, f"{kind}_reg_per_demo"),
+                                       len(members)) for kind in ("forward", "inverse")}
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
         forward_candidates=model.forward_candidates,
         inverse_candidates=model.inverse_candidates if name != "single"
         else model.single_candidates,
         reference=_reference(demos, members, cluster, distances), name=name,
-        inverse_reg_covar=inverse_reg_covar(model, len(members)),
-        forward_reg_covar=forward_reg_covar(model, len(members)),
+        inverse_reg_covar=regs["inverse"], forward_reg_covar=regs["forward"],
         **_fit_kwargs(model, seed, progress))
     info = {
         "bic": bic,
@@ -263,8 +258,8 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         "n_components": {"forward": module.forward_model.n_components,
                          "inverse": module.inverse_model.n_components},
         "segments": len(members),
-        "inverse_reg_covar": inverse_reg_covar(model, len(members)),
-        "forward_reg_covar": forward_reg_covar(model, len(members)),
+        "inverse_reg_covar": regs["inverse"],
+        "forward_reg_covar": regs["forward"],
     }
     return module, info
 
@@ -299,15 +294,6 @@ def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
 # ----------------------------------------------------------------------------------------
 # stage 4: evaluation
 # ----------------------------------------------------------------------------------------
-
-def _normalized_rmse(actions: Tensor, sequences: Sequences, scale: Tensor,
-                     rows: Tensor | None = None) -> float | None:
-    """Pooled RMSE of ``actions`` (B, T, 2), each channel divided by ``scale``, over the
-    valid samples of the sequences ``rows`` (bool (B,); all if None); None if none."""
-    mask = sequences.mask if rows is None else sequences.mask & rows.unsqueeze(-1)
-    err = ((actions - sequences.a_t) / scale)[mask]
-    return float(err.pow(2).mean().sqrt()) if err.numel() else None
-
 
 def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
                      labels: Tensor | None = None) -> dict:
@@ -349,18 +335,18 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
     labels = None if labels is None else torch.as_tensor(labels).long()
     n_clusters = 0 if labels is None else int(labels.max()) + 1
     for name, mixer in controllers.items():
-        pooled, (torque, grip) = action_rmse(mixer, sequences, mode="teacher")
+        scale = mixer.action_scale
+        with torch.no_grad():
+            out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
+        pooled, (torque, grip) = sequence_rmse(out.actions, sequences, scale)
         result["rmse"][name] = pooled
         result["rmse_torque"][name] = torque
         result["rmse_grip"][name] = grip
         result["rmse_rollout"][name] = action_rmse(mixer, sequences, mode="rollout")[0]
         if labels is None:
             continue
-        with torch.no_grad():
-            out = mixer(sequences.s_t, sequences.s_prev, sequences.a_prev, sequences.s_next)
-        scale = mixer.action_scale
         result["rmse_by_cluster"][name] = [
-            _normalized_rmse(out.actions, sequences, scale, labels == j)
+            sequence_rmse(out.actions, sequences, scale, labels == j)[0]
             for j in range(n_clusters)]
         if mixer.n_modules > 1:
             mask = sequences.mask.unsqueeze(-1).to(out.responsibilities)
@@ -370,9 +356,9 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
                 # each segment gets its own cluster's command: out.module_actions (B, T, K, 2)
                 own = out.module_actions[torch.arange(len(labels)), :, labels]  # (B, T, 2)
                 own = own + own.new_tensor([mixer.compensation_torque, 0.0])
-                result["rmse_oracle"][name] = _normalized_rmse(own, sequences, scale)
+                result["rmse_oracle"][name] = sequence_rmse(own, sequences, scale)[0]
                 result["rmse_by_cluster"][f"{name}_oracle"] = [
-                    _normalized_rmse(own, sequences, scale, labels == j)
+                    sequence_rmse(own, sequences, scale, labels == j)[0]
                     for j in range(n_clusters)]
     return result
 
