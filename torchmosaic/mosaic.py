@@ -473,7 +473,7 @@ class MosaicMixer(nn.Module):
         self.register_buffer("action_scale", torch.ones(2, dtype=dtype) if action_scale is None
                              else torch.as_tensor(action_scale, dtype=dtype).clone())
         self._fast: _FastPath | None = None
-        self._state: np.ndarray | None = None
+        self._state: np.ndarray | list[float] | None = None
         self._n = 0
 
     @property
@@ -697,13 +697,18 @@ class MosaicMixer(nn.Module):
         s_t = float(s_t)
         alpha = self.smoothing
         if self.filter_domain == "log_likelihood":
-            log_lik = fast.log_likelihoods(s_t, float(s_prev), float(tau_prev), float(grip_prev))
-            log_lik = np.maximum(log_lik, log_lik.max() - LOG_LIKELIHOOD_FLOOR)
+            # K is small: Python floats cost about 2 us here against about 6 us for numpy
+            log_lik = fast.log_likelihoods(s_t, float(s_prev), float(tau_prev),
+                                           float(grip_prev)).tolist()
+            floor = max(log_lik) - LOG_LIKELIHOOD_FLOOR
+            log_lik = [v if v > floor else floor for v in log_lik]
             state = (log_lik if self._state is None or alpha == 0.0
-                     else alpha * self._state + (1 - alpha) * log_lik)
+                     else [alpha * x + (1 - alpha) * v for x, v in zip(self._state, log_lik)])
             self._state = state
-            used = np.exp(state - state.max())
-            used /= used.sum()
+            peak = max(state)
+            weights = [math.exp(v - peak) for v in state]
+            total = sum(weights)
+            used = np.array([w / total for w in weights])
         else:
             raw = fast.responsibilities(s_t, float(s_prev), float(tau_prev), float(grip_prev))
             state = (raw if self._state is None or alpha == 0.0
@@ -711,7 +716,7 @@ class MosaicMixer(nn.Module):
             self._state = state
             used = state
         if self.hard_switch:
-            used = fast.one_hot[int(state.argmax())]
+            used = fast.one_hot[int(used.argmax())]
         if s_next_desired is None:
             if self.desired == "reference":
                 column = fast.increments[:, min(self._n, fast.increments.shape[1] - 1)]
