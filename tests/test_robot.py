@@ -86,13 +86,13 @@ def held_b4():
 
 def test_static_hold_sensor_tracks_commanded_torque_and_cap_stays(held_b4):
     scene, mapper, q = held_b4
-    angle0 = scene.read().cap_angle
+    angle0 = scene.truth().cap_angle
     for torque in (0.5, 1.0, 2.0, 2.6):  # all below b4's 3 N·m seal
         measured = _turn(scene, mapper, q, torque, 200.0, 0.6)
         settled = measured[-20:].mean()
         assert abs(settled - torque) <= 0.05 * torque, (torque, settled)
         # sub-breakaway: the cap does not move (a frictionloss-only seal would creep)
-        assert abs(scene.read().cap_angle - angle0) < 2e-3
+        assert abs(scene.truth().cap_angle - angle0) < 2e-3
         assert scene.cap_hinge.friction.stuck and not scene.cap_hinge.friction.seal_broken
 
 
@@ -101,8 +101,8 @@ def test_above_breakaway_the_cap_turns_and_kinetic_friction_acts():
     _turn(scene, mapper, q, 3.4, 280.0, 0.6)
     friction = scene.cap_hinge.friction
     assert friction.seal_broken and friction.breaks >= 1
-    assert scene.read().cap_angle > 0.1
-    assert scene.read().cap_rise > 0.0  # the thread lifts the cap
+    assert scene.truth().cap_angle > 0.1
+    assert scene.truth().cap_rise > 0.0  # the thread lifts the cap
 
 
 def test_too_little_grip_slips_and_enough_grip_holds():
@@ -112,7 +112,7 @@ def test_too_little_grip_slips_and_enough_grip_holds():
     q7 = scene.read().q[6]
     _turn(scene, mapper, q, 2.0, 80.0, 0.5)
     wrist = q7 - scene.read().q[6]
-    assert wrist > 0.05 and abs(scene.read().cap_angle) < 2e-3  # 0.8 N·m net on 1.2 kg·m²
+    assert wrist > 0.05 and abs(scene.truth().cap_angle) < 2e-3  # 0.8 N·m net on 1.2 kg·m²
     # 250 N gives 3.8 N·m of friction, well above 2 N·m: the wrist barely moves (creep only)
     scene, mapper, q = _gripped_scene("b4", grip=250.0)
     q7 = scene.read().q[6]

@@ -419,7 +419,7 @@ def validate(cfg: Any) -> Any:
     choice("mixer.filter_domain", ("log_likelihood", "responsibility"))
     choice("mixer.responsibility", ("joint", "conditional"))
     number("mixer.compensation_torque")
-    choice("mixer.desired", ("reference", "constant"))
+    choice("mixer.desired", ("reference", "progress", "constant"))
     number("mixer.desired_velocity")
     positive("mixer.dt")
     # top level

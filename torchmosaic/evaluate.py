@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from torchmosaic._io import atomic_write_json  # noqa: E402
 from torchmosaic.bottle import bottle_from_dict  # noqa: E402
+from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict  # noqa: E402
 
 __all__ = ["run_robot_evaluation", "summarize", "evaluate", "main"]
@@ -75,8 +76,13 @@ def summarize(results: list) -> dict:
         values = [v for v in values if v is not None]
         return float(np.mean(values)) if values else None
 
+    from torchmosaic.robot.metrics import grip_statistics, tracking, turn_profile
+
+    turns = [t for r in results for t in r.turns]
+    profiles = [turn_profile(t) for t in turns if len(t["s"])]
     return {
         "success_rate": len(opened) / n if n else 0.0,
+        "detected_rate": sum(r.detected for r in results) / n if n else 0.0,
         "successes": len(opened),
         "cycles_to_open": mean([r.cycles for r in opened]),
         "cycles": [int(r.cycles) for r in results],
@@ -91,7 +97,117 @@ def summarize(results: list) -> dict:
         "clamps": clamps,
         "failure_reasons": dict(reasons),
         "real_time_factor": _rtf(results),
+        "tracking": tracking(turns),
+        **{f"turning_{k}": v for k, v in grip_statistics(profiles, 0.01).items()},
     }
+
+
+def _nanmean(values) -> float | None:
+    values = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(values)) if values else None
+
+
+def run_human(specs, robot: RobotConfig) -> dict:
+    """The demonstrator on each episode's (randomized) bottle: the reference strategy.
+
+    Returns
+    -------
+    dict
+        ``{"summary": metrics.json entry, "profiles": per run, per cycle (T, 3) arrays}``.
+    """
+    from torchmosaic.bottle import CAPS
+    from torchmosaic.data.synthesize import demonstrate
+    from torchmosaic.robot.metrics import grip_statistics, human_profile
+
+    cap = CAPS[robot.cap]
+    profiles, opened, cycles, times = [], [], [], []
+    for spec in specs:
+        runs, ok = demonstrate(spec.bottle, cap, np.random.default_rng(spec.noise_seed),
+                               max_cycles=robot.max_cycles)
+        profiles.append([human_profile(c, robot.control_rate_hz) for c in runs])
+        opened.append(ok)
+        cycles.append(len(runs))
+        times.append(runs[-1].start + runs[-1].duration if runs else None)
+    n = len(specs)
+    flat = [p for run in profiles for p in run]
+    summary = {
+        "success_rate": sum(opened) / n if n else 0.0,
+        "successes": int(sum(opened)),
+        "cycles_to_open": _nanmean([c for c, ok in zip(cycles, opened) if ok]),
+        "cycles": cycles,
+        "time_to_open": _nanmean([t for t, ok in zip(times, opened) if ok]),
+        "failure_reasons": {"max_cycles": n - int(sum(opened))} if n - sum(opened) else {},
+        "slip_events": None,
+        "tracking": None,
+        **{f"turning_{k}": v for k, v in
+           grip_statistics(flat, 1.0 / robot.control_rate_hz).items()},
+        "note": "the synthetic demonstrator (torchmosaic.data.synthesize.demonstrate) on the "
+                "same randomized bottles; time includes its reach and release",
+    }
+    return {"summary": summary, "profiles": profiles}
+
+
+def _training_reference(checkpoint: dict, bottle: str, cap: str) -> dict:
+    """What the metrics compare with, rebuilt from the checkpoint's data config.
+
+    ``expected``: cycle -> module index (0-based) of the human's segments of this bottle (the
+    clustering's labels for a trained setup, else the nearest cluster by the clustering's
+    distance); ``threshold``: the single forward model's 0.1 % log-likelihood quantile on its
+    training rows; ``feature_scale``: the clustering's feature scale.
+    """
+    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.checkpoint import load_controllers
+    from torchmosaic.config import DataConfig
+    from torchmosaic.data.synthesize import demonstrate
+    from torchmosaic.dtw import pairwise
+    from torchmosaic.pipeline import load_demonstrations, split_repetitions
+    from torchmosaic.robot.metrics import human_profile, log_likelihood_threshold
+
+    data = DataConfig(**checkpoint["config"]["data"])
+    demos, _ = load_demonstrations(data)
+    labels = [int(v) for v in checkpoint["cluster_labels"]]
+    if len(labels) != len(demos):
+        raise ValueError("the checkpoint's clustering does not match its data config")
+    train, _ = split_repetitions(demos, data.heldout_repetitions)
+    single = load_controllers(checkpoint)["single"]
+    threshold = log_likelihood_threshold(single, demos.forward_data(train))
+    scale = [float(v) for v in demos.feature_scale]
+    setup = f"{bottle}{cap}"
+    expected: dict[int, int] = {}
+    by_cycle: dict[int, list[int]] = {}
+    for segment, label in zip(demos.segments, labels):
+        if segment.setup == setup:
+            by_cycle.setdefault(int(segment.cycle), []).append(label)
+    source = "clustering"
+    if by_cycle:
+        expected = {c: max(set(v), key=v.count) for c, v in by_cycle.items()}
+    else:  # an unseen bottle: the human's synthesized segments go to the nearest cluster
+        source = "nearest cluster"
+        try:
+            nominal = load_bottle(bottle)
+        except FileNotFoundError:
+            nominal = None
+        if nominal is not None:
+            human = []
+            for rep in range(3):
+                runs, _ = demonstrate(nominal, CAPS[cap], np.random.default_rng([7, rep]))
+                human.extend((c + 1, human_profile(r)) for c, r in enumerate(runs[:data.n_cycles]))
+            import torch
+
+            train_series = demos.series()
+            series = train_series + [torch.as_tensor(p / np.asarray(scale), dtype=torch.float64)
+                                     for _, p in human]
+            matrix = pairwise(series).numpy()
+            n = len(train_series)
+            k = max(labels) + 1
+            votes: dict[int, list[int]] = {}
+            for i, (c, _) in enumerate(human):
+                row = matrix[n + i, :n]
+                mean = [row[[j for j in range(n) if labels[j] == m]].mean() for m in range(k)]
+                votes.setdefault(c, []).append(int(np.argmin(mean)))
+            expected = {c: max(set(v), key=v.count) for c, v in votes.items()}
+    return {"expected": expected, "threshold": threshold, "feature_scale": scale,
+            "expected_source": source}
 
 
 def _rtf(results) -> float | None:
@@ -100,7 +216,7 @@ def _rtf(results) -> float | None:
     return float(sim / wall) if wall > 0 else None
 
 
-def _trace_figure(result, title: str):
+def _trace_figure(result, title: str, expected: dict | None = None):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -117,12 +233,15 @@ def _trace_figure(result, title: str):
             ax.axvspan(sel[0], sel[-1], color="0.92", zorder=0)
     angle = np.where(turning, tr["angle"], np.nan)
     true = np.where(turning, tr["true_angle"], np.nan)
-    axes[0].plot(t, np.degrees(angle), label="wrist (measured)")
-    axes[0].plot(t, np.degrees(true), "--", label="cap (true)")
+    axes[0].plot(t, np.degrees(angle), label="wrist encoder (what the controller sees)")
+    axes[0].plot(t, np.degrees(true), "--", label="cap (simulator truth, not seen)")
     axes[0].set_ylabel("displacement (deg)")
     axes[0].legend(loc="upper left", fontsize=8)
-    axes[1].plot(t, tr["torque"], label="commanded")
+    axes[1].plot(t, tr["torque"], label="commanded (models)")
     axes[1].plot(t, tr["bottle_torque"], alpha=0.7, label="bottle F/T sensor")
+    if "applied_torque" in tr:
+        axes[1].plot(t, tr["applied_torque"], alpha=0.4, lw=0.8,
+                     label="arm, with line 16's compensation")
     axes[1].set_ylabel("torque (N·m)")
     axes[1].legend(loc="upper left", fontsize=8)
     axes[2].plot(t, tr["grip"], label="commanded")
@@ -136,7 +255,15 @@ def _trace_figure(result, title: str):
             if len(r) == width:
                 resp[i] = r
         for k in range(width):
-            axes[3].plot(t, resp[:, k], label=f"module {k + 1}")
+            axes[3].plot(t, resp[:, k], color=f"C{k}", label=f"module {k + 1}")
+        if expected:  # the human's cluster of the same cycle (Figs. 12-13 style)
+            last = max(expected)
+            for c in np.unique(cycles[turning]):
+                sel = t[turning & (cycles == c)]
+                k = expected.get(int(c), expected[last])
+                axes[3].axvspan(sel[0], sel[-1], color=f"C{k}", alpha=0.15, zorder=0)
+            axes[3].set_title("shaded: the module of the human's segment of that cycle",
+                              fontsize=8)
         axes[3].legend(loc="upper left", fontsize=8)
     else:
         axes[3].text(0.5, 0.5, "no modules (fixed ramp)", ha="center", va="center",
@@ -159,10 +286,11 @@ def _comparison_figure(summary: dict, bottle: str):
     names = list(summary)
     fig, axes = plt.subplots(1, 4, figsize=(13, 3.2))
     panels = [("success_rate", "success rate"), ("cycles_to_open", "cycles to open"),
-              ("mean_peak_grip", "mean peak grip (N)"), ("mean_slip_events", "slip events")]
+              ("turning_grip_impulse", "grip impulse per cycle (N·s)"),
+              ("distance_to_human", "distance to the human")]
     for ax, (key, label) in zip(axes, panels):
-        values = [summary[n][key] if summary[n][key] is not None else 0.0 for n in names]
-        ax.bar(names, values, color=["C0", "C1", "C2", "C3"][:len(names)])
+        values = [summary[n].get(key) or 0.0 for n in names]
+        ax.bar(names, values, color=[f"C{i}" for i in range(len(names))])
         ax.set_title(label, fontsize=10)
         ax.tick_params(axis="x", labelrotation=30, labelsize=8)
     fig.suptitle(f"robot evaluation on {bottle}")
@@ -235,8 +363,49 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
 
     summary = {name: summarize(rs) for name, rs in results.items()}
     all_results = [r for rs in results.values() for r in rs]
+    human = run_human(specs, robot) if "human" in robot.controllers else None
+    reference = None
+    if checkpoint_path is not None:
+        try:
+            reference = _training_reference(checkpoint, bottle.name, robot.cap)
+        except Exception as error:  # the data the checkpoint was trained on is not at hand
+            notes.append(f"no distance/agreement/out-of-data metrics: {error}")
+    expected = reference["expected"] if reference else None
+    if human is not None:
+        summary["human"] = human["summary"]
+    scale = reference["feature_scale"] if reference else DEFAULT_FEATURE_SCALE
+    from torchmosaic.robot.metrics import (
+        module_agreement,
+        out_of_data_share,
+        profile_distance,
+        turn_profile,
+    )
+
+    human_profiles = human["profiles"] if human is not None else None
+    for name, rs in results.items():
+        entry = summary[name]
+        if human_profiles:
+            robot_profiles = [[turn_profile(t) for t in r.turns if len(t["s"])] for r in rs]
+            distances = profile_distance(robot_profiles, human_profiles, scale)
+            entry["distance_to_human"] = _nanmean(distances)
+        if reference:
+            entry["out_of_data_share"] = out_of_data_share(
+                controllers["single"], [t for r in rs for t in r.turns], reference["threshold"])
+            if name in ("mosaic", "hard_switch"):
+                entry["module_agreement"] = module_agreement(
+                    [t for r in rs for t in r.turns], expected, 1.0 / robot.control_rate_hz)
+                entry["module_agreement"]["expected"] = {str(k): v for k, v in
+                                                         expected.items()}
+    if human is not None and human_profiles:
+        summary["human"]["distance_to_human"] = _nanmean(
+            profile_distance(human_profiles, human_profiles, scale, exclude_self=True))
     metrics = {
         "bottle": bottle.name,
+        "previous_action": robot.previous_action,
+        "compensation": robot.compensation,
+        "expected_modules": None if reference is None else {
+            "source": reference["expected_source"],
+            "by_cycle": {str(k): v for k, v in reference["expected"].items()}},
         "cap": robot.cap,
         "episodes": episodes,
         "cycle_angle": cycle_angle,
@@ -263,7 +432,8 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
             if not r.trace:
                 continue
             index = r.params.get("index", 0)
-            fig = _trace_figure(r, f"{name} on {bottle.name}, episode {index}")
+            fig = _trace_figure(r, f"{name} on {bottle.name}, episode {index}",
+                                expected if name in ("mosaic", "hard_switch") else None)
             path = out / f"trace_{name}_{index}.png"
             fig.savefig(path, dpi=90)
             figures.append(str(path))
@@ -274,7 +444,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
             for key in ("success_rate", "cycles_to_open", "mean_peak_grip", "slip_events"):
                 if summary[name][key] is not None:
                     writer.add_scalar(f"robot/{name}/{key}", summary[name][key])
-    fig = _comparison_figure(summary, bottle.name)
+    fig = _comparison_figure({k: v for k, v in summary.items()}, bottle.name)
     fig.savefig(out / "comparison.png", dpi=90)
     figures.append(str(out / "comparison.png"))
     if writer is not None:
@@ -282,9 +452,10 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
     plt.close(fig)
     metrics["figures"] = figures
     for name, entry in summary.items():
-        log.info("robot %s on %s: success %.0f%%, cycles %s, peak grip %.0f N, slips %d",
-                 name, bottle.name, 100 * entry["success_rate"], entry["cycles_to_open"],
-                 entry["peak_grip"], entry["slip_events"])
+        log.info("robot %s on %s: success %.0f%%, cycles %s, peak grip %s N, distance to "
+                 "human %s", name, bottle.name, 100 * entry["success_rate"],
+                 entry["cycles_to_open"], entry.get("turning_peak_grip"),
+                 entry.get("distance_to_human"))
     return metrics
 
 

@@ -70,6 +70,7 @@ _LOG_2PI = math.log(2.0 * math.pi)
 # nats below the best module's: a single outlier sample cannot shut a module out for long.
 LOG_LIKELIHOOD_FLOOR = 1000.0
 FILTER_DOMAINS = ("responsibility", "log_likelihood")
+DESIRED = ("reference", "progress", "constant")
 
 
 # ----------------------------------------------------------------------------------------
@@ -342,6 +343,24 @@ class InternalModel(nn.Module):
         inc = angle[1:] - angle[:-1]
         return torch.cat([inc, inc[-1:]])
 
+    @property
+    def progress_table(self) -> tuple[Tensor, Tensor]:
+        """The reference's increment as a function of its angle, for ``desired="progress"``.
+
+        Returns
+        -------
+        angle, increment : Tensor, shape (M,)
+            Strictly increasing reference angles (rad) and the angle increment per step the
+            reference has there; empty without a reference.
+        """
+        inc = self.reference_increments
+        if inc.numel() == 0:
+            return inc, inc
+        angle = torch.cummax(self.reference[:, 0], 0).values
+        keep = torch.ones_like(angle, dtype=torch.bool)
+        keep[1:] = angle[1:] > angle[:-1]
+        return angle[keep], inc[keep].clamp(min=0.0)
+
     def spec(self) -> dict:
         """Plain-value description for rebuilding an empty module before load_state_dict."""
         return {
@@ -430,8 +449,11 @@ class MosaicMixer(nn.Module):
         Constant torque (N·m) added to the blended torque (Algorithm 2, line 16).
     hard_switch : bool
         Use the argmax of the filtered responsibilities (one module at a time), a baseline.
-    desired : {"reference", "constant"}
-        Default source of ``s*_{t+1}``; see the module docstring.
+    desired : {"reference", "progress", "constant"}
+        Default source of ``s*_{t+1}``; see the module docstring. ``"progress"`` takes each
+        module's reference increment at the reference angle the cap has reached, not at the
+        time since ``reset()``: a cap that is still stuck is asked to stay, however long the
+        demonstrations took to break it.
     desired_velocity : float
         rad/s for ``desired="constant"``.
     dt : float
@@ -455,8 +477,8 @@ class MosaicMixer(nn.Module):
         if responsibility not in ("joint", "conditional"):
             raise ValueError(f"responsibility must be 'joint' or 'conditional', "
                              f"got {responsibility!r}")
-        if desired not in ("reference", "constant"):
-            raise ValueError(f"desired must be 'reference' or 'constant', got {desired!r}")
+        if desired not in DESIRED:
+            raise ValueError(f"desired must be one of {DESIRED}, got {desired!r}")
         if filter_domain not in FILTER_DOMAINS:
             raise ValueError(f"filter_domain must be 'responsibility' or 'log_likelihood', "
                              f"got {filter_domain!r}")
@@ -610,6 +632,17 @@ class MosaicMixer(nn.Module):
             columns.append(inc[index])
         return torch.stack(columns, dim=-1)
 
+    def _progress_increments(self, s_t: Tensor) -> Tensor:
+        """(..., K) reference increments at the reference angle ``s_t`` has reached."""
+        columns = []
+        for m in self.internal_models:
+            angle, inc = (v.to(s_t) for v in m.progress_table)
+            if inc.numel() == 0:
+                raise ValueError(f"module {m.name or '?'} has no reference trajectory; pass "
+                                 "s_next_desired or use desired='constant'")
+            columns.append(_interp(s_t, angle, inc))
+        return torch.stack(columns, dim=-1)
+
     def forward(self, s_t: Tensor, s_prev: Tensor, a_prev: Tensor,
                 s_next_desired: Tensor | None = None) -> MixerOutput:
         """Batched, teacher-forced mixing over whole sequences (differentiable).
@@ -643,6 +676,9 @@ class MosaicMixer(nn.Module):
         if s_next_desired is None:
             if self.desired == "reference":
                 inc = self._reference_increments(s_t.shape[1], s_t)         # (T, K)
+                s_next_desired = s_t + (filtered * inc).sum(-1)
+            elif self.desired == "progress":
+                inc = self._progress_increments(s_t)                       # (B, T, K)
                 s_next_desired = s_t + (filtered * inc).sum(-1)
             else:
                 s_next_desired = s_t + self.desired_velocity * self.dt
@@ -721,6 +757,9 @@ class MosaicMixer(nn.Module):
             if self.desired == "reference":
                 column = fast.increments[:, min(self._n, fast.increments.shape[1] - 1)]
                 s_next = s_t + float(used @ column)
+            elif self.desired == "progress":
+                column = np.array([np.interp(s_t, x, y) for x, y in fast.progress])
+                s_next = s_t + float(used @ column)
             else:
                 s_next = s_t + self.desired_velocity * self.dt
         else:
@@ -730,6 +769,23 @@ class MosaicMixer(nn.Module):
         action[0] += self.compensation_torque
         self._n += 1
         return torch.from_numpy(action), torch.from_numpy(used.copy())
+
+
+def _interp(x: Tensor, xp: Tensor, fp: Tensor) -> Tensor:
+    """``numpy.interp`` in torch: piecewise linear, held at the ends.
+
+    Parameters
+    ----------
+    x : Tensor, shape (...)
+    xp, fp : Tensor, shape (M,)
+        Increasing abscissae and their values.
+    """
+    if xp.numel() == 1:
+        return fp.expand_as(x).clone()
+    i = torch.searchsorted(xp, x.detach().contiguous()).clamp(1, xp.numel() - 1)
+    x0, x1, f0, f1 = xp[i - 1], xp[i], fp[i - 1], fp[i]
+    w = ((x - x0) / (x1 - x0)).clamp(0.0, 1.0)
+    return f0 + w * (f1 - f0)
 
 
 class _FastPath:
@@ -784,6 +840,8 @@ class _FastPath:
                 self.increments[j, inc.size:] = inc[-1]
             else:
                 self.increments[j] = np.nan  # only used when s_next_desired is None
+        self.progress = [tuple(v.detach().double().cpu().numpy() for v in m.progress_table)
+                         for m in modules]
         self._phi = np.zeros(21)
         self._phi[20] = 1.0
         self._outer = self._phi[:16].reshape(4, 4)

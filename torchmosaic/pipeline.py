@@ -86,7 +86,8 @@ def data_hash(data: DataConfig) -> str:
 
 
 def _synthesize_cached(data: DataConfig, *, progress: bool) -> tuple[list, Path]:
-    from torchmosaic.data import read_dataset, synthesize, write_dataset
+    from torchmosaic.data import read_dataset, write_dataset
+    from torchmosaic.data.synthesize import synthesize
 
     cache = Path(os.path.expanduser(data.cache_dir)) / f"synthetic-{data_hash(data)}"
     if cache.is_dir():

@@ -78,7 +78,7 @@ def play(cfg: DictConfig) -> int:
     with mujoco.viewer.launch_passive(scene.model, scene.data) as viewer:
         clock = [time.perf_counter(), scene.time]
 
-        def sync(_scene) -> None:
+        def sync() -> None:
             viewer.sync()
             ahead = (scene.time - clock[1]) - (time.perf_counter() - clock[0])
             if ahead > 0:
@@ -87,7 +87,7 @@ def play(cfg: DictConfig) -> int:
         episode = Episode(scene, _make_policy(source), robot, cycle_angle=cycle_angle,
                           kinematics=_kinematics(robot.model_path),
                           rng=np.random.default_rng(spec.noise_seed), q_grasp=q_grasp,
-                          frame_callback=sync)
+                          truth=scene.truth, frame_callback=sync)
         result = episode.run()
         print(f"{'opened' if result.success else 'failed: ' + result.reason} after "
               f"{result.cycles} cycles, {result.sim_time:.1f} s")

@@ -23,8 +23,14 @@ episode_timeout: 90.0
 ramp_rate: 3.0
 ramp_grip_ratio: 85.53    # N per N·m: 1.3 x the slip limit of c3 (mu 0.8, r 19 mm)
 ramp_max_torque: 1.155    # tuned on b2c3: tune_ramp() -> 1.05 N·m opens 10/10 episodes, +10 %
-previous_action: commanded   # a_{t-1} for the policy: commanded | measured (F/T + fingertips)
-controllers: [mosaic, single, hard_switch, ramp]
+previous_action: measured  # a_{t-1}: measured (F/T + fingertips, Alg. 2 line 4) | commanded (a departure)
+compensation: true        # Alg. 2 line 16: the wrist adds joint 7's own inertia and damping
+rendered_inertia: 0.001   # kg·m², the light hand the wrist renders while the cap turns (a person's hand)
+velocity_noise: 0.001     # rad/s, joint 7 velocity in the physics-rate loop
+grip_noise: 0.2           # N, fingertip grip fed back as a_{t-1}
+grip_integral_gain: 20.0  # 1/s, fingertip-force loop
+free_torque: 0.03         # N·m: below it while the wrist turns, the thread has run out
+controllers: [mosaic, single, hard_switch, ramp, human]
 workers: 0                # 0: one process per core
 render: false
 render_fps: 15

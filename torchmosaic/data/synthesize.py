@@ -60,7 +60,8 @@ from .recording import (
     Recording,
 )
 
-__all__ = ["DEFAULT_SETUPS", "Demonstrator", "synthesize", "synthesize_one", "main"]
+__all__ = ["DEFAULT_SETUPS", "Demonstrator", "DemonstratedCycle", "demonstrate", "synthesize",
+           "synthesize_one", "main"]
 
 _SIM_RATE = 500.0  # Hz, physics and policy step
 _TRUTH_RATE = 100.0  # Hz, truth.csv
@@ -305,6 +306,71 @@ def _turn_cycle(
     n = i + 1
     return (np.array(cap_angles[:n]), np.array(torques[:n]), np.array(reactions[:n]),
             np.array(grips[:n]), angle)
+
+
+@dataclass
+class DemonstratedCycle:
+    """One turning cycle of :func:`demonstrate` at the simulation rate (500 Hz).
+
+    Attributes
+    ----------
+    angle : ndarray, shape (T,)
+        Cap angle since the start of this cycle (rad).
+    torque : ndarray, shape (T,)
+        Thread torque the F/T sensor under the bottle reads (N·m).
+    grip : ndarray, shape (T,)
+        Grip force (N).
+    start : float
+        Time (s) of first contact since the demonstration began (reach and release of
+        the earlier cycles included).
+    """
+
+    angle: np.ndarray
+    torque: np.ndarray
+    grip: np.ndarray
+    start: float
+
+    @property
+    def duration(self) -> float:
+        return len(self.angle) / _SIM_RATE
+
+
+def demonstrate(bottle, cap: Cap, rng: np.random.Generator, *,
+                person: Demonstrator | None = None, max_cycles: int = 12
+                ) -> tuple[list[DemonstratedCycle], bool]:
+    """The demonstrator opening one bottle, as physics only (no sensor streams).
+
+    The same feedback policy and trial variability as :func:`synthesize_one`, on a given
+    (possibly unseen or randomized) :class:`~torchmosaic.bottle.Bottle`: the reference
+    strategy ("the human") the robot evaluation compares its controllers with.
+
+    Parameters
+    ----------
+    bottle : Bottle
+    cap : Cap
+    rng : numpy.random.Generator
+    person : Demonstrator, optional
+    max_cycles : int
+        Give up after this many cycles.
+
+    Returns
+    -------
+    cycles : list of DemonstratedCycle
+    opened : bool
+        Whether the thread ran out within ``max_cycles``.
+    """
+    person = person or Demonstrator()
+    style = _draw_style(rng, cap)
+    friction = CapFriction(bottle)
+    angle, clock = 0.0, 0.0
+    cycles = []
+    while not friction.is_open(angle) and len(cycles) < max_cycles:
+        clock += rng.uniform(0.6, 0.8) if not cycles else rng.uniform(0.35, 0.5)
+        start_angle = angle
+        a, _, reaction, grip, angle = _turn_cycle(friction, cap, person, style, rng, angle)
+        cycles.append(DemonstratedCycle(a - start_angle, reaction, grip, clock))
+        clock += len(a) / _SIM_RATE + rng.uniform(0.05, 0.15)
+    return cycles, bool(friction.is_open(angle))
 
 
 def _min_jerk(n: int) -> np.ndarray:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 __all__ = ["RobotConfig", "robot_config_from_dict"]
 
-_CONTROLLERS = ("mosaic", "single", "hard_switch", "ramp")
+_CONTROLLERS = ("mosaic", "single", "hard_switch", "ramp", "human")
 
 
 @dataclass
@@ -82,11 +82,33 @@ class RobotConfig:
     ramp_max_torque : float
         Torque plateau (N·m) of the ramp baseline.
     previous_action : str
-        What the policy gets as the previous action ``a_{t-1}``: ``"commanded"`` (the torque
-        and grip it commanded) or ``"measured"`` (the bottle F/T torque, with
-        ``torque_noise``, and the fingertip forces: the channels the demonstrations record).
+        What the policy gets as the previous action ``a_{t-1}``: ``"measured"`` (the
+        default, Algorithm 2 line 4's "previous sensor information": the bottle F/T torque
+        with ``torque_noise`` and the fingertip grip with ``grip_noise``, averaged over the
+        control period, the channels the demonstrations record) or ``"commanded"`` (the
+        torque and grip the policy itself commanded; a departure from the paper that makes
+        the inverse models replay their own output).
+    compensation : bool
+        Algorithm 2 line 16: the wrist's cap-torque controller
+        (:class:`~torchmosaic.robot.wrist.CapTorqueController`) adds joint 7's own inertia
+        and damping so that the cap receives the commanded torque. ``false`` applies the
+        command as it is (the heavy wrist then absorbs it).
+    rendered_inertia : float
+        Inertia (kg·m²) the wrist renders about the cap axis while the cap turns; the
+        default is the demonstrator's hand (1e-3, an estimate from de Leva 1996).
+    velocity_noise : float
+        Standard deviation (rad/s) of joint 7's velocity reading in the physics-rate loop.
+    grip_noise : float
+        Standard deviation (N) of the fingertip grip reading fed back as ``a_{t-1}``.
+    grip_integral_gain : float
+        Integral gain (1/s) of the fingertip-force loop that makes the grip track its command.
+    free_torque : float
+        The thread counts as run out when the wrist turns faster than 0.3 rad/s while the F/T
+        torque stays below this (N·m) for 0.1 s: then the turn ends and LIFTCAP follows.
     controllers : list of str
-        Which controllers to evaluate: any of mosaic, single, hard_switch, ramp.
+        Which controllers to evaluate: any of mosaic, single, hard_switch, ramp, human (the
+        synthetic demonstrator itself on the same randomized bottles, the reference
+        strategy; it needs no robot).
     workers : int
         Processes for the episodes (0 = one per CPU core).
     render : bool
@@ -124,7 +146,13 @@ class RobotConfig:
     ramp_rate: float = 3.0
     ramp_grip_ratio: float = 85.53
     ramp_max_torque: float = 1.155
-    previous_action: str = "commanded"
+    previous_action: str = "measured"
+    compensation: bool = True
+    rendered_inertia: float = 1.0e-3
+    velocity_noise: float = 0.001
+    grip_noise: float = 0.2
+    grip_integral_gain: float = 20.0
+    free_torque: float = 0.03
     controllers: list[str] = field(default_factory=lambda: list(_CONTROLLERS))
     workers: int = 0
     render: bool = False
@@ -151,10 +179,11 @@ class RobotConfig:
 
         for key in ("physics_dt", "control_rate_hz", "max_grip", "max_cap_torque",
                     "joint_stiffness", "turn_timeout", "episode_timeout", "ramp_rate",
-                    "ramp_grip_ratio", "ramp_max_torque"):
+                    "ramp_grip_ratio", "ramp_max_torque", "rendered_inertia", "free_torque"):
             positive(key)
         for key in ("angle_noise", "torque_noise", "grasp_offset_std", "min_grip",
-                    "joint_damping", "jacobian_tolerance", "wrist_margin", "friction_randomization"):
+                    "joint_damping", "jacobian_tolerance", "wrist_margin", "friction_randomization",
+                    "velocity_noise", "grip_noise", "grip_integral_gain"):
             non_negative(key)
         if self.physics_dt > 0.005:
             raise ValueError(f"robot.physics_dt must be <= 0.005 s (use 0.001 or 0.002), "

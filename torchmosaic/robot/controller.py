@@ -2,13 +2,24 @@
 
 One :class:`Episode` opens (or fails to open) one cap. The turning policy is a
 :class:`MixerPolicy` (a :class:`~torchmosaic.mosaic.MosaicMixer`: MOSAIC, the single-module
-baseline or hard switching) or the fixed :class:`RampPolicy`. At the control rate the policy
-gives ``[torque N·m, grip N]``; :class:`~torchmosaic.robot.kinematics.CapTorqueMapper` maps
-the torque about the cap axis through the pytorch-kinematics Jacobian, adds the joint
-impedance and MuJoCo's gravity + Coriolis torques (``qfrc_bias``, Algorithm 2 line 16's
-compensation), and clamps to the joint limits. The cap displacement the policy sees is
-measured at the wrist joint, as in the paper, with sensor noise; the true cap angle is
-logged beside it, so finger slip shows.
+baseline or hard switching) or the fixed :class:`RampPolicy`. At the 100 Hz control rate the
+policy gives ``[torque N·m, grip N]`` on the cap.
+
+What the controller sees is what a real rig senses (:class:`~torchmosaic.robot.scene.Sensors`):
+the joint encoders, the F/T sensor under the bottle and the fingertip sensors, each with its
+noise. It never reads the simulator's cap state: the cap displacement ``s`` is the wrist
+joint's turn (the paper's "assuming that there is no slip"), the previous action ``a_{t-1}``
+is the F/T torque and the fingertip grip as sensed (Algorithm 2 line 4; ``commanded`` is an
+option), the thread running out is felt as the F/T torque vanishing while the wrist turns,
+and LIFTCAP feels whether the cap comes with the hand. The ground truth
+(:meth:`~torchmosaic.robot.scene.Scene.truth`) is logged beside, for evaluation only.
+
+The commanded cap torque goes through the pytorch-kinematics Jacobian
+(:class:`~torchmosaic.robot.kinematics.CapTorqueMapper`: ``tau = J^T w``, joint impedance,
+gravity + Coriolis ``qfrc_bias`` to hold the arm), and between control ticks the wrist's
+cap-torque controller (:class:`~torchmosaic.robot.wrist.CapTorqueController`, Algorithm 2
+line 16's compensation) adds joint 7's own inertia and damping so that the cap receives the
+commanded torque. A PI loop on the fingertip forces does the same for the grip.
 
 Any failure (a NaN reading, a MuJoCo instability warning, a timeout, an exception in the
 policy) ends the episode with a recorded reason; it never raises to the caller.
@@ -19,12 +30,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.robot.kinematics import ArmKinematics, CapTorqueMapper, ClampCounter
-from torchmosaic.robot.scene import Scene
+from torchmosaic.robot.wrist import CapTorqueController, WristGains
 
 __all__ = ["MixerPolicy", "RampPolicy", "EpisodeResult", "Episode", "PHASES"]
 
@@ -34,8 +44,6 @@ PHASES = ("reaching", "turning", "releasing", "restoring", "lifting")
 Q7_START = 2.7
 #: Cumulative finger-cap slip (rad) per counted slip event.
 SLIP_EVENT = 0.05
-_INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
-                mujoco.mjtWarning.mjWARN_BADQVEL)
 
 
 class MixerPolicy:
@@ -80,9 +88,17 @@ class RampPolicy:
 
 @dataclass
 class EpisodeResult:
-    """Outcome and traces of one episode (plain values, picklable across processes)."""
+    """Outcome and traces of one episode (plain values, picklable across processes).
+
+    ``success`` is the ground truth (the cap is off its thread and came up with the hand);
+    ``detected`` is what the controller concluded from its sensors. ``turns`` holds one
+    entry per turning phase at the control rate: the measured displacement ``s``, the
+    commanded ``torque``/``grip``, the sensed ``torque_measured``/``grip_measured`` over the
+    following control period (what a demonstration records) and the ``responsibilities``.
+    """
 
     success: bool = False
+    detected: bool = False
     reason: str = ""
     cycles: int = 0
     time_to_open: float | None = None
@@ -91,12 +107,14 @@ class EpisodeResult:
     peak_grip: float = 0.0
     peak_grip_measured: float = 0.0
     peak_cap_torque: float = 0.0
+    peak_cap_torque_measured: float = 0.0
     slip_events: int = 0
     total_slip: float = 0.0
     clamps: dict = field(default_factory=dict)
     cap_angle: float = 0.0
     wall_time: float = 0.0
     timings: dict = field(default_factory=dict)
+    turns: list = field(default_factory=list)
     trace: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
 
@@ -108,11 +126,16 @@ class _Stop(Exception):
 
 
 class Episode:
-    """One run of Algorithm 2 in a :class:`Scene`.
+    """One run of Algorithm 2 on a plant (a :class:`~torchmosaic.robot.scene.Scene`).
 
     Parameters
     ----------
-    scene : Scene
+    plant : Scene or an object with the same robot-side methods
+        The controller uses only ``read()`` (:class:`~torchmosaic.robot.scene.Sensors`:
+        encoders, F/T, fingertips), ``read_wrist()``, ``step(arm_torque, finger_force)``,
+        ``pad_total()``, ``bias()``, ``instability()``, ``safe_stop()``,
+        ``wrist_dynamics()``, ``time`` and
+        the constants ``torque_limits``, ``joint_range`` and ``finger_range``.
     policy : MixerPolicy or RampPolicy
     cfg : RobotConfig
     cycle_angle : float
@@ -123,92 +146,154 @@ class Episode:
         Sensor noise.
     q_grasp : ndarray, shape (7,)
         The initial (grasp) pose, where each cycle starts.
+    truth : callable, optional
+        Returns the simulator's :class:`~torchmosaic.robot.scene.Truth` for the logs and the
+        result (the true cap angle, slip, whether the cap really came off). The controller
+        never reads it; without it the result has no ground truth (``success`` is then what
+        the controller detected).
     fault_time : float, optional
         Inject a NaN wrist-angle reading from this simulated time on (tests the safety stop).
     record : bool
         Keep the per-tick traces.
     frame_callback : callable, optional
-        Called with the scene at every control tick (video frames, the viewer).
+        Called with no argument at every control tick (video frames, the viewer).
     """
 
-    def __init__(self, scene: Scene, policy, cfg: RobotConfig, *, cycle_angle: float,
+    def __init__(self, plant, policy, cfg: RobotConfig, *, cycle_angle: float,
                  kinematics: ArmKinematics, rng: np.random.Generator,
-                 q_grasp: np.ndarray, fault_time: float | None = None,
+                 q_grasp: np.ndarray, truth=None, fault_time: float | None = None,
                  record: bool = True, frame_callback=None) -> None:
-        self.scene, self.policy, self.cfg = scene, policy, cfg
+        self.plant, self.policy, self.cfg = plant, policy, cfg
+        self.truth = truth
         self.cycle_angle = float(cycle_angle)
         self.rng = rng
         self.fault_time = fault_time
         self.record = record
         self.frame_callback = frame_callback
         self.q_grasp = np.array(q_grasp, dtype=float)
-        self.mapper = CapTorqueMapper(kinematics, scene.torque_limits,
+        self.mapper = CapTorqueMapper(kinematics, plant.torque_limits,
                                       stiffness=cfg.joint_stiffness, damping=cfg.joint_damping,
                                       jacobian_tolerance=cfg.jacobian_tolerance)
         self.counter: ClampCounter = self.mapper.counter
         self.substeps = int(round(1.0 / (cfg.control_rate_hz * cfg.physics_dt)))
         self.control_dt = self.substeps * cfg.physics_dt
+        wrist = plant.wrist_dynamics()
+        jac = self.mapper.jacobian(self.q_grasp)
+        # joint 7 turns the hand about the cap axis by J[5, 6] (about -1: the flange points down)
+        self._axis7 = float(jac[5, 6])
+        self.wrist = CapTorqueController(wrist.inertia / self._axis7**2,
+                                         wrist.damping / self._axis7**2, cfg.physics_dt,
+                                         WristGains(rendered_inertia=cfg.rendered_inertia))
         self.result = EpisodeResult()
         self._finger_force = np.zeros(2)
-        self._finger_target = np.zeros(2)
+        self._grip_target = 0.0      # total squeeze (N) the hand is asked for
+        self._opening = False        # fingers driven open (releasing)
+        self._grip_integral = 0.0
         self._arm_torque = np.zeros(7)
+        self._cap_command = 0.0
+        self._cap_previous = 0.0
+        self._turning_now = False
+        self._period_torque = 0.0
+        self._period_grip = 0.0
+        self._last_applied = 0.0
         self._trace: dict[str, list] = {k: [] for k in (
             "t", "phase", "cycle", "angle", "true_angle", "torque", "grip", "grip_measured",
-            "bottle_torque", "responsibilities")}
+            "bottle_torque", "applied_torque", "responsibilities")}
         self._timing = {"physics": 0.0, "policy": 0.0, "kinematics": 0.0}
         self._slip_acc = 0.0
         self._peak_tau = np.zeros(7)
+        self._rise0 = 0.0
 
     # -- low level ------------------------------------------------------------------------
 
     def _advance(self) -> None:
-        """Run the physics for one control period with the held arm torque."""
+        """Run the physics for one control period.
+
+        Every physics step, the wrist controller turns the commanded cap torque (first-order
+        hold between ticks) into joint 7's torque, and the PI loop on the fingertip sensors
+        sets the finger forces.
+        """
         import time
         start = time.perf_counter()
-        scene = self.scene
-        # the hand ramps its force gently toward the target (fast pads tunnel; mujoco-notes)
-        max_change = 1500.0 * self.cfg.physics_dt
-        for _ in range(self.substeps):
-            self._finger_force += np.clip(self._finger_target - self._finger_force,
-                                          -max_change, max_change)
-            scene.step(self._arm_torque, self._finger_force)
+        plant, cfg = self.plant, self.cfg
+        n = self.substeps
+        max_change = 1500.0 * cfg.physics_dt   # fingers ramp gently (fast pads tunnel)
+        torque_sum = grip_sum = 0.0
+        limits = self.plant.torque_limits
+        for i in range(n):
+            tau = self._arm_torque
+            _, qd7, ft = plant.read_wrist()
+            ft_read = ft + self.rng.normal(0.0, cfg.torque_noise)
+            if self._turning_now:
+                command = self._cap_previous + (self._cap_command - self._cap_previous) * (
+                    (i + 1) / n)
+                speed = self._axis7 * qd7 + self.rng.normal(0.0, cfg.velocity_noise)
+                applied = (self.wrist(command, speed, ft_read) if cfg.compensation
+                           else command)
+                tau = tau.copy()
+                tau[6] += self._axis7 * (applied - command)
+                tau = np.clip(tau, -limits, limits)
+                if self.record:
+                    self._last_applied = applied
+            target = 0.0 if self._opening else self._grip_target / 2.0
+            if self._opening:
+                force = -10.0
+            else:
+                pads = plant.pad_total()
+                if self._turning_now:
+                    self._grip_integral += cfg.grip_integral_gain * cfg.physics_dt * (
+                        self._grip_target - pads) / 2.0
+                    self._grip_integral = min(max(self._grip_integral, -20.0), 20.0)
+                force = target + self._grip_integral
+            self._finger_force += np.clip(force - self._finger_force, -max_change, max_change)
+            plant.step(tau, self._finger_force)
+            torque_sum += ft_read
+            grip_sum += plant.pad_total()
+        self._period_torque = torque_sum / n
+        self._period_grip = grip_sum / n
         self._timing["physics"] += time.perf_counter() - start
-        d = scene.data
-        for warning in _INSTABILITY:
-            if d.warning[warning].number > 0:
-                raise _Stop(f"mujoco_instability ({warning.name})")
-        if scene.time > self.cfg.episode_timeout:
+        unstable = plant.instability()
+        if unstable is not None:
+            raise _Stop(f"mujoco_instability ({unstable})")
+        if plant.time > cfg.episode_timeout:
             raise _Stop("episode_timeout")
 
     def _read(self):
-        sensors = self.scene.read()
-        if self.fault_time is not None and self.scene.time >= self.fault_time:
+        sensors = self.plant.read()
+        if self.fault_time is not None and self.plant.time >= self.fault_time:
             sensors.q = sensors.q.copy()
             sensors.q[6] = math.nan
         values = np.concatenate([sensors.q, sensors.qd, sensors.pad_forces,
-                                 [sensors.bottle_torque, sensors.cap_angle]])
+                                 [sensors.bottle_torque, sensors.bottle_force_z]])
         if not np.all(np.isfinite(values)):
             raise _Stop("nan_reading")
         return sensors
 
     def _hold(self, sensors, q_ref: np.ndarray, k7: float = 0.0, d7: float = 0.0,
               cap_torque: float = 0.0, qd7_ref: float = 0.0) -> None:
-        """Arm torques: cap torque through J^T, impedance to ``q_ref``, bias; clamped."""
+        """Arm torques: cap torque through J^T, impedance to ``q_ref``, bias; clamped.
+
+        The bias (MuJoCo's gravity + Coriolis ``qfrc_bias``) holds the arm up; it is not
+        Algorithm 2 line 16's compensation, which :class:`CapTorqueController` adds.
+        """
         import time
         start = time.perf_counter()
         extra = np.zeros(7)
         extra[6] = k7 * (q_ref[6] - sensors.q[6]) + d7 * (qd7_ref - sensors.qd[6])
-        tau = self.mapper(sensors.q, sensors.qd, q_ref, cap_torque, self.scene.bias() + extra)
+        tau = self.mapper(sensors.q, sensors.qd, q_ref, cap_torque, self.plant.bias() + extra)
         self._timing["kinematics"] += time.perf_counter() - start
         self._arm_torque = tau
         self._peak_tau = np.maximum(self._peak_tau, np.abs(tau))
 
-    def _log(self, phase: str, cycle: int, angle: float, true_angle: float, action,
-             sensors, responsibilities) -> None:
+    def _truth(self):
+        return self.truth() if self.truth is not None else None
+
+    def _log(self, phase: str, cycle: int, angle: float, action, sensors,
+             responsibilities, true_angle: float = math.nan) -> None:
         if not self.record:
             return
         tr = self._trace
-        tr["t"].append(self.scene.time)
+        tr["t"].append(self.plant.time)
         tr["phase"].append(PHASES.index(phase))
         tr["cycle"].append(cycle)
         tr["angle"].append(angle)
@@ -217,178 +302,230 @@ class Episode:
         tr["grip"].append(float(action[1]))
         tr["grip_measured"].append(float(sensors.pad_forces.sum()))
         tr["bottle_torque"].append(sensors.bottle_torque)
+        tr["applied_torque"].append(float(getattr(self, "_last_applied", action[0]))
+                                    if phase == "turning" else float(action[0]))
         tr["responsibilities"].append([float(r) for r in responsibilities])
         if self.frame_callback is not None:
-            self.frame_callback(self.scene)
+            self.frame_callback()
 
     # -- phases ---------------------------------------------------------------------------
 
     def _reaching(self, cycle: int) -> float:
         """Hold the initial pose and close the fingers until both pads touch the cap."""
         cfg = self.cfg
-        self._finger_target[:] = 6.0
-        deadline = self.scene.time + 1.5
+        self._opening = False
+        self._grip_target = 12.0
+        self._grip_integral = 0.0
+        deadline = self.plant.time + 1.5
         while True:
             sensors = self._read()
             self._hold(sensors, self.q_grasp, k7=cfg.joint_stiffness, d7=cfg.joint_damping)
-            self._log("reaching", cycle, 0.0, 0.0, (0.0, self._finger_force.sum()), sensors,
-                      [])
+            self._log("reaching", cycle, 0.0, (0.0, self._grip_target), sensors, [])
             if np.all(sensors.pad_forces > 2.0):
                 break
-            if self.scene.time > deadline:
+            if self.plant.time > deadline:
                 raise _Stop("no_contact")
             self._advance()
         # contact: settle the squeeze at the policy's minimum before turning
-        self._finger_target[:] = cfg.min_grip / 2.0
+        self._grip_target = cfg.min_grip
         for _ in range(5):
             self._advance()
             sensors = self._read()
             self._hold(sensors, self.q_grasp, k7=cfg.joint_stiffness, d7=cfg.joint_damping)
         return float(sensors.pad_forces.sum())
 
+    def _measured_action(self, sensors) -> np.ndarray:
+        """a_{t-1} as sensed (Algorithm 2 line 4): F/T torque and fingertip grip, noisy."""
+        return np.array([self._period_torque,
+                         self._period_grip + self.rng.normal(0.0, self.cfg.grip_noise)])
+
     def _turning(self, cycle: int, grip0: float) -> None:
-        """Algorithm 2 TURNING: policy at the control rate, through the Jacobian."""
+        """Algorithm 2 TURNING: the policy at the control rate, the wrist loop in between."""
         import time
         cfg = self.cfg
         sensors = self._read()
         q7_start = sensors.q[6] + self.rng.normal(0.0, cfg.angle_noise)
-        true_start = sensors.cap_angle
-        lower = self.scene.joint_range[6, 0] + cfg.wrist_margin
+        truth0 = self._truth()
+        lower = self.plant.joint_range[6, 0] + cfg.wrist_margin
         self.policy.reset()
+        self.wrist.reset()
+        self._grip_integral = 0.0
         s_prev = 0.0
-        a_prev = np.array([0.0, grip0])
-        t0 = self.scene.time
-        wrist_prev, true_prev = sensors.q[6], sensors.cap_angle
-        while True:
-            q7_read = sensors.q[6] + self.rng.normal(0.0, cfg.angle_noise)
-            s_t = q7_start - q7_read
-            start = time.perf_counter()
-            try:
-                action, responsibilities = self.policy.step(s_t, s_prev, a_prev,
-                                                            self.scene.time - t0)
-            except Exception as error:  # a policy failure ends the episode, never the run
-                raise _Stop(f"policy_error ({type(error).__name__}: {error})") from error
-            self._timing["policy"] += time.perf_counter() - start
-            if not np.all(np.isfinite(action)):
-                raise _Stop("nan_action")
-            torque, grip = float(action[0]), float(action[1])
-            if abs(torque) > cfg.max_cap_torque:
-                self.counter.cap_torque += 1
-                torque = math.copysign(cfg.max_cap_torque, torque)
-            if grip > cfg.max_grip or grip < cfg.min_grip:
-                self.counter.grip += 1 if grip > cfg.max_grip else 0
+        self._period_torque = sensors.bottle_torque + self.rng.normal(0.0, cfg.torque_noise)
+        self._period_grip = float(sensors.pad_forces.sum())
+        a_prev = (self._measured_action(sensors) if cfg.previous_action == "measured"
+                  else np.array([0.0, grip0]))
+        t0 = self.plant.time
+        wrist_prev = sensors.q[6]
+        true_prev = truth0.cap_angle if truth0 is not None else 0.0
+        turn = {k: [] for k in ("s", "torque", "grip", "torque_measured", "grip_measured",
+                                "responsibilities")}
+        free_ticks = 0
+        self._cap_previous = 0.0
+        self._turning_now = True
+        try:
+            while True:
+                q7_read = sensors.q[6] + self.rng.normal(0.0, cfg.angle_noise)
+                s_t = q7_start - q7_read
+                start = time.perf_counter()
+                try:
+                    action, responsibilities = self.policy.step(s_t, s_prev, a_prev,
+                                                                self.plant.time - t0)
+                except Exception as error:  # a policy failure ends the episode, never the run
+                    raise _Stop(f"policy_error ({type(error).__name__}: {error})") from error
+                self._timing["policy"] += time.perf_counter() - start
+                if not np.all(np.isfinite(action)):
+                    raise _Stop("nan_action")
+                torque, grip = float(action[0]), float(action[1])
+                if abs(torque) > cfg.max_cap_torque:
+                    self.counter.cap_torque += 1
+                    torque = math.copysign(cfg.max_cap_torque, torque)
+                if grip > cfg.max_grip:
+                    self.counter.grip += 1
                 grip = min(max(grip, cfg.min_grip), cfg.max_grip)
-            self.result.peak_grip = max(self.result.peak_grip, grip)
-            self.result.peak_cap_torque = max(self.result.peak_cap_torque, abs(torque))
-            self._finger_target[:] = grip / 2.0
-            q_ref = self.q_grasp.copy()
-            q_ref[6] = sensors.q[6]
-            self._hold(sensors, q_ref, cap_torque=torque)
-            self._log("turning", cycle, s_t, sensors.cap_angle - true_start, (torque, grip),
-                      sensors, responsibilities)
-            self._advance()
-            s_prev = s_t
-            sensors = self._read()
-            if cfg.previous_action == "measured":
-                # Algorithm 2 line 4: the previous torque and grip as the sensors read them
-                # (bottle F/T sensor, fingertip sensors), like the demonstrations' channels
-                a_prev = np.array([sensors.bottle_torque
-                                   + self.rng.normal(0.0, cfg.torque_noise),
-                                   float(sensors.pad_forces.sum())])
-            else:
-                a_prev = np.array([torque, grip])
-            self.result.peak_grip_measured = max(self.result.peak_grip_measured,
-                                                 float(sensors.pad_forces.sum()))
-            # slip: wrist turned more than the cap did
-            slip = abs((wrist_prev - sensors.q[6]) - (sensors.cap_angle - true_prev))
-            wrist_prev, true_prev = sensors.q[6], sensors.cap_angle
-            self.result.total_slip += slip
-            self._slip_acc += slip
-            while self._slip_acc >= SLIP_EVENT:
-                self._slip_acc -= SLIP_EVENT
-                self.result.slip_events += 1
-            if q7_start - sensors.q[6] >= self.cycle_angle or sensors.q[6] <= lower:
-                return
-            if self.scene.cap_hinge.opened:
-                return
-            if self.scene.time - t0 > cfg.turn_timeout:
-                return
+                self.result.peak_grip = max(self.result.peak_grip, grip)
+                self.result.peak_cap_torque = max(self.result.peak_cap_torque, abs(torque))
+                self._grip_target = grip
+                self._cap_previous = self._cap_command
+                self._cap_command = torque
+                q_ref = self.q_grasp.copy()
+                q_ref[6] = sensors.q[6]
+                self._hold(sensors, q_ref, cap_torque=torque)
+                truth = self._truth()
+                self._log("turning", cycle, s_t, (torque, grip), sensors, responsibilities,
+                          true_angle=(truth.cap_angle - truth0.cap_angle) if truth else math.nan)
+                self._advance()
+                s_prev = s_t
+                sensors = self._read()
+                measured = self._measured_action(sensors)
+                a_prev = measured if cfg.previous_action == "measured" else np.array(
+                    [torque, grip])
+                for key, value in (("s", s_t), ("torque", torque), ("grip", grip),
+                                   ("torque_measured", measured[0]),
+                                   ("grip_measured", measured[1])):
+                    turn[key].append(float(value))
+                turn["responsibilities"].append([float(r) for r in responsibilities])
+                self.result.peak_grip_measured = max(self.result.peak_grip_measured,
+                                                     float(sensors.pad_forces.sum()))
+                self.result.peak_cap_torque_measured = max(
+                    self.result.peak_cap_torque_measured, abs(measured[0]))
+                truth = self._truth()
+                if truth is not None:  # slip (evaluation only): the wrist turned, the cap did not
+                    slip = abs((wrist_prev - sensors.q[6]) - (truth.cap_angle - true_prev))
+                    true_prev = truth.cap_angle
+                    self.result.total_slip += slip
+                    self._slip_acc += slip
+                    while self._slip_acc >= SLIP_EVENT:
+                        self._slip_acc -= SLIP_EVENT
+                        self.result.slip_events += 1
+                wrist_prev = sensors.q[6]
+                turned = q7_start - sensors.q[6]
+                if turned >= self.cycle_angle or sensors.q[6] <= lower:
+                    return
+                # the thread has run out: the wrist turns and the F/T feels no thread torque
+                speed = -self._axis7 * sensors.qd[6] if self._axis7 < 0 else sensors.qd[6]
+                if turned > 0.2 and speed > 0.3 and abs(measured[0]) < cfg.free_torque:
+                    free_ticks += 1
+                    if free_ticks >= 10:
+                        self._thread_free = True
+                        return
+                else:
+                    free_ticks = 0
+                if self.plant.time - t0 > cfg.turn_timeout:
+                    return
+        finally:
+            self._turning_now = False
+            self._cap_command = self._cap_previous = 0.0
+            turn["cycle"] = cycle
+            turn["duration"] = len(turn["s"]) * self.control_dt
+            self.result.turns.append(turn)
 
     def _releasing(self, cycle: int) -> None:
         """Open the fingers, then turn the wrist back to the initial pose."""
         cfg = self.cfg
-        self._finger_target[:] = -10.0
+        self._opening = True
+        self._grip_target = 0.0
         q_now = self._read().q
         q_ref = self.q_grasp.copy()
         q_ref[6] = q_now[6]
         for _ in range(30):
             sensors = self._read()
             self._hold(sensors, q_ref, k7=cfg.joint_stiffness, d7=cfg.joint_damping)
-            self._log("releasing", cycle, 0.0, 0.0, (0.0, 0.0), sensors, [])
+            self._log("releasing", cycle, 0.0, (0.0, 0.0), sensors, [])
             self._advance()
-            opening = self.scene.data.qpos[self.scene.finger_qadr]
-            if np.all(opening < 0.004) and np.all(sensors.pad_forces < 0.5):
+            if np.all(sensors.finger_q < 0.004) and np.all(sensors.pad_forces < 0.5):
                 break
         # restore the wrist at up to 2 rad/s (joint 7 limit 2.356 rad/s)
         start = self._read().q[6]
         goal = self.q_grasp[6]
         duration = max(0.3, 1.5 * abs(goal - start) / 2.0)  # peak speed 2 rad/s
-        t0 = self.scene.time
+        t0 = self.plant.time
         while True:
             sensors = self._read()
-            u = min(1.0, (self.scene.time - t0) / duration)
+            u = min(1.0, (self.plant.time - t0) / duration)
             blend = u * u * (3.0 - 2.0 * u)
             rate = 6.0 * u * (1.0 - u) / duration if u < 1.0 else 0.0
             q_ref[6] = start + (goal - start) * blend
             self._hold(sensors, q_ref, k7=cfg.joint_stiffness, d7=cfg.joint_damping,
                        qd7_ref=(goal - start) * rate)
-            self._log("restoring", cycle, 0.0, 0.0, (0.0, 0.0), sensors, [])
+            self._log("restoring", cycle, 0.0, (0.0, 0.0), sensors, [])
             self._advance()
             if u >= 1.0 and abs(sensors.q[6] - goal) < 0.02 and abs(sensors.qd[6]) < 0.2:
                 return
-            if self.scene.time - t0 > duration + 2.0:
+            if self.plant.time - t0 > duration + 2.0:
                 raise _Stop("restore_timeout")
 
     def _liftcap(self, cycle: int) -> bool:
-        """LIFTCAP: squeeze and lift the hand 4 cm; success if the cap comes off with it.
+        """LIFTCAP: squeeze and lift the hand 4 cm; the cap is off if it comes with the hand.
 
         A 6 mm probe comes first: if the bottle's F/T sensor feels the cap pull on the
         bottle (the thread still holds it), the hand goes back down instead of dragging the
-        pads off the cap.
+        pads off the cap. After the full lift, the fingertips still squeezing something and
+        the finger encoders short of closed mean the cap came up in the hand.
         """
         cfg = self.cfg
         sensors = self._read()
-        grip = 40.0
-        self._finger_target[:] = grip / 2.0
+        self._opening = False
+        self._grip_target = 40.0
         jac = self.mapper.jacobian(sensors.q)
         up = np.zeros(7)
         up[:6] = np.linalg.pinv(jac[:, :6]) @ np.array([0, 0, 1.0, 0, 0, 0])  # per metre
         q_base = self.q_grasp.copy()
         q_base[6] = sensors.q[6]
-        rise0, force0 = sensors.cap_rise, sensors.bottle_force_z
+        force0 = sensors.bottle_force_z
         height = 0.0
 
         def move(target: float, seconds: float, probe: bool) -> bool:
             nonlocal height
-            start_height, t_start = height, self.scene.time
-            while self.scene.time - t_start < seconds:
+            start_height, t_start = height, self.plant.time
+            while self.plant.time - t_start < seconds:
                 sensors = self._read()
-                u = min(1.0, (self.scene.time - t_start) / (0.8 * seconds))
+                u = min(1.0, (self.plant.time - t_start) / (0.8 * seconds))
                 height = start_height + (target - start_height) * u * u * (3.0 - 2.0 * u)
                 self._hold(sensors, q_base + height * up, k7=cfg.joint_stiffness,
                            d7=cfg.joint_damping)
-                self._log("lifting", cycle, 0.0, 0.0, (0.0, grip), sensors, [])
+                self._log("lifting", cycle, 0.0, (0.0, self._grip_target), sensors, [])
                 self._advance()
                 if probe and abs(self._read().bottle_force_z - force0) > 8.0:
                     return False
             return True
 
+        truth0 = self._truth()
         free = move(0.006, 0.3, probe=True)
         if free:
             move(0.04, 0.5, probe=False)
             sensors = self._read()
-            if self.scene.cap_hinge.opened and sensors.cap_rise - rise0 > 0.025:
-                self.result.time_to_open = self.scene.time
+            closed = self.plant.finger_range[1] - 0.002
+            holding = bool(np.all(sensors.pad_forces > 2.0) and np.all(sensors.finger_q < closed))
+            if holding:
+                self.result.detected = True
+                self.result.time_to_open = self.plant.time
+                truth = self._truth()
+                if truth is not None:
+                    self.result.success = bool(truth.opened
+                                               and truth.cap_rise - truth0.cap_rise > 0.025)
+                else:
+                    self.result.success = True
                 return True
         move(0.0, 0.4, probe=False)
         return False
@@ -401,6 +538,7 @@ class Episode:
         wall = time.perf_counter()
         cfg = self.cfg
         result = self.result
+        self._thread_free = False
         try:
             cycle = 0
             while True:
@@ -410,10 +548,9 @@ class Episode:
                 result.cycles = cycle
                 grip0 = self._reaching(cycle)
                 self._turning(cycle, grip0)
-                if cycle >= cfg.cycles or self.scene.cap_hinge.opened:
+                if cycle >= cfg.cycles or self._thread_free:
                     if self._liftcap(cycle):
-                        result.success = True
-                        result.reason = "opened"
+                        result.reason = "opened" if result.success else "lifted_without_cap"
                         break
                 self._releasing(cycle)
         except _Stop as stop:
@@ -421,8 +558,9 @@ class Episode:
             self._safe_stop()
         except Exception as error:  # anything else: record it, never crash the evaluation
             result.reason = f"error ({type(error).__name__}: {error})"
-        result.sim_time = self.scene.time
-        result.cap_angle = self.scene.cap_hinge.angle
+        result.sim_time = self.plant.time
+        truth = self._truth()
+        result.cap_angle = truth.cap_angle if truth is not None else math.nan
         result.peak_joint_torques = [float(t) for t in self._peak_tau]
         result.clamps = self.counter.as_dict()
         result.wall_time = time.perf_counter() - wall
@@ -434,10 +572,5 @@ class Episode:
 
     def _safe_stop(self) -> None:
         """Open the hand and stop commanding torque beyond the gravity hold."""
-        d = self.scene.data
-        self._finger_target[:] = 0.0
         self._finger_force[:] = 0.0
-        d.ctrl[:] = 0.0
-        if np.all(np.isfinite(d.qpos)):
-            d.ctrl[self.scene.arm_act] = np.clip(self.scene.bias(), -self.scene.torque_limits,
-                                                 self.scene.torque_limits)
+        self.plant.safe_stop()

@@ -141,7 +141,7 @@ def run_episode(spec: EpisodeSpec, source: tuple, cfg: RobotConfig, cycle_angle:
         episode = Episode(scene, policy, cfg_episode, cycle_angle=cycle_angle,
                           kinematics=_kinematics(cfg.model_path),
                           rng=np.random.default_rng(spec.noise_seed), q_grasp=q_grasp,
-                          fault_time=fault_time, record=record,
+                          truth=scene.truth, fault_time=fault_time, record=record,
                           frame_callback=recorder)
         result = episode.run()
         if recorder is not None:
@@ -158,15 +158,16 @@ class _VideoRecorder:
     def __init__(self, scene, cfg: RobotConfig) -> None:
         import mujoco
 
+        self.scene = scene
         self.renderer = mujoco.Renderer(scene.model, height=240, width=320)
         self.every = max(1, int(round(cfg.control_rate_hz / cfg.render_fps)))
         self.fps = cfg.render_fps
         self.frames: list[np.ndarray] = []
         self._tick = 0
 
-    def __call__(self, scene) -> None:
+    def __call__(self) -> None:
         if self._tick % self.every == 0:
-            self.renderer.update_scene(scene.data, camera="side")
+            self.renderer.update_scene(self.scene.data, camera="side")
             self.frames.append(self.renderer.render().copy())
         self._tick += 1
 

@@ -7,8 +7,14 @@ hinge every physics step by :class:`CapHinge`:
 
 - stuck (sealed, or re-stuck after a stop): the equality ``seal_lock`` holds the hinge at its
   angle, and the lock's constraint force is the torque the hand transmits;
-- sliding: the hinge's ``frictionloss`` is set to the kinetic torque (a constraint, so the
-  cap stops without chattering); the transmitted torque is the contacts' generalized force;
+- sliding: the running friction torque is applied on the hinge as a generalized force
+  opposing the motion (``qfrc_applied``); the cap sticks again when its speed falls below
+  ``CapFriction.stick_velocity`` or its motion reverses, and the transmitted torque is the
+  contacts' generalized force. (The hinge's ``frictionloss`` would be the obvious choice,
+  but it is a soft constraint: with the hand's 1.2 kg·m² wrist on the cap it resisted like a
+  0.5 N·m·s/rad damper, 0.2-0.8 N·m at 0.4-1.7 rad/s against b4's 2.7 N·m, see
+  ``shared/reference/mujoco-notes.md``; ``tests/test_robot.py`` checks that the F/T sensor
+  reads the running torque while the cap slides);
 - open (thread travel past ``open_angle``): the thread equality and all friction switch off,
   and the cap can be lifted off along its slide joint.
 
@@ -19,7 +25,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import mujoco
@@ -36,6 +42,9 @@ __all__ = [
     "scene_xml",
     "build_model",
     "CapHinge",
+    "Sensors",
+    "Truth",
+    "WristDynamics",
     "Scene",
 ]
 
@@ -99,6 +108,8 @@ _CONTACT_TYPES = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
                   int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
                   int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC))
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+_INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
+                mujoco.mjtWarning.mjWARN_BADQVEL)
 
 
 class CapHinge:
@@ -125,6 +136,7 @@ class CapHinge:
         """A sealed, stuck cap at its current angle."""
         self.friction.reset()
         self.transmitted = 0.0
+        self._direction = 0.0
         self._lock(float(self.data.qpos[self.qadr]))
         self.data.eq_active[self.thread_id] = 1
         self.opened = False
@@ -137,7 +149,8 @@ class CapHinge:
     def _lock(self, angle: float) -> None:
         self.model.eq_data[self.lock_id, 0] = angle
         self.data.eq_active[self.lock_id] = 1
-        self.model.dof_frictionloss[self.dof] = 0.0
+        self.data.qfrc_applied[self.dof] = 0.0
+        self._direction = 0.0
 
     def transmitted_torque(self) -> float:
         """Torque (N·m) the hand transmits to the cap about its axis, from the last solve.
@@ -172,28 +185,64 @@ class CapHinge:
                 self.opened = True
                 d.eq_active[self.lock_id] = 0
                 d.eq_active[self.thread_id] = 0
-                self.model.dof_frictionloss[self.dof] = 0.0
+            d.qfrc_applied[self.dof] = 0.0
             return
+        if (not self.friction.stuck and self._direction * velocity < 0.0
+                and abs(applied) <= self.friction.bottle.restart_at(angle)):
+            # friction cannot reverse the motion: the cap stopped within the last step
+            self.friction.stuck = True
         if self.friction.stuck:
             if not was_stuck or not d.eq_active[self.lock_id]:
                 self._lock(angle)
                 d.qvel[self.dof] = 0.0
         else:
             d.eq_active[self.lock_id] = 0
-            self.model.dof_frictionloss[self.dof] = abs(friction)
+            self._direction = math.copysign(1.0, -friction) if friction else self._direction
+            d.qfrc_applied[self.dof] = friction
 
 
 @dataclass
 class Sensors:
-    """One reading of the robot's sensors (true values; the controller adds noise)."""
+    """One reading of what a real rig senses: encoders, the F/T sensor, the fingertips.
 
-    q: np.ndarray          # (7,) arm joint angles (rad)
-    qd: np.ndarray         # (7,) joint velocities (rad/s)
+    No field here is simulator ground truth: the controller (:mod:`.controller`) sees only
+    this. The values are exact; the controller adds each sensor's noise.
+    """
+
+    q: np.ndarray          # (7,) arm joint encoders (rad)
+    qd: np.ndarray         # (7,) joint velocities from the encoders (rad/s)
     pad_forces: np.ndarray  # (2,) fingertip normal forces (N)
     bottle_torque: float   # torque (N·m) about the bottle axis at the F/T sensor, + opening
-    cap_angle: float       # true thread travel (rad)
-    cap_rise: float        # cap height on its slide (m)
     bottle_force_z: float = 0.0  # axial force (N) at the bottle's F/T sensor
+    finger_q: np.ndarray = field(default_factory=lambda: np.zeros(2))  # finger encoders (m)
+
+
+@dataclass
+class Truth:
+    """Simulator ground truth of the cap, for evaluation and logs only (never the controller).
+
+    cap_angle : true thread travel (rad); cap_rise : cap height on its slide (m);
+    opened : whether the thread has run out; seal_broken : whether the seal has broken.
+    """
+
+    cap_angle: float
+    cap_rise: float
+    opened: bool
+    seal_broken: bool
+
+
+@dataclass(frozen=True)
+class WristDynamics:
+    """Joint 7's own dynamics about its axis, read from the compiled MuJoCo model.
+
+    inertia : joint 7's diagonal of the joint-space mass matrix at the grasp pose (kg·m²):
+    its armature (the reflected rotor inertia) plus link 7, the hand and the fingers;
+    damping : viscous joint damping (N·m·s/rad); frictionloss : dry joint friction (N·m).
+    """
+
+    inertia: float
+    damping: float
+    frictionloss: float
 
 
 class Scene:
@@ -228,6 +277,7 @@ class Scene:
         self.joint_range = np.array([m.joint(n).range for n in ARM_JOINTS])  # (7, 2)
         self.torque_limits = np.array([m.actuator(n).forcerange[1] for n in ARM_JOINTS])
         self.finger_max = float(m.actuator("finger_left").ctrlrange[1])
+        self.finger_range = np.array(m.joint("finger_left").range, dtype=float)  # (2,) m
         self.grasp_site = int(m.site("grasp_site").id)
         self.cap_body = int(m.body("cap").id)
         self.cap_geom = int(m.geom("cap_geom").id)
@@ -256,17 +306,61 @@ class Scene:
         return self.data.qfrc_bias[self.arm_dof].copy()
 
     def read(self) -> Sensors:
-        """True sensor values now."""
+        """What the robot's sensors read now (exact values; no ground truth)."""
         d = self.data
         return Sensors(
             q=d.qpos[self.arm_qadr].copy(),
             qd=d.qvel[self.arm_dof].copy(),
             pad_forces=np.array([d.sensordata[a] for a in self._touch_adr]),
             bottle_torque=float(-d.sensordata[self._torque_adr + 2]),
-            cap_angle=self.cap_hinge.angle,
-            cap_rise=float(d.qpos[self.cap_rise_qadr]),
             bottle_force_z=float(d.sensordata[self._force_adr + 2]),
+            finger_q=d.qpos[self.finger_qadr].copy(),
         )
+
+    def pad_total(self) -> float:
+        """Sum of the two fingertip forces (N): the grip the hand senses."""
+        d = self.data
+        return float(d.sensordata[self._touch_adr[0]] + d.sensordata[self._touch_adr[1]])
+
+    def read_wrist(self) -> tuple[float, float, float]:
+        """Joint 7's encoder angle (rad) and velocity (rad/s) and the F/T torque (N·m).
+
+        The inner (physics-rate) loop of the cap-torque controller reads only these.
+        """
+        d = self.data
+        return (float(d.qpos[self.arm_qadr[6]]), float(d.qvel[self.arm_dof[6]]),
+                float(-d.sensordata[self._torque_adr + 2]))
+
+    def truth(self) -> Truth:
+        """Ground truth of the cap, for evaluation only."""
+        friction = self.cap_hinge.friction
+        return Truth(cap_angle=self.cap_hinge.angle,
+                     cap_rise=float(self.data.qpos[self.cap_rise_qadr]),
+                     opened=bool(self.cap_hinge.opened), seal_broken=bool(friction.seal_broken))
+
+    def wrist_dynamics(self) -> WristDynamics:
+        """Joint 7's inertia, damping and friction from the model (see :class:`WristDynamics`)."""
+        m = self.model
+        dof = int(self.arm_dof[6])
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, self.data, full)
+        return WristDynamics(inertia=float(full[dof, dof]), damping=float(m.dof_damping[dof]),
+                             frictionloss=float(m.dof_frictionloss[dof]))
+
+    def instability(self) -> str | None:
+        """The name of a MuJoCo instability warning raised so far, or None."""
+        for warning in _INSTABILITY:
+            if self.data.warning[warning].number > 0:
+                return warning.name
+        return None
+
+    def safe_stop(self) -> None:
+        """Open the hand and hold only gravity (after a failure)."""
+        d = self.data
+        d.ctrl[:] = 0.0
+        if np.all(np.isfinite(d.qpos)):
+            mujoco.mj_forward(self.model, d)
+            d.ctrl[self.arm_act] = np.clip(self.bias(), -self.torque_limits, self.torque_limits)
 
     def step(self, arm_torque: np.ndarray, finger_force: tuple[float, float]) -> None:
         """One physics step with arm joint torques (7,) and finger forces (N each)."""

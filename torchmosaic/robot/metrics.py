@@ -1,0 +1,207 @@
+"""What the robot evaluation measures beyond success: the strategy, against the human's.
+
+Plain numpy/torch functions on :class:`~torchmosaic.robot.controller.EpisodeResult` turns
+and on the demonstrator's cycles (:func:`torchmosaic.data.synthesize.demonstrate`):
+
+- :func:`tracking`: how well the arm put the commanded torque and grip on the cap (RMS of
+  command minus sensed, over the RMS of the command, pooled over every turning step);
+- :func:`grip_statistics`: peak and mean grip and the grip impulse (N·s) per cycle;
+- :func:`profile_distance`: the pipeline's own distance (the clustering's soft-DTW
+  divergence on the same scaled ``[angle, torque, grip]`` series) between the robot's
+  per-cycle profiles and the human's on the same bottle;
+- :func:`out_of_data_share`: the share of control steps whose forward-model inputs the
+  single GMM (all training data) finds less likely than 99.9 % of its training samples;
+- :func:`module_agreement`: per cycle, whether the module with the highest mean
+  responsibility is the cluster of the human's segment of the same cycle and phase.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+__all__ = ["turn_profile", "human_profile", "tracking", "grip_statistics",
+           "profile_distance", "out_of_data_share", "log_likelihood_threshold",
+           "module_agreement"]
+
+
+def turn_profile(turn: dict) -> np.ndarray:
+    """A robot turning phase as the demonstrations record it, shape (T, 3).
+
+    Columns ``[angle (rad, wrist encoder), torque (N·m, bottle F/T), grip (N, fingertips)]``,
+    the sensed values at the control rate.
+    """
+    return np.stack([np.asarray(turn["s"], dtype=float),
+                     np.asarray(turn["torque_measured"], dtype=float),
+                     np.asarray(turn["grip_measured"], dtype=float)], axis=1)
+
+
+def human_profile(cycle, rate: float = 100.0, sim_rate: float = 500.0) -> np.ndarray:
+    """A demonstrated cycle averaged down to ``rate`` (Hz), shape (T, 3), like
+    :func:`turn_profile`."""
+    k = max(1, int(round(sim_rate / rate)))
+    data = np.stack([cycle.angle, cycle.torque, cycle.grip], axis=1)
+    n = len(data) // k
+    return data[: n * k].reshape(n, k, 3).mean(axis=1)
+
+
+def tracking(turns: Sequence[dict]) -> dict:
+    """Tracking ratios of torque and grip over all turning steps of ``turns``.
+
+    Returns
+    -------
+    dict
+        ``{"torque": rms(cmd - sensed) / rms(cmd), "grip": ..., "steps": n}``; None where no
+        step was turned.
+    """
+    def ratio(cmd_key: str, meas_key: str) -> float | None:
+        cmd = np.concatenate([np.asarray(t[cmd_key], float) for t in turns]) if turns else []
+        if len(cmd) == 0:
+            return None
+        meas = np.concatenate([np.asarray(t[meas_key], float) for t in turns])
+        denominator = math.sqrt(float(np.mean(cmd**2)))
+        return math.sqrt(float(np.mean((cmd - meas) ** 2))) / denominator if denominator else None
+
+    return {"torque": ratio("torque", "torque_measured"), "grip": ratio("grip", "grip_measured"),
+            "steps": int(sum(len(t["s"]) for t in turns))}
+
+
+def grip_statistics(profiles: Sequence[np.ndarray], dt: float) -> dict:
+    """Peak and mean grip (N), grip impulse per cycle (N·s) and peak torque (N·m).
+
+    Parameters
+    ----------
+    profiles : list of ndarray, each shape (T, 3)
+        ``[angle, torque, grip]`` per cycle (:func:`turn_profile`, :func:`human_profile`).
+    dt : float
+        Sample period (s).
+    """
+    if not profiles:
+        return {"peak_grip": None, "mean_grip": None, "grip_impulse": None,
+                "peak_torque": None}
+    grip = np.concatenate([p[:, 2] for p in profiles])
+    return {"peak_grip": float(grip.max()), "mean_grip": float(grip.mean()),
+            "grip_impulse": float(np.mean([p[:, 2].sum() * dt for p in profiles])),
+            "peak_torque": float(max(np.abs(p[:, 1]).max() for p in profiles))}
+
+
+def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequence[np.ndarray]],
+                     feature_scale: Sequence[float], *, n_cycles: int = 4, gamma: float = 0.1,
+                     exclude_self: bool = False) -> list[float]:
+    """Distance of each robot episode's cycles to the human's same cycles.
+
+    Parameters
+    ----------
+    robot : list (episodes) of lists (cycles) of ndarray, shape (T, 3)
+    human : list (human runs) of lists (cycles) of ndarray, shape (T, 3)
+    feature_scale : 3 floats
+        What ``[angle, torque, grip]`` are divided by (the data config's, as the clustering).
+    n_cycles : int
+        Cycles compared (the training data's first ``n_cycles``).
+    gamma : float
+        Soft-DTW smoothing of the divergence (the clustering's).
+    exclude_self : bool
+        ``robot`` is ``human``: compare each run with the other runs only.
+
+    Returns
+    -------
+    list of float
+        Per robot episode: the mean over its first ``n_cycles`` cycles and over the human
+        runs of the path-normalized soft-DTW divergence (the clustering's distance). NaN for
+        an episode without cycles.
+    """
+    from torchmosaic.dtw import pairwise
+
+    scale = np.asarray(feature_scale, dtype=float)
+    series, owner = [], []
+    for side, runs in ((0, robot), (1, human)):
+        for r, cycles in enumerate(runs):
+            for c, profile in enumerate(cycles[:n_cycles]):
+                if len(profile) >= 2:
+                    series.append(torch.as_tensor(profile / scale, dtype=torch.float64))
+                    owner.append((side, r, c))
+    if not series:
+        return [math.nan] * len(robot)
+    matrix = pairwise(series, gamma=gamma).numpy()
+    out = []
+    for r in range(len(robot)):
+        values = []
+        for i, (side_i, r_i, c_i) in enumerate(owner):
+            if side_i != 0 or r_i != r:
+                continue
+            for j, (side_j, r_j, c_j) in enumerate(owner):
+                if side_j == 1 and c_j == c_i and not (exclude_self and r_j == r):
+                    values.append(matrix[i, j])
+        out.append(float(np.mean(values)) if values else math.nan)
+    return out
+
+
+def log_likelihood_threshold(single, forward_rows: torch.Tensor, quantile: float = 0.001) -> float:
+    """The ``quantile`` of the single forward model's log-likelihood on its training rows.
+
+    Parameters
+    ----------
+    single : MosaicMixer
+        The one-module baseline (its forward model saw all training data).
+    forward_rows : Tensor, shape (N, 4)
+        Training rows ``(s_t, s_{t-1}, torque_{t-1}, grip_{t-1})``.
+    """
+    rows = torch.as_tensor(forward_rows, dtype=torch.float64)
+    with torch.no_grad():
+        ll = single.log_likelihoods(rows[:, 0], rows[:, 1], rows[:, 2:4])[..., 0]
+    return float(torch.quantile(ll, quantile))
+
+
+def out_of_data_share(single, turns: Sequence[dict], threshold: float) -> float | None:
+    """Share of control steps whose forward inputs ``(s_t, s_{t-1}, a_{t-1})`` fall below
+    ``threshold`` (:func:`log_likelihood_threshold`) under the single GMM."""
+    rows = []
+    for turn in turns:
+        s = np.asarray(turn["s"], float)
+        if len(s) < 2:
+            continue
+        a = np.stack([turn["torque_measured"], turn["grip_measured"]], axis=1)[:-1]
+        rows.append(np.column_stack([s[1:], s[:-1], a]))
+    if not rows:
+        return None
+    x = torch.as_tensor(np.concatenate(rows), dtype=torch.float64)
+    with torch.no_grad():
+        ll = single.log_likelihoods(x[:, 0], x[:, 1], x[:, 2:4])[..., 0]
+    return float((ll < threshold).double().mean())
+
+
+def module_agreement(turns: Sequence[dict], expected: dict[int, int], dt: float) -> dict:
+    """Share of turning time whose cycle's most responsible module is the expected one.
+
+    Parameters
+    ----------
+    turns : list of dict
+        One episode's (or several episodes') turns, with ``cycle`` and ``responsibilities``.
+    expected : dict
+        Cycle number -> expected module index (0-based); cycles past the largest key take
+        that key's module (phase II repeats).
+    dt : float
+        Control period (s).
+
+    Returns
+    -------
+    dict
+        ``{"share": agreeing time / turning time, "cycles": [[cycle, chosen, expected], ...]}``.
+    """
+    last = max(expected) if expected else 0
+    agree = total = 0.0
+    rows = []
+    for turn in turns:
+        resp = np.asarray(turn["responsibilities"], dtype=float)
+        if resp.ndim != 2 or resp.shape[0] == 0 or resp.shape[1] == 0:
+            continue
+        chosen = int(resp.mean(axis=0).argmax())
+        want = expected.get(int(turn["cycle"]), expected.get(last))
+        duration = resp.shape[0] * dt
+        total += duration
+        agree += duration if chosen == want else 0.0
+        rows.append([int(turn["cycle"]), chosen, want])
+    return {"share": agree / total if total else None, "cycles": rows}
