@@ -285,7 +285,7 @@ def test_offscreen_video_is_written_atomically(tmp_path):
     scene = Scene(load_bottle("b1"), CAPS["c3"])
     recorder = _VideoRecorder(scene, RobotConfig(render_fps=50))
     for _ in range(8):
-        recorder(scene)
+        recorder()
     assert len(recorder.frames) == 4 and recorder.frames[0].shape == (240, 320, 3)
     written = Path(recorder.write(str(tmp_path / "episode.mp4")))
     assert written.exists() and written.stat().st_size > 1000

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import multiprocessing
 import os
 import time
@@ -266,37 +267,83 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
     return {name: [by_index[i] for i in sorted(by_index)] for name, by_index in results.items()}
 
 
-def tune_ramp(cfg: RobotConfig, *, bottle: str = "b2", episodes: int = 5, seed: int = 1000,
-              torques=None, margin: float = 0.1, safety: float = 1.3) -> dict:
-    """Tune the torque-ramp baseline on one bottle (b2c3 by default), as an engineer would.
+def tune_ramp(cfg: RobotConfig, *, bottles=("b1", "b4"), episodes: int = 10, seed: int = 1000,
+              torques=None, safeties=(1.1, 1.2, 1.3, 1.5), required: float = 0.95,
+              cycle_angle: float | None = None, progress: bool = False) -> dict:
+    """Tune the torque-ramp baseline on the training bottles, as fairly as the models were.
 
     The grip follows the torque with a ``safety`` factor over the slip limit of the config's
-    cap (``grip = safety * torque / (mu r)``); the plateau is the smallest torque of the grid
-    that opens every one of ``episodes`` randomized episodes, plus ``margin``. The tuning
-    episodes use their own seed, apart from the evaluation's.
+    cap (``grip = safety * torque / (mu r)``). For each safety factor, from the smallest, the
+    plateau is the lowest torque of ``torques`` that opens every bottle of ``bottles`` in at
+    least ``required`` of ``episodes`` randomized episodes (found by bisection: success
+    grows with the plateau). The result is the pair with the lowest plateau, then the lowest
+    safety factor. The tuning episodes use ``seed``, disjoint from the evaluation's seeds
+    (episode ``i`` of seed ``k`` draws from ``default_rng([k, i])``).
 
     Returns
     -------
     dict
-        ``{"ramp_max_torque", "ramp_grip_ratio", "ramp_rate", "trials": {torque: successes}}``.
+        ``{"ramp_max_torque", "ramp_grip_ratio", "ramp_rate", "safety", "bottles",
+        "episodes", "seed", "trials": [[safety, torque, {bottle: successes}], ...]}``.
     """
     from torchmosaic.bottle import load_bottle
 
     cap = CAPS[cfg.cap]
-    ratio = safety / (cap.finger_friction * cap.radius)
-    torques = np.round(np.arange(0.6, 4.01, 0.1), 2) if torques is None else torques
-    specs = make_episodes(load_bottle(bottle), cfg, episodes, seed)
-    trials = {}
-    for torque in torques:
-        trial = dataclasses.replace(cfg, ramp_max_torque=float(torque), ramp_grip_ratio=ratio)
-        results = [run_episode(spec, ramp_policy_source(trial), trial, DEFAULT_TUNING_ANGLE,
-                               record=False) for spec in specs]
-        trials[float(torque)] = sum(r.success for r in results)
-        if trials[float(torque)] == episodes:
-            return {"ramp_max_torque": round(float(torque) * (1.0 + margin), 3),
-                    "ramp_grip_ratio": round(ratio, 2), "ramp_rate": cfg.ramp_rate,
-                    "bottle": bottle, "trials": trials}
-    raise RuntimeError(f"no ramp plateau in {list(torques)} opens {bottle}; trials {trials}")
+    torques = np.round(np.arange(0.3, 5.01, 0.1), 2) if torques is None else np.asarray(torques)
+    angle = DEFAULT_TUNING_ANGLE if cycle_angle is None else float(cycle_angle)
+    specs = {b: make_episodes(load_bottle(b), cfg, episodes, seed) for b in bottles}
+    trials = []
+    cache: dict[tuple, bool] = {}
+
+    def passes(safety: float, torque: float) -> bool:
+        key = (safety, float(torque))
+        if key in cache:
+            return cache[key]
+        ratio = safety / (cap.finger_friction * cap.radius)
+        trial = dataclasses.replace(cfg, ramp_max_torque=float(torque), ramp_grip_ratio=ratio,
+                                    progress=False)
+        counts, ok = {}, True
+        allowed = episodes - math.ceil(required * episodes - 1e-9)  # failures allowed
+        for b in sorted(specs, key=lambda name: -load_bottle(name).seal_torque):
+            counts[b] = failures = 0
+            for spec in specs[b]:  # stop at the first failure too many
+                success = run_episode(spec, ramp_policy_source(trial), trial, angle,
+                                      record=False).success
+                counts[b] += int(success)
+                failures += int(not success)
+                if failures > allowed:
+                    ok = False
+                    break
+            if not ok:
+                break
+        trials.append([safety, float(torque), counts])
+        if progress:
+            print(f"safety {safety}, plateau {torque} N·m: {counts}", flush=True)
+        cache[key] = ok
+        return ok
+
+    best = None
+    for safety in sorted(safeties):
+        lo, hi = 0, len(torques) - 1
+        if not passes(safety, torques[hi]):
+            continue
+        while lo < hi:  # the lowest passing plateau
+            mid = (lo + hi) // 2
+            if passes(safety, torques[mid]):
+                hi = mid
+            else:
+                lo = mid + 1
+        candidate = (float(torques[lo]), safety)
+        if best is None or candidate < best:
+            best = candidate
+    if best is None:
+        raise RuntimeError(f"no ramp plateau in {list(torques)} opens {list(bottles)} in "
+                           f"{required:.0%} of the episodes; trials {trials}")
+    torque, safety = best
+    return {"ramp_max_torque": torque,
+            "ramp_grip_ratio": round(safety / (cap.finger_friction * cap.radius), 2),
+            "ramp_rate": cfg.ramp_rate, "safety": safety, "bottles": list(bottles),
+            "episodes": episodes, "seed": seed, "trials": trials}
 
 
 #: Turning angle per cycle (rad) during the ramp tuning: 100 deg, a typical human stroke.

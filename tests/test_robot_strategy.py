@@ -1,0 +1,199 @@
+"""The honest robot: cap-torque tracking, no ground truth in the controller, the fairly tuned
+ramp, and the strategy metrics against the human (issue: the robot opens caps because of the
+learned human strategies)."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from torchmosaic.bottle import CAPS, load_bottle
+from torchmosaic.robot.config import RobotConfig
+
+
+def _cfg(**changes):
+    return dataclasses.replace(RobotConfig(progress=False, workers=1), **changes)
+
+
+class _Scripted:
+    """A torque profile in time and a fixed grip: no model, so the test sees the arm only."""
+
+    n_modules = 0
+
+    def __init__(self, profile, grip):
+        self.profile, self.grip = profile, grip
+
+    def reset(self):
+        pass
+
+    def step(self, s_t, s_prev, a_prev, t):
+        torque = self.profile(t)
+        return np.array([torque, self.grip(torque)]), np.zeros(0)
+
+
+def _human_grip(torque):
+    """A person's grip on c3: a small preload and 30 % over the slip limit (N)."""
+    return 5.0 + 1.3 * abs(torque) / (0.8 * 0.019)
+
+
+def _scripted_turn(bottle, profile, grip=_human_grip, **changes):
+    from torchmosaic.robot.episodes import make_episodes, run_episode
+
+    cfg = _cfg(cycles=1, max_cycles=1, turn_timeout=2.0, friction_randomization=0.0,
+               **changes)
+    spec = make_episodes(bottle, cfg, 1, seed=0)[0]
+    result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=3.0,
+                         policy=_Scripted(profile, grip))
+    return result, result.turns[0]
+
+
+def test_sliding_cap_reads_the_running_torque():
+    """The thread friction reaches the F/T sensor while the cap slides (MuJoCo's soft
+    frictionloss did not: it resisted like a damper, 0.2-0.8 N·m against b4's 2.7)."""
+    from torchmosaic.robot.scene import Scene
+    from torchmosaic.robot.kinematics import ArmKinematics, CapTorqueMapper
+    from torchmosaic.robot.controller import Q7_START
+
+    bottle = load_bottle("b1").replace(seal_drag=0.0)
+    scene = Scene(bottle, CAPS["c3"])
+    q = scene.solve_grasp(scene.cap_center, Q7_START)
+    scene.set_arm(q)
+    mapper = CapTorqueMapper(ArmKinematics(), scene.torque_limits, stiffness=400.0,
+                             damping=40.0)
+    readings = []
+    for i in range(400):
+        s = scene.read()
+        force = 6.0 if i < 100 else min(100.0, 6.0 + 2.0 * (i - 100))
+        q_ref = q.copy()
+        q_ref[6] = s.q[6]
+        torque = 0.0 if i < 150 else 0.6  # well above the 0.30 N·m seal: the cap slides
+        scene.step(mapper(s.q, s.qd, q_ref, torque, scene.bias()), (force, force))
+        truth = scene.truth()
+        velocity = float(scene.data.qvel[scene.cap_hinge.dof])
+        if truth.seal_broken and velocity > 0.05 and not truth.opened:
+            readings.append((scene.read().bottle_torque, bottle.running_at(truth.cap_angle)))
+    assert len(readings) > 20
+    sensed, running = np.array(readings).T
+    assert np.allclose(sensed, running, rtol=0.05)
+
+
+def test_held_cap_tracks_a_scripted_torque_profile():
+    """Below the seal the F/T sensor reads what the arm was commanded, within 5 % RMS, and the
+    fingertips read the commanded grip."""
+    from torchmosaic.robot.metrics import tracking
+
+    profile = lambda t: min(2.5, 2.5 * t) if t < 1.4 else max(1.0, 2.5 - 3.0 * (t - 1.4))
+    _, turn = _scripted_turn(load_bottle("b4"), profile)
+    ratios = tracking([turn])
+    assert ratios["torque"] < 0.05 and ratios["grip"] < 0.05
+    assert max(turn["s"]) < 0.02  # 2.5 N·m never breaks b4's 3 N·m seal
+
+
+def test_line16_compensation_lets_the_commanded_torque_turn_the_heavy_wrist():
+    """A torque just above the running friction turns the cap like a person's hand when the
+    wrist's own inertia is compensated, and barely moves the 1.2 kg·m² wrist without; the
+    sensed torque follows the command within 10 % RMS."""
+    from torchmosaic.robot.metrics import tracking
+
+    bottle = load_bottle("b1").replace(seal_drag=0.0)
+    profile = lambda t: min(0.32, 0.8 * t) if t < 0.45 else 0.126
+    _, with_comp = _scripted_turn(bottle, profile)
+    _, without = _scripted_turn(bottle, profile, compensation=False)
+    assert max(with_comp["s"]) > 1.0
+    assert max(without["s"]) < 0.5 * max(with_comp["s"])
+    sliding = {k: v[50:] for k, v in with_comp.items() if isinstance(v, list)}
+    assert tracking([sliding])["torque"] < 0.10  # once the scripted torque stops pushing
+
+
+class _RobotOnly:
+    """What a real robot has: encoders, the F/T sensor, the fingertips, and its actuators.
+
+    Anything else (the cap hinge, the simulator data, the ground truth) is absent, so a
+    controller that reads it fails with AttributeError."""
+
+    _ALLOWED = ("read", "read_wrist", "pad_total", "step", "bias", "instability", "safe_stop",
+                "wrist_dynamics", "torque_limits", "joint_range", "finger_range")
+
+    def __init__(self, scene):
+        self._scene = scene
+
+    @property
+    def time(self):
+        return self._scene.time
+
+    def __getattr__(self, name):
+        if name in self._ALLOWED:
+            return getattr(self._scene, name)
+        raise AttributeError(f"the controller asked for {name!r}, which a real robot lacks")
+
+
+def test_controller_runs_on_sensors_without_ground_truth():
+    from torchmosaic.robot.controller import Episode, RampPolicy
+    from torchmosaic.robot.episodes import _grasp_pose, _kinematics, make_episodes
+    from torchmosaic.robot.scene import Scene, Sensors
+
+    truth_fields = {"cap_angle", "cap_rise", "opened", "seal_broken"}
+    assert not truth_fields & {f.name for f in dataclasses.fields(Sensors)}
+    cfg = _cfg()
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    scene = Scene(spec.bottle, CAPS["c3"], bottle_offset=spec.grasp_offset)
+    q = _grasp_pose(None, "c3", cfg.physics_dt)
+    scene.set_arm(q)
+    reading = scene.read()
+    assert not any(hasattr(reading, name) for name in truth_fields)
+    episode = Episode(_RobotOnly(scene), RampPolicy(rate=3.0, max_torque=0.6, grip_ratio=86.0),
+                      cfg, cycle_angle=1.75, kinematics=_kinematics(None),
+                      rng=np.random.default_rng(0), q_grasp=q, truth=None)
+    result = episode.run()
+    assert result.reason == "opened" and result.detected, result.reason
+    assert scene.truth().opened  # the controller's own conclusion was right
+    assert math.isnan(result.cap_angle)  # and it never read the true angle
+
+
+def test_ramp_tuning_picks_the_lowest_passing_plateau():
+    from torchmosaic.robot.episodes import tune_ramp
+
+    cfg = _cfg(cycles=4, max_cycles=6)
+    result = tune_ramp(cfg, bottles=("b1",), episodes=1, torques=[0.2, 0.6, 1.0],
+                       safeties=(1.3,), cycle_angle=1.75)
+    assert result["ramp_max_torque"] == 0.6  # 0.2 N·m is below b1's 0.30 N·m seal
+    tried = {(s, t): c for s, t, c in result["trials"]}
+    assert tried[(1.3, 0.2)]["b1"] == 0 and tried[(1.3, 0.6)]["b1"] == 1
+    assert result["seed"] != 0  # tuning seeds are not the evaluation's
+    assert result["ramp_grip_ratio"] == pytest.approx(1.3 / (0.8 * 0.019), abs=0.01)
+
+
+def test_distance_to_human_is_zero_on_itself_and_positive_on_a_scaled_copy():
+    from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE
+    from torchmosaic.data.synthesize import demonstrate
+    from torchmosaic.robot.metrics import human_profile, profile_distance
+
+    runs = []
+    for seed in (0, 1):
+        cycles, opened = demonstrate(load_bottle("b2"), CAPS["c3"], np.random.default_rng(seed))
+        assert opened
+        runs.append([human_profile(c) for c in cycles])
+    same = profile_distance(runs[:1], runs[:1], DEFAULT_FEATURE_SCALE)
+    assert same[0] == pytest.approx(0.0, abs=1e-6)
+    scaled = [[p * np.array([1.0, 1.5, 1.5]) for p in runs[0]]]
+    assert profile_distance(scaled, runs[:1], DEFAULT_FEATURE_SCALE)[0] > 1e-3
+    other = profile_distance(runs[1:], runs[:1], DEFAULT_FEATURE_SCALE)[0]
+    assert other > 0.0
+
+
+def test_tracking_and_module_agreement_by_hand():
+    from torchmosaic.robot.metrics import module_agreement, tracking
+
+    turn = {"s": [0, 0, 0, 0], "torque": [1.0, 1.0, 1.0, 1.0],
+            "torque_measured": [1.0, 0.0, 1.0, 1.0], "grip": [2.0] * 4,
+            "grip_measured": [2.0] * 4, "cycle": 1,
+            "responsibilities": [[0.9, 0.1], [0.8, 0.2], [0.2, 0.8], [0.7, 0.3]]}
+    ratios = tracking([turn])
+    assert ratios["torque"] == pytest.approx(0.5) and ratios["grip"] == 0.0
+    second = dict(turn, cycle=2, responsibilities=[[0.1, 0.9]] * 2)
+    agreement = module_agreement([turn, second], {1: 0, 2: 0}, dt=0.01)
+    assert agreement["share"] == pytest.approx(4 / 6)
+    assert agreement["cycles"] == [[1, 0, 0], [2, 1, 0]]
+    # cycles past the last expected one repeat its module (phase II)
+    assert module_agreement([dict(second, cycle=5)], {1: 0, 2: 1}, 0.01)["share"] == 1.0
