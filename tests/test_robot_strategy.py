@@ -51,9 +51,9 @@ def _scripted_turn(bottle, profile, grip=_human_grip, **changes):
 def test_sliding_cap_reads_the_running_torque():
     """The thread friction reaches the F/T sensor while the cap slides (MuJoCo's soft
     frictionloss did not: it resisted like a damper, 0.2-0.8 N·m against b4's 2.7)."""
-    from torchmosaic.robot.scene import Scene
-    from torchmosaic.robot.kinematics import ArmKinematics, CapTorqueMapper
     from torchmosaic.robot.controller import Q7_START
+    from torchmosaic.robot.kinematics import ArmKinematics, CapTorqueMapper
+    from torchmosaic.robot.scene import Scene
 
     bottle = load_bottle("b1").replace(seal_drag=0.0)
     scene = Scene(bottle, CAPS["c3"])
