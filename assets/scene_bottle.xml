@@ -9,7 +9,7 @@
 -->
 <mujoco model="iiwa14_bottle">
   <include file="iiwa14.xml"/>
-  <option timestep="0.002" cone="elliptic" impratio="100" integrator="implicitfast"
+  <option timestep="0.002" cone="elliptic" impratio="100" noslip_iterations="3" integrator="implicitfast"
           jacobian="dense"/>
   <visual>
     <global offwidth="640" offheight="480"/>

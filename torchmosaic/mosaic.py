@@ -71,6 +71,10 @@ _LOG_2PI = math.log(2.0 * math.pi)
 LOG_LIKELIHOOD_FLOOR = 1000.0
 FILTER_DOMAINS = ("responsibility", "log_likelihood")
 DESIRED = ("reference", "progress", "constant")
+#: ``desired="progress"`` counts a cap as moving past this displacement (rad): under load the
+#: wrist twists a few mrad on its finger contacts before the cap turns, and the
+#: demonstrations' motion capture has 3.5 mrad of noise.
+PROGRESS_ONSET = 0.02
 
 
 # ----------------------------------------------------------------------------------------
@@ -359,7 +363,11 @@ class InternalModel(nn.Module):
         angle = torch.cummax(self.reference[:, 0], 0).values
         keep = torch.ones_like(angle, dtype=torch.bool)
         keep[1:] = angle[1:] > angle[:-1]
-        return angle[keep], inc[keep].clamp(min=0.0)
+        keep &= angle >= PROGRESS_ONSET
+        angle, inc = angle[keep], inc[keep].clamp(min=0.0)
+        # below the onset the cap counts as not yet moving: the reference asks it to stay
+        start = angle.new_tensor([0.0, PROGRESS_ONSET * (1.0 - 1e-6)])
+        return torch.cat([start, angle]), torch.cat([inc.new_zeros(2), inc])
 
     def spec(self) -> dict:
         """Plain-value description for rebuilding an empty module before load_state_dict."""

@@ -219,36 +219,37 @@ class Episode:
         n = self.substeps
         max_change = 1500.0 * cfg.physics_dt   # fingers ramp gently (fast pads tunnel)
         torque_sum = grip_sum = 0.0
-        limits = self.plant.torque_limits
+        limit7 = float(self.plant.torque_limits[6])
+        noise = self.rng.normal(0.0, 1.0, size=(n, 2))  # F/T and joint 7 velocity
+        tau = self._arm_torque.copy()
+        base7 = float(tau[6])
+        finger = float(self._finger_force[0])
+        pads = self._period_grip
         for i in range(n):
-            tau = self._arm_torque
             _, qd7, ft = plant.read_wrist()
-            ft_read = ft + self.rng.normal(0.0, cfg.torque_noise)
+            ft_read = ft + cfg.torque_noise * noise[i, 0]
             if self._turning_now:
                 command = self._cap_previous + (self._cap_command - self._cap_previous) * (
                     (i + 1) / n)
-                speed = self._axis7 * qd7 + self.rng.normal(0.0, cfg.velocity_noise)
+                speed = self._axis7 * qd7 + cfg.velocity_noise * noise[i, 1]
                 applied = (self.wrist(command, speed, ft_read) if cfg.compensation
                            else command)
-                tau = tau.copy()
-                tau[6] += self._axis7 * (applied - command)
-                tau = np.clip(tau, -limits, limits)
-                if self.record:
-                    self._last_applied = applied
-            target = 0.0 if self._opening else self._grip_target / 2.0
+                tau[6] = min(max(base7 + self._axis7 * (applied - command), -limit7), limit7)
+                self._last_applied = applied
             if self._opening:
                 force = -10.0
             else:
-                pads = plant.pad_total()
                 if self._turning_now:
                     self._grip_integral += cfg.grip_integral_gain * cfg.physics_dt * (
                         self._grip_target - pads) / 2.0
                     self._grip_integral = min(max(self._grip_integral, -20.0), 20.0)
-                force = target + self._grip_integral
-            self._finger_force += np.clip(force - self._finger_force, -max_change, max_change)
-            plant.step(tau, self._finger_force)
+                force = self._grip_target / 2.0 + self._grip_integral
+            finger += min(max(force - finger, -max_change), max_change)
+            plant.step(tau, (finger, finger))
+            pads = plant.pad_total()
             torque_sum += ft_read
-            grip_sum += plant.pad_total()
+            grip_sum += pads
+        self._finger_force[:] = finger
         self._period_torque = torque_sum / n
         self._period_grip = grip_sum / n
         self._timing["physics"] += time.perf_counter() - start
