@@ -368,6 +368,41 @@ def test_default_desired_follows_reference_velocity():
     torch.testing.assert_close(out.s_next_desired, s + 1.02)
 
 
+def test_progress_desired_follows_the_reference_by_angle():
+    """desired="progress": each module's reference increment at the reference angle the cap
+    has reached (numpy.interp on the monotone reference), none below the onset, and the
+    online step gives the same commands as the batched path."""
+    from torchmosaic.mosaic import PROGRESS_ONSET
+
+    modules = random_models(6)
+    for m in modules:  # references that stay put, then move: the demonstrations' shape
+        n = m.reference.shape[0]
+        angle = torch.cat([torch.zeros(n // 3), torch.linspace(0.0, 1.5, n - n // 3) ** 1.5])
+        m.reference[:, 0] = angle.to(m.reference)
+    mixer = MosaicMixer(modules, smoothing=0.5, desired="progress")
+    g = torch.Generator().manual_seed(6)
+    s = torch.cat([torch.zeros(1, 5), torch.rand(1, 25, generator=g).cumsum(1) * 0.08], 1)
+    a = torch.randn(1, 30, 2, generator=g)
+    with torch.no_grad():
+        out = mixer(s, s - 0.01, a)
+    columns = []
+    for m in modules:
+        angle = m.reference[:, 0].numpy()
+        inc = np.append(np.diff(angle), np.diff(angle)[-1])
+        keep = np.r_[True, angle[1:] > angle[:-1]] & (angle >= PROGRESS_ONSET)
+        x = np.r_[0.0, PROGRESS_ONSET * (1 - 1e-6), angle[keep]]
+        y = np.r_[0.0, 0.0, np.clip(inc[keep], 0, None)]
+        columns.append(np.interp(s[0].numpy(), x, y))
+    expected = s[0].numpy() + (out.responsibilities[0].numpy() * np.array(columns).T).sum(-1)
+    np.testing.assert_allclose(out.s_next_desired[0].numpy(), expected, atol=1e-12)
+    assert np.all(out.s_next_desired[0, :5].numpy() == 0.0)  # a stuck cap is asked to stay
+    mixer.reset()
+    for n in range(30):
+        action, _ = mixer.step(s[0, n], float(s[0, n] - 0.01), a[0, n])
+        np.testing.assert_allclose(action.numpy(), out.actions[0, n].numpy(), rtol=1e-9,
+                                   atol=1e-10)
+
+
 def test_missing_reference_needs_desired():
     mixer = two_module_mixer()
     with pytest.raises(ValueError, match="no reference trajectory"):
