@@ -215,9 +215,14 @@ class MixerConfig:
     compensation_torque : float
         Constant torque (N·m) added to the blended command (Algorithm 2, line 16).
     desired : str
-        Source of ``s*_{t+1}`` when the caller gives none: ``"reference"`` (follow the
-        responsibility-weighted velocity of the modules' barycenters, indexed by time since
-        ``reset()``) or ``"constant"`` (``s_t + desired_velocity * dt``).
+        Source of ``s*_{t+1}`` when the caller gives none (the paper names none, so this is
+        a choice of ours): ``"progress"`` (the default: the responsibility-weighted velocity
+        of the modules' barycenters at the barycenter angle the cap has reached, so a cap
+        that is still stuck is asked to stay however long it takes to break it),
+        ``"reference"`` (the same velocities indexed by time since ``reset()``: a cap that
+        breaks later than the demonstrations' is asked to move while stuck) or
+        ``"constant"`` (``s_t + desired_velocity * dt``). It matters only on the robot: the
+        held-out metrics give the models the demonstrated ``s_{t+1}``.
     desired_velocity : float
         Cap velocity (rad/s) of ``desired="constant"``.
     dt : float
@@ -228,7 +233,7 @@ class MixerConfig:
     filter_domain: str = "log_likelihood"
     responsibility: str = "joint"
     compensation_torque: float = 0.0
-    desired: str = "reference"
+    desired: str = "progress"
     desired_velocity: float = 1.0
     dt: float = 0.01
 

@@ -112,8 +112,8 @@ class RobotConfig:
     workers : int
         Processes for the episodes (0 = one per CPU core).
     render : bool
-        Write an MP4 of the first episode of the first controller (offscreen,
-        ``MUJOCO_GL=egl``; needs imageio-ffmpeg, else an animated GIF).
+        Write an MP4 of the first episode of every controller (offscreen,
+        ``MUJOCO_GL=egl``; needs imageio-ffmpeg, else an animated GIF, with a warning).
     render_fps : int
         Frames per second of the video.
     trace_episodes : int

@@ -192,7 +192,12 @@ class _VideoRecorder:
             os.replace(tmp, path)
             return str(path)
         except ImportError:
+            import logging
+
             gif = path.with_suffix(".gif")
+            logging.getLogger("torchmosaic").warning(
+                "imageio-ffmpeg is not installed, so %s is written as an animated GIF "
+                "instead of an MP4 (pip install imageio-ffmpeg)", gif)
             tmp = gif.with_name(f".{gif.stem}.tmp.gif")
             imageio.mimsave(tmp, self.frames[::2], duration=2.0 / self.fps)
             os.replace(tmp, gif)
@@ -228,8 +233,9 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
     cycle_angle : float
         Turning angle per cycle (rad).
     video_dir : path, optional
-        Where the first episode of the first controller is rendered when ``cfg.render``
-        (software EGL renders about 3-4 frames per second here, so one episode only).
+        Where the first episode of every controller is rendered when ``cfg.render``
+        (``episode_<controller>_0.mp4``; software EGL renders about 3-4 frames per second
+        here, so one episode each).
 
     Returns
     -------
@@ -237,10 +243,10 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
         Controller name -> list of EpisodeResult in episode order.
     """
     tasks = []
-    for position, (name, source) in enumerate(sources.items()):
+    for name, source in sources.items():
         for spec in specs:
             video = None
-            if cfg.render and video_dir is not None and spec.index == 0 and position == 0:
+            if cfg.render and video_dir is not None and spec.index == 0:
                 video = str(Path(video_dir) / f"episode_{name}_{spec.index}.mp4")
             tasks.append((name, spec, source, cfg, cycle_angle,
                           spec.index < cfg.trace_episodes, video))
