@@ -98,7 +98,9 @@ def test_static_hold_sensor_tracks_commanded_torque_and_cap_stays(held_b4):
 
 def test_above_breakaway_the_cap_turns_and_kinetic_friction_acts():
     scene, mapper, q = _gripped_scene("b4", grip=280.0)
-    _turn(scene, mapper, q, 3.4, 280.0, 0.6)
+    # straight to the joint (no line-16 compensation): the 0.7 N·m above b4's 2.7 N·m
+    # running torque accelerates the 1.2 kg·m² wrist at about 0.6 rad/s²
+    _turn(scene, mapper, q, 3.4, 280.0, 1.2)
     friction = scene.cap_hinge.friction
     assert friction.seal_broken and friction.breaks >= 1
     assert scene.truth().cap_angle > 0.1
@@ -161,7 +163,7 @@ def test_ramp_episode_opens_b1():
 def test_ramp_fails_on_b4_with_a_recorded_reason():
     from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
 
-    cfg = _cfg(max_cycles=4, turn_timeout=1.0)
+    cfg = _cfg(max_cycles=4, turn_timeout=1.0, ramp_max_torque=2.0)
     spec = make_episodes(load_bottle("b4"), cfg, 1, seed=0)[0]
     result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.6, record=False)
     assert not result.success and result.reason == "max_cycles"

@@ -80,7 +80,11 @@ class RobotConfig:
     ramp_grip_ratio : float
         Grip force per cap torque (N per N·m) of the ramp baseline.
     ramp_max_torque : float
-        Torque plateau (N·m) of the ramp baseline.
+        Torque plateau (N·m) of the ramp baseline. Both are tuned on the training bottles
+        b1 and b4 by :func:`~torchmosaic.robot.episodes.tune_ramp`
+        (``benchmarks/tune_ramp.py``): the lowest plateau, then the lowest grip safety factor,
+        that opens both in at least 95 % of 10 episodes of seed 1000 (the evaluation uses
+        seed 0): 3.4 N·m at 1.1 x the c3 slip limit.
     previous_action : str
         What the policy gets as the previous action ``a_{t-1}``: ``"measured"`` (the
         default, Algorithm 2 line 4's "previous sensor information": the bottle F/T torque
@@ -144,8 +148,8 @@ class RobotConfig:
     turn_timeout: float = 4.0
     episode_timeout: float = 90.0
     ramp_rate: float = 3.0
-    ramp_grip_ratio: float = 85.53
-    ramp_max_torque: float = 1.155
+    ramp_grip_ratio: float = 72.37
+    ramp_max_torque: float = 3.4
     previous_action: str = "measured"
     compensation: bool = True
     rendered_inertia: float = 1.0e-3
