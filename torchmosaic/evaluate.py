@@ -65,9 +65,9 @@ def summarize(results: list) -> dict:
     opened = [r for r in results if r.success]
     reasons = collections.Counter(r.reason for r in results if not r.success)
     peak_tau = np.array([r.peak_joint_torques for r in results]) if results else np.zeros((0, 7))
-    clamps = {"joints": [0] * 7, "grip": 0, "cap_torque": 0, "total": 0}
+    clamps = {"joints": [0] * 7, "grip": 0, "cap_torque": 0, "negative_torque": 0, "total": 0}
     for r in results:
-        for key in ("grip", "cap_torque", "total"):
+        for key in ("grip", "cap_torque", "negative_torque", "total"):
             clamps[key] += int(r.clamps.get(key, 0))
         for j, count in enumerate(r.clamps.get("joints", [0] * 7)):
             clamps["joints"][j] += int(count)

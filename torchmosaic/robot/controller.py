@@ -361,7 +361,7 @@ class Episode:
         true_prev = truth0.cap_angle if truth0 is not None else 0.0
         turn = {k: [] for k in ("s", "torque", "grip", "torque_measured", "grip_measured",
                                 "responsibilities")}
-        free_ticks = 0
+        free_ticks = release_ticks = 0
         self._cap_previous = 0.0
         self._turning_now = True
         try:
@@ -381,6 +381,9 @@ class Episode:
                 if abs(torque) > cfg.max_cap_torque:
                     self.counter.cap_torque += 1
                     torque = math.copysign(cfg.max_cap_torque, torque)
+                if torque < 0.0:  # opening never tightens: no person's torque in the data did
+                    self.counter.negative_torque += 1
+                    torque = 0.0
                 if grip > cfg.max_grip:
                     self.counter.grip += 1
                 grip = min(max(grip, cfg.min_grip), cfg.max_grip)
@@ -432,6 +435,11 @@ class Episode:
                         return
                 else:
                     free_ticks = 0
+                # the models let go: their grip has dropped to the minimum after a stroke
+                released = turned > 0.2 and grip <= 1.5 * cfg.min_grip
+                release_ticks = release_ticks + 1 if released else 0
+                if release_ticks >= 5:
+                    return
                 if self.plant.time - t0 > cfg.turn_timeout:
                     return
         finally:

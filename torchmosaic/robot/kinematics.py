@@ -115,14 +115,16 @@ class ClampCounter:
     joints: np.ndarray = field(default_factory=lambda: np.zeros(7, dtype=np.int64))
     grip: int = 0
     cap_torque: int = 0
+    negative_torque: int = 0
 
     @property
     def total(self) -> int:
-        return int(self.joints.sum()) + self.grip + self.cap_torque
+        return int(self.joints.sum()) + self.grip + self.cap_torque + self.negative_torque
 
     def as_dict(self) -> dict:
         return {"joints": [int(c) for c in self.joints], "grip": int(self.grip),
-                "cap_torque": int(self.cap_torque), "total": self.total}
+                "cap_torque": int(self.cap_torque), "negative_torque": int(self.negative_torque),
+                "total": self.total}
 
 
 def clamp_torques(tau: np.ndarray, limits: np.ndarray, counter: ClampCounter | None = None
