@@ -13,6 +13,7 @@ Groups (``conf/<group>/*.yaml``): ``data``, ``cluster``, ``model``, ``mixer``, `
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -31,6 +32,9 @@ __all__ = [
     "Config",
     "RobotConfig",
     "validate",
+    "check_known_keys",
+    "check_override_keys",
+    "schema_keys",
     "GROUP_SCHEMAS",
 ]
 
@@ -38,7 +42,20 @@ _SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
 
 
 class ConfigError(ValueError):
-    """An invalid config value; the message names the key, the value and the fix."""
+    """An invalid config value; the message names the key, the value and the fix.
+
+    Attributes
+    ----------
+    key : str or None
+        The dotted config key (``"mixer.smoothing"``), where one key is at fault.
+    fix : str or None
+        What to type instead, in command-line syntax (``"mixer.smoothing=0.95"``).
+    """
+
+    def __init__(self, message: str, *, key: str | None = None, fix: str | None = None):
+        super().__init__(message)
+        self.key = key
+        self.fix = fix
 
 
 @dataclass
@@ -332,8 +349,11 @@ def validate(cfg: Any) -> Any:
     -------
     cfg, unchanged.
     """
+    check_known_keys(cfg)
+
     def fail(key: str, problem: str, fix: str) -> None:
-        raise ConfigError(f"config key {key!r}: {problem} (got {_get(cfg, key)!r}); {fix}")
+        raise ConfigError(f"config key {key!r}: {problem} (got {_get(cfg, key)!r}); {fix}",
+                          key=key, fix=fix)
 
     def number(key: str) -> float:
         value = _get(cfg, key)
@@ -423,7 +443,7 @@ def validate(cfg: Any) -> Any:
     number("mixer.desired_velocity")
     positive("mixer.dt")
     # top level
-    integer("episodes", 0)
+    integer("episodes", 1)
     if not isinstance(_get(cfg, "objective"), str) or not _get(cfg, "objective"):
         fail("objective", "must be a dotted metrics.json key", "set objective=heldout_rmse.mosaic")
     # bottle (the same checks as torchmosaic.bottle.Bottle)
@@ -435,8 +455,109 @@ def validate(cfg: Any) -> Any:
     try:
         robot_config_from_dict(robot if isinstance(robot, RobotConfig) else dict(robot))
     except ValueError as error:
-        raise ConfigError(f"config group 'robot': {error}") from error
+        raise ConfigError(f"config group 'robot': {error}", key="robot") from None
     return cfg
+
+
+# ---- unknown keys -----------------------------------------------------------------------
+
+def _sub_schema(f: dataclasses.Field) -> type | None:
+    """The dataclass of a nested config node, or None for a leaf field."""
+    if f.default_factory is dataclasses.MISSING:
+        return None
+    default = f.default_factory()
+    return type(default) if dataclasses.is_dataclass(default) else None
+
+
+def schema_keys(schema: type = Config, prefix: str = "") -> list[str]:
+    """Every dotted key of ``schema``, nodes and leaves (``"mixer"``, ``"mixer.smoothing"``)."""
+    keys = []
+    for f in dataclasses.fields(schema):
+        key = prefix + f.name
+        keys.append(key)
+        sub = _sub_schema(f)
+        if sub is not None:
+            keys.extend(schema_keys(sub, key + "."))
+    return keys
+
+
+def nearest_key(key: str, known: list[str]) -> str | None:
+    """The known dotted key closest to ``key`` (same group first), or None if none is close."""
+    parent = key.rpartition(".")[0]
+    siblings = [k for k in known if k.rpartition(".")[0] == parent]
+    leaf = key.rpartition(".")[2]
+    close = difflib.get_close_matches(leaf, [k.rpartition(".")[2] for k in siblings], n=1,
+                                      cutoff=0.6)
+    if close:
+        return f"{parent}.{close[0]}" if parent else close[0]
+    close = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+    return close[0] if close else None
+
+
+def _unknown_key_error(key: str, where: str, value: str | None = None) -> ConfigError:
+    known = schema_keys()
+    suggestion = nearest_key(key, known)
+    parent = key.rpartition(".")[0]
+    if suggestion is not None:
+        hint = f"did you mean {suggestion}?"
+        fix = f"{suggestion}={'<value>' if value is None else value}"
+    else:
+        siblings = sorted(k.rpartition(".")[2] for k in known if k.rpartition(".")[0] == parent)
+        hint = (f"the keys of {parent or 'the top level'} are {siblings}" if siblings
+                else f"remove {key}")
+        fix = f"remove {key}"
+    return ConfigError(f"unknown config key {key!r} ({where}): nothing reads it, so it would "
+                       f"be saved and ignored; {hint}", key=key, fix=fix)
+
+
+def check_known_keys(cfg: Any, schema: type = Config, prefix: str = "") -> None:
+    """Raise :class:`ConfigError` for a key of ``cfg`` that ``schema`` does not define.
+
+    Keys added with ``+`` on the command line (``+mixer.smothing=0.5``) or by an ``exp``
+    file end up in the composed config without failing composition; this catches them and
+    names the nearest known key.
+
+    Parameters
+    ----------
+    cfg : DictConfig or mapping
+        The composed config (a dataclass instance cannot hold unknown keys and is skipped).
+    """
+    if not isinstance(cfg, Mapping):
+        return
+    fields = {f.name: f for f in dataclasses.fields(schema)}
+    for name in cfg.keys():
+        key = prefix + str(name)
+        if name not in fields:
+            raise _unknown_key_error(key, "in the composed config")
+        sub = _sub_schema(fields[name])
+        if sub is not None:
+            check_known_keys(cfg[name], sub, key + ".")
+
+
+def check_override_keys(overrides: list[str], groups: set[str]) -> None:
+    """Check the keys of command-line overrides against the schema, before Hydra runs.
+
+    Hydra rejects ``mixer.smothing=0.5`` by suggesting ``+mixer.smothing=0.5``, which then
+    adds a key nothing reads; this check names the nearest known key instead.
+
+    Parameters
+    ----------
+    overrides : list of str
+        Command-line arguments; flags (``-m``, ``--cfg``) and their values are skipped.
+    groups : set of str
+        Config group names (``data``, ``exp``, ``hydra/launcher``...): choosing one is fine.
+    """
+    known = set(schema_keys())
+    for arg in overrides:
+        if arg.startswith("-") or "=" not in arg and not arg.startswith("~"):
+            continue
+        key = arg.split("=", 1)[0].lstrip("~+").split("@", 1)[0].strip()
+        if not key or key == "hydra" or key.startswith("hydra.") or key.startswith("hydra/") \
+                or key in groups or "/" in key:
+            continue
+        if key not in known:
+            value = arg.split("=", 1)[1] if "=" in arg else None
+            raise _unknown_key_error(key, f"from the command-line argument {arg!r}", value)
 
 
 def to_dataclass(cfg: Any, schema: type = Config) -> Any:

@@ -329,7 +329,11 @@ _register()
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     """Entry point of ``python -m torchmosaic.evaluate``; returns MOSAIC's success rate."""
-    metrics = evaluate(cfg)
+    from torchmosaic.cli import user_errors
+    from torchmosaic.train import hydra_run_dir
+
+    with user_errors("torchmosaic.evaluate", run_dir=hydra_run_dir()):
+        metrics = evaluate(cfg)
     controllers = metrics["robot"]["controllers"]
     name = "mosaic" if "mosaic" in controllers else next(iter(controllers))
     value = controllers[name]["success_rate"]
@@ -337,4 +341,7 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    from torchmosaic.cli import preflight
+
+    preflight("torchmosaic.evaluate")
     main()

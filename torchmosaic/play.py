@@ -7,15 +7,17 @@ display it says how to render the episode to an MP4 instead.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import sys
 import time
+import warnings
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["has_display", "play", "main"]
+__all__ = ["has_display", "display_works", "play", "main"]
 
 log = logging.getLogger("torchmosaic")
 
@@ -28,6 +30,48 @@ NO_DISPLAY = (
 )
 
 
+STALE_DISPLAY = (
+    "the display {display} does not answer (a stale DISPLAY, e.g. left over from an old "
+    "ssh -X session), so MuJoCo's interactive viewer cannot open. Unset it or point DISPLAY "
+    "at a running X server, or render the episode offscreen instead:\n"
+    "  MUJOCO_GL=egl python -m torchmosaic.evaluate checkpoint=PATH +exp=b4 episodes=1 "
+    "render=true\n"
+    "which writes <run dir>/robot/episode_<controller>_0.mp4."
+)
+
+
+def display_works() -> bool:
+    """Whether GLFW can open the display.
+
+    MuJoCo's viewer aborts the whole process (leaving ``MUJOCO_LOG.TXT`` in the working
+    folder) when GLFW cannot initialize, so this is asked first.
+    """
+    try:
+        import glfw
+    except ImportError:                 # no GLFW: the viewer cannot run either
+        return False
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ok = bool(glfw.init())
+    if ok:
+        glfw.terminate()
+    return ok
+
+
+@contextlib.contextmanager
+def _working_dir(path):
+    """Run inside ``path`` (MuJoCo writes ``MUJOCO_LOG.TXT`` into the working folder)."""
+    if path is None:
+        yield
+        return
+    previous = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(previous)
+
+
 def has_display() -> bool:
     """Whether an X11/Wayland display (or macOS/Windows desktop) is available."""
     if sys.platform in ("darwin", "win32"):
@@ -35,10 +79,23 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def play(cfg: DictConfig) -> int:
-    """Run one episode in the interactive viewer; return a process exit code."""
+def play(cfg: DictConfig, log_dir=None) -> int:
+    """Run one episode in the interactive viewer; return a process exit code.
+
+    Parameters
+    ----------
+    cfg : DictConfig
+        The composed config.
+    log_dir : path, optional
+        Where MuJoCo may write ``MUJOCO_LOG.TXT`` (the run folder); default the working folder.
+    """
     if not has_display():
         print(NO_DISPLAY, file=sys.stderr)
+        return 2
+    if not display_works():
+        display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+        print(STALE_DISPLAY.format(display=f"DISPLAY={display}" if display else "(none)"),
+              file=sys.stderr)
         return 2
     import mujoco.viewer
     import numpy as np
@@ -75,7 +132,7 @@ def play(cfg: DictConfig) -> int:
                   arm_path=robot.model_path, bottle_offset=spec.grasp_offset)
     q_grasp = _grasp_pose(robot.model_path, robot.cap, robot.physics_dt)
     scene.set_arm(q_grasp)
-    with mujoco.viewer.launch_passive(scene.model, scene.data) as viewer:
+    with _working_dir(log_dir), mujoco.viewer.launch_passive(scene.model, scene.data) as viewer:
         clock = [time.perf_counter(), scene.time]
 
         def sync(_scene) -> None:
@@ -108,10 +165,21 @@ _register()
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     """Entry point of ``python -m torchmosaic.play``."""
-    code = play(cfg)
+    from torchmosaic.cli import remove_unused_run_dir, user_errors
+    from torchmosaic.config import validate
+    from torchmosaic.train import hydra_run_dir
+
+    run_dir = hydra_run_dir()
+    with user_errors("torchmosaic.play", run_dir=run_dir):
+        validate(cfg)
+        code = play(cfg, log_dir=run_dir)
     if code:
+        remove_unused_run_dir(run_dir)
         sys.exit(code)
 
 
 if __name__ == "__main__":
+    from torchmosaic.cli import preflight
+
+    preflight("torchmosaic.play")
     main()

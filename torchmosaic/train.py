@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchmosaic import __version__, figures
 from torchmosaic._io import atomic_write_json, atomic_write_text
 from torchmosaic.checkpoint import save_checkpoint
+from torchmosaic.cli import preflight, user_errors
 from torchmosaic.config import GROUP_SCHEMAS, Config, validate
 from torchmosaic.pipeline import LearningResult, learn
 from torchmosaic.progress import bar
@@ -270,11 +271,18 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
     return value if math.isfinite(value) else float("inf")
 
 
+def hydra_run_dir() -> str | None:
+    """The Hydra run folder of the current job, or None outside a Hydra job."""
+    return HydraConfig.get().runtime.output_dir if HydraConfig.initialized() else None
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     """Entry point of ``python -m torchmosaic.train``."""
-    return train(cfg)
+    with user_errors("torchmosaic.train", run_dir=hydra_run_dir()):
+        return train(cfg)
 
 
 if __name__ == "__main__":
+    preflight("torchmosaic.train")
     main()
