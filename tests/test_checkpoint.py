@@ -92,9 +92,13 @@ class _Evil:
 def test_pickled_objects_are_refused(tmp_path):
     path = tmp_path / "checkpoint.pt"
     torch.save({"format": "torchmosaic-checkpoint", "payload": _Evil()}, path)
-    with pytest.raises(CheckpointError, match="weights_only") as info:
+    with pytest.raises(CheckpointError, match="not a torchmosaic checkpoint") as info:
         load_checkpoint(path)
-    assert str(path) in str(info.value)
+    message = str(info.value)
+    assert str(path) in message and "must not be trusted" in message
+    # none of torch's advice to run the file's code
+    for advice in ("weights_only=False", "safe_globals", "allowlist", "allow-list"):
+        assert advice not in message
     # a plain pickle is no checkpoint either
     path.write_bytes(pickle.dumps({"a": 1}))
     with pytest.raises(CheckpointError):
@@ -116,8 +120,29 @@ def test_foreign_and_incompatible_files(tmp_path):
     checkpoint["format_version"] = 1
     checkpoint["controllers"]["mosaic"]["spec"]["modules"][0]["forward_components"] = 9
     torch.save(checkpoint, path)
-    with pytest.raises(CheckpointError, match="n_components"):
+    with pytest.raises(CheckpointError, match="n_components") as info:
         load_controllers(path)
+    message = str(info.value)
+    assert str(path) in message and "parts disagree" in message
+    assert "version" not in message           # same version: the parts, not the version
+    # a dict from load_checkpoint names the file given as source
+    with pytest.raises(CheckpointError, match="parts disagree") as info:
+        load_controllers(torch.load(path, weights_only=True), source=path)
+    assert str(path) in str(info.value)
+
+
+def test_non_finite_parameters_are_rejected_at_load(tmp_path):
+    mosaic, single = _mixers()
+    path = save_checkpoint(tmp_path / "checkpoint.pt", mosaic=mosaic, single=single)
+    checkpoint = torch.load(path, weights_only=True)
+    state = checkpoint["controllers"]["mosaic"]["state_dict"]
+    key = next(k for k, v in state.items() if v.is_floating_point() and v.numel() > 1)
+    state[key] = state[key].clone()
+    state[key].view(-1)[0] = float("nan")
+    torch.save(checkpoint, path)
+    with pytest.raises(CheckpointError, match="non-finite") as info:
+        load_checkpoint(path)
+    assert f"mosaic.{key} (1 NaN, 0 inf" in str(info.value) and str(path) in str(info.value)
 
 
 def test_save_is_atomic(tmp_path, monkeypatch):

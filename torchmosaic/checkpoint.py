@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from torchmosaic import __version__
 from torchmosaic._io import atomic_open
 from torchmosaic.mosaic import MosaicMixer
 
-__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "load_controllers",
+__all__ = ["CheckpointError", "CheckpointNotFoundError", "save_checkpoint", "load_checkpoint", "load_controllers",
            "mixer_to_dict", "mixer_from_dict", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "torchmosaic-checkpoint"
@@ -36,7 +37,30 @@ FORMAT_VERSION = 1
 
 
 class CheckpointError(ValueError):
-    """A checkpoint file that cannot be used; the message names the file and the fix."""
+    """A checkpoint file that cannot be used; the message names the file and the fix.
+
+    Attributes
+    ----------
+    path : str or None
+        The checkpoint file.
+    fix : str or None
+        What to do about it.
+    """
+
+    def __init__(self, message: str, *, path=None, fix: str | None = None):
+        super().__init__(message)
+        self.path = None if path is None else str(path)
+        self.fix = fix
+
+
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
+    """No file at the checkpoint path (also a :class:`FileNotFoundError`)."""
+
+    def __init__(self, message: str, *, path=None, fix: str | None = None):
+        CheckpointError.__init__(self, message, path=path, fix=fix)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 def mixer_to_dict(mixer: MosaicMixer) -> dict:
@@ -109,53 +133,91 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 
     Raises
     ------
-    FileNotFoundError
-        No file at ``path``.
+    CheckpointNotFoundError
+        No file at ``path`` (a :class:`FileNotFoundError` too).
     CheckpointError
-        The file is truncated, corrupt, not a torchmosaic checkpoint, or from an
-        incompatible format version; the message names the file and the fix.
+        The file is truncated, corrupt, not a torchmosaic checkpoint (pickled objects
+        included), from an incompatible format version, or holds non-finite parameters;
+        the message names the file and the fix.
     """
     path = Path(path)
+    train = "retrain with `python -m torchmosaic.train +exp=b4`"
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}; train one with "
-                                "`python -m torchmosaic.train +exp=b4` (it writes "
-                                "<run dir>/checkpoint.pt)")
-    fix = "retrain with `python -m torchmosaic.train` or copy the file again"
+        raise CheckpointNotFoundError(
+            f"no checkpoint at {path}; train one with `python -m torchmosaic.train +exp=b4` "
+            "(it writes <run dir>/checkpoint.pt)", path=path,
+            fix=f"checkpoint=<run dir>/checkpoint.pt, or {train}")
+    fix = f"{train}, or copy the file again"
     if not zipfile.is_zipfile(path):
         raise CheckpointError(f"{path} is truncated, corrupt or not written by torch.save "
-                              f"(it is not a zip archive); {fix}")
+                              f"(it is not a zip archive); {fix}", path=path, fix=fix)
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
-        lines = [ln.strip() for ln in str(error).splitlines() if "Unsupported global" in ln]
-        reason = lines[0] if lines else str(error).splitlines()[0]
+        # torch's own advice (allow-list the global, or weights_only=False) would run the
+        # file's code; a torchmosaic checkpoint never needs either
+        found = re.findall(r"GLOBAL ([\w.]+)", str(error))
+        what = f" (it asks to import {found[0]})" if found else ""
         raise CheckpointError(
-            f"{path} holds objects other than tensors and plain values, so it cannot be "
-            f"loaded safely with weights_only=True ({reason}); it is not a torchmosaic "
-            f"checkpoint: {fix}") from error
+            f"{path} is not a torchmosaic checkpoint: it holds pickled Python objects{what}, "
+            "which torchmosaic never writes. Loading such a file can run any code it "
+            "contains, so it must not be trusted and was not loaded; use a checkpoint.pt "
+            f"written by torchmosaic.train, or {train}", path=path,
+            fix=f"use a checkpoint.pt written by torchmosaic.train, or {train}") from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as error:
         message = str(error).splitlines()[0] if str(error) else ""
         raise CheckpointError(f"{path} is truncated or corrupt ({type(error).__name__}: "
-                              f"{message}); {fix}") from error
+                              f"{message}); {fix}", path=path, fix=fix) from None
     if not isinstance(checkpoint, dict) or checkpoint.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a torchmosaic checkpoint (no format tag "
-                              f"{FORMAT!r}); {fix}")
+                              f"{FORMAT!r}); {fix}", path=path, fix=fix)
     version = checkpoint.get("format_version")
     if version != FORMAT_VERSION:
+        writer = checkpoint.get("versions", {}).get("torchmosaic", "unknown")
         raise CheckpointError(
             f"{path} has checkpoint format version {version}, this torchmosaic "
             f"({__version__}) reads version {FORMAT_VERSION}; retrain with this version or "
-            f"install the torchmosaic version that wrote it "
-            f"({checkpoint.get('versions', {}).get('torchmosaic', 'unknown')})")
+            f"install the torchmosaic version that wrote it ({writer})", path=path,
+            fix=f"{train}, or pip install torchmosaic=={writer}")
     missing = [k for k in ("controllers", "config") if k not in checkpoint]
     if missing or not {"mosaic", "single"} <= set(checkpoint.get("controllers", {})):
         raise CheckpointError(f"{path} lacks {missing or 'the mosaic/single controllers'}; "
-                              f"{fix}")
+                              f"{fix}", path=path, fix=fix)
+    _check_finite(checkpoint, path)
     return checkpoint
 
 
-def load_controllers(path_or_checkpoint: str | os.PathLike | dict) -> dict[str, MosaicMixer]:
+def _check_finite(checkpoint: dict, path: Path) -> None:
+    """Raise :class:`CheckpointError` naming every parameter with NaN or inf values."""
+    bad = []
+    for name, entry in checkpoint["controllers"].items():
+        state = entry.get("state_dict", {}) if isinstance(entry, dict) else {}
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor) and value.is_floating_point():
+                n_nan = int(torch.isnan(value).sum())
+                n_inf = int(torch.isinf(value).sum())
+                if n_nan or n_inf:
+                    bad.append(f"{name}.{key} ({n_nan} NaN, {n_inf} inf of {value.numel()})")
+    if bad:
+        listed = ", ".join(bad[:5]) + (f" and {len(bad) - 5} more" if len(bad) > 5 else "")
+        fix = "retrain with `python -m torchmosaic.train +exp=b4` (lower model.gradient_lr " \
+              "if model.training=gradient diverged)"
+        raise CheckpointError(
+            f"{path} holds non-finite parameters: {listed}. A controller built from them "
+            f"outputs NaN actions, so every robot episode would fail; {fix}", path=path,
+            fix=fix)
+
+
+def load_controllers(path_or_checkpoint: str | os.PathLike | dict, *,
+                     source: str | os.PathLike | None = None) -> dict[str, MosaicMixer]:
     """The three controllers of a checkpoint.
+
+    Parameters
+    ----------
+    path_or_checkpoint : path or dict
+        A checkpoint file, or a dict returned by :func:`load_checkpoint`.
+    source : path, optional
+        The file a given dict was loaded from, for error messages.
 
     Returns
     -------
@@ -166,7 +228,9 @@ def load_controllers(path_or_checkpoint: str | os.PathLike | dict) -> dict[str, 
     """
     checkpoint = (path_or_checkpoint if isinstance(path_or_checkpoint, dict)
                   else load_checkpoint(path_or_checkpoint))
-    where = "the given checkpoint" if isinstance(path_or_checkpoint, dict) else path_or_checkpoint
+    if not isinstance(path_or_checkpoint, dict):
+        source = path_or_checkpoint
+    where = str(source) if source is not None else "the checkpoint passed to load_controllers"
     try:
         controllers = {
             "mosaic": mixer_from_dict(checkpoint["controllers"]["mosaic"]),
@@ -175,9 +239,17 @@ def load_controllers(path_or_checkpoint: str | os.PathLike | dict) -> dict[str, 
                                            hard_switch=True),
         }
     except (KeyError, RuntimeError, TypeError, ValueError) as error:
-        raise CheckpointError(f"{where}: the saved models do not match this torchmosaic "
-                              f"version ({type(error).__name__}: {error}); retrain with "
-                              "`python -m torchmosaic.train`") from error
+        writer = checkpoint.get("versions", {}).get("torchmosaic")
+        version = ("" if writer in (None, __version__) else
+                   f" It was written by torchmosaic {writer}, this is {__version__}.")
+        fix = "retrain with `python -m torchmosaic.train +exp=b4`"
+        detail = str(error).splitlines()[0] if str(error) else ""
+        raise CheckpointError(
+            f"{where}: the file's parts disagree: a controller's 'spec' (the model sizes) "
+            f"does not fit its 'state_dict' (the saved tensors) ({type(error).__name__}: "
+            f"{detail}). torchmosaic.train writes both together, so the file was edited or "
+            f"put together from different checkpoints.{version} {fix}", path=source,
+            fix=fix) from None
     for mixer in controllers.values():
         mixer.eval()
         mixer.reset()

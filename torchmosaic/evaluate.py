@@ -207,7 +207,6 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
     seed = int(_get(cfg, "seed", 0))
     run_dir = Path(run_dir)
     out = run_dir / "robot"
-    out.mkdir(parents=True, exist_ok=True)
 
     sources: dict[str, tuple] = {}
     cycle_angle = robot.cycle_angle
@@ -216,7 +215,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
         from torchmosaic.checkpoint import load_checkpoint, load_controllers
 
         checkpoint = load_checkpoint(checkpoint_path)
-        controllers = load_controllers(checkpoint)
+        controllers = load_controllers(checkpoint, source=checkpoint_path)
         for name in ("mosaic", "single", "hard_switch"):
             if name in robot.controllers:
                 sources[name] = mixer_policy_source(controllers[name])
@@ -230,6 +229,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
         cycle_angle = DEFAULT_CYCLE_ANGLE
         notes.append(f"cycle angle {DEFAULT_CYCLE_ANGLE} rad (none in config or checkpoint)")
 
+    out.mkdir(parents=True, exist_ok=True)      # after the checkpoint is known to be good
     specs = make_episodes(bottle, robot, episodes, seed)
     results = run_episodes(specs, sources, robot, cycle_angle, video_dir=out)
 

@@ -122,7 +122,7 @@ def play(cfg: DictConfig, log_dir=None) -> int:
         checkpoint = load_checkpoint(cfg.checkpoint)
         name = next(c for c in robot.controllers if c != "ramp") if any(
             c != "ramp" for c in robot.controllers) else "mosaic"
-        source = mixer_policy_source(load_controllers(checkpoint)[name])
+        source = mixer_policy_source(load_controllers(checkpoint, source=cfg.checkpoint)[name])
         cycle_angle = robot.cycle_angle or float(checkpoint.get("cycle_angle") or 1.6)
     else:
         log.info("no checkpoint given: playing the torque-ramp baseline")
