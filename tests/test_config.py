@@ -130,7 +130,8 @@ INVALID = [
     ("data.heldout_repetitions=[4]", "data.heldout_repetitions", "repetitions in 1..3"),
     ("data.heldout_repetitions=[1,2,3]", "data.heldout_repetitions", "at least one"),
     ("data.on_error=ignore", "data.on_error", "one of"),
-    ("episodes=-1", "episodes", "integer >= 0"),
+    ("episodes=-1", "episodes", "integer >= 1"),
+    ("episodes=0", "episodes", "integer >= 1"),
     ("objective=''", "objective", "dotted"),
     ("bottle.seal_torque=-1", "bottle.seal_torque", "> 0"),
     ("bottle.open_angle=0", "bottle.open_angle", "> 0"),
@@ -154,3 +155,33 @@ def test_train_validates_before_doing_anything(tmp_path):
     with pytest.raises(ConfigError, match="mixer.smoothing"):
         torchmosaic.train.train(cfg, run_dir=tmp_path / "run")
     assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
+
+
+@pytest.mark.parametrize("override, nearest", [
+    ("+mixer.smothing=0.5", "mixer.smoothing"),       # what Hydra suggests for the typo
+    ("+data.on_eror=skip", "data.on_error"),
+    ("+robot.max_grp=40", "robot.max_grip"),
+    ("+sed=3", "seed"),
+])
+def test_keys_added_with_plus_are_rejected_with_the_nearest_key(override, nearest):
+    cfg = _compose([override])            # Hydra composes it without a word
+    with pytest.raises(ConfigError, match="unknown config key") as info:
+        validate(cfg)
+    assert info.value.key == override[1:].split("=")[0]
+    assert f"did you mean {nearest}?" in str(info.value)
+    assert info.value.fix == f"{nearest}={override.split('=')[1]}"
+
+
+def test_override_keys_are_checked_before_composition():
+    from torchmosaic.cli import config_groups
+    from torchmosaic.config import check_override_keys
+
+    groups = config_groups()
+    assert {"exp", "hydra/launcher", "model"} <= groups
+    # known keys, group choices, hydra keys and flags pass
+    check_override_keys(["-m", "+exp=b4", "model=fast", "hydra/launcher=parallel",
+                         "hydra.run.dir=x", "mixer.smoothing=0.5,0.8", "--cfg", "job",
+                         "~logger.progress", "data.setups=[b1c3]"], groups)
+    with pytest.raises(ConfigError, match="did you mean mixer.smoothing") as info:
+        check_override_keys(["mixer.smothing=0.5"], groups)
+    assert info.value.fix == "mixer.smoothing=0.5"

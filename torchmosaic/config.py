@@ -88,6 +88,9 @@ class DataConfig:
         Cache of synthesized data sets (relative paths are relative to the working directory).
     on_error : str
         ``"raise"`` (fail listing every bad recording) or ``"skip"`` (skip them with a warning).
+    accept_out_of_range : bool
+        Use recordings whose readings lie outside their channel's physical range (torque in
+        N·mm instead of N·m, say) with a warning instead of failing on them.
     """
 
     source: str = "synthetic"
@@ -101,6 +104,7 @@ class DataConfig:
     heldout_repetitions: list[int] = field(default_factory=lambda: [3])
     cache_dir: str = "outputs/.cache"
     on_error: str = "raise"
+    accept_out_of_range: bool = False
 
 
 @dataclass
@@ -528,7 +532,10 @@ def check_known_keys(cfg: Any, schema: type = Config, prefix: str = "") -> None:
     for name in cfg.keys():
         key = prefix + str(name)
         if name not in fields:
-            raise _unknown_key_error(key, "in the composed config")
+            value = cfg[name]
+            value = (str(value).lower() if isinstance(value, bool) else str(value)
+                     if isinstance(value, (int, float, str)) else None)
+            raise _unknown_key_error(key, "in the composed config", value)
         sub = _sub_schema(fields[name])
         if sub is not None:
             check_known_keys(cfg[name], sub, key + ".")

@@ -131,7 +131,8 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
         source = folder
     else:
         recordings, source = _synthesize_cached(data, progress=progress)
-    kwargs = {"rate": data.rate, "n_cycles": data.n_cycles, "on_error": data.on_error}
+    kwargs = {"rate": data.rate, "n_cycles": data.n_cycles, "on_error": data.on_error,
+              "accept_out_of_range": bool(data.accept_out_of_range)}
     if data.cutoff_hz is not None:
         kwargs["cutoff_hz"] = data.cutoff_hz
     demos = preprocess(recordings, **kwargs)

@@ -10,3 +10,4 @@ n_cycles: 4
 heldout_repetitions: [3]   # train on repetitions 1-2, evaluate on 3
 cache_dir: outputs/.cache  # synthesized sets, keyed by the hash of this group
 on_error: raise
+accept_out_of_range: false   # true: use readings outside the physical ranges (warns)

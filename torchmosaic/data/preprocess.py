@@ -26,6 +26,7 @@ equivalent of its "only the sequence with non-zero contact force will be kept".
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,8 +37,11 @@ from scipy.spatial.transform import Rotation
 from torchmosaic.progress import progress as _progress
 
 from .recording import (
+    _GRIP_HINT,
     FT_COLUMNS,
     MOCAP_COLUMNS,
+    PHYSICAL_RANGES,
+    UNIT_HINTS,
     Recording,
     RecordingError,
     _check_on_error,
@@ -392,7 +396,34 @@ def _lowpass_resample(time, values, grid, cutoff_hz):
     return np.interp(grid, uniform, x)
 
 
-def _align(rec: Recording, rate: float, cutoff_hz: float, rest: float) -> AlignedRecording:
+def _range_errors(rec: Recording, signals: dict) -> list[RecordingError]:
+    """A RecordingError for each channel with readings outside :data:`PHYSICAL_RANGES`.
+
+    Parameters
+    ----------
+    signals : dict of (file, column) -> ndarray
+        The raw readings (``("tactile.csv", "grip")``: the total grip force in N).
+    """
+    errors = []
+    for (file, column), values in signals.items():
+        low, high, unit, what = PHYSICAL_RANGES[(file, column)]
+        values = np.asarray(values, dtype=np.float64)
+        outside = (values < low) | (values > high)
+        if not outside.any():
+            continue
+        worst = float(values[np.argmax(np.abs(values))])
+        hint = _GRIP_HINT if column == "grip" else UNIT_HINTS.get(unit, "a unit error?")
+        errors.append(RecordingError(
+            f"{int(outside.sum())} of {values.size} readings lie outside [{low:g}, {high:g}] "
+            f"{unit}, {what} (largest {worst:.4g} {unit}); likely cause: {hint} Fix the "
+            "units, or pass accept_out_of_range=True to use the data anyway",
+            folder=rec.name, file=file, column=column,
+            fix="fix the units, or accept_out_of_range=True to use the data anyway"))
+    return errors
+
+
+def _align(rec: Recording, rate: float, cutoff_hz: float, rest: float,
+           accept_out_of_range: bool = False) -> AlignedRecording:
     if not isinstance(rec, Recording):
         raise RecordingError(f"expected a Recording, got {type(rec).__name__}")
     check_meta(rec.meta, folder=rec.name)
@@ -435,6 +466,16 @@ def _align(rec: Recording, rate: float, cutoff_hz: float, rest: float) -> Aligne
     pressure = patches[:, used_idx] - patch_rest[used_idx]  # kPa above rest
     grip = (pressure * 1000.0) @ areas  # N
 
+    out_of_range = _range_errors(rec, {
+        ("ft.csv", "torque_z"): ft["torque_z"], ("ft.csv", "force_z"): ft["force_z"],
+        ("mocap.csv", "hand_x"): mocap["hand_x"], ("mocap.csv", "hand_y"): mocap["hand_y"],
+        ("mocap.csv", "hand_z"): mocap["hand_z"], ("tactile.csv", "grip"): grip})
+    if out_of_range and not accept_out_of_range:
+        raise out_of_range[0]
+    for error in out_of_range:
+        warnings.warn(f"using out-of-range data (accept_out_of_range=True): {error}",
+                      stacklevel=3)
+
     start = max(t_ft[0], t_mc[0], t_tk[0])
     stop = min(t_ft[-1], t_mc[-1], t_tk[-1])
     grid = np.arange(math.ceil(start * rate), math.floor(stop * rate) + 1) / rate
@@ -460,7 +501,7 @@ def _contact_cycles(aligned: AlignedRecording, on: float, off: float, min_contac
 def preprocess(recordings, *, rate: float = 100.0, cutoff_hz: float = 10.0, n_cycles: int = 4,
                on_error: str = "raise", contact_on: float = 3.0, contact_off: float = 1.0,
                min_contact: float = 0.3, rest: float = 0.3, feature_scale=None,
-               progress: bool = False) -> DemoSet:
+               progress: bool = False, accept_out_of_range: bool = False) -> DemoSet:
     """Turn recordings into 100 Hz training segments (paper sec. 4.2).
 
     Parameters
@@ -485,6 +526,10 @@ def preprocess(recordings, *, rate: float = 100.0, cutoff_hz: float = 10.0, n_cy
         See :data:`DEFAULT_FEATURE_SCALE`.
     progress : bool
         Show a progress bar.
+    accept_out_of_range : bool
+        Use recordings with readings outside their channel's physical range
+        (:data:`~torchmosaic.data.recording.PHYSICAL_RANGES`: torque in N·mm instead of
+        N·m, say) with a warning, instead of failing on them.
 
     Returns
     -------
@@ -503,7 +548,7 @@ def preprocess(recordings, *, rate: float = 100.0, cutoff_hz: float = 10.0, n_cy
     for rec in _progress(recordings, enabled=progress, desc="preprocess", total=len(recordings),
                          unit="demo"):
         try:
-            aligned = _align(rec, rate, cutoff_hz, rest)
+            aligned = _align(rec, rate, cutoff_hz, rest, accept_out_of_range)
             cycles = _contact_cycles(aligned, contact_on, contact_off, min_contact, rate)
             aligned.cycles = cycles
             column = "+".join(rec.meta["used_patches"])

@@ -16,6 +16,7 @@ digits, so :func:`write_recording` followed by :func:`read_recording` is lossles
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -43,6 +44,7 @@ __all__ = [
     "write_dataset",
     "read_dataset",
     "recording_folder_name",
+    "PHYSICAL_RANGES",
 ]
 
 #: The paper's seven setups (Tables 1 and 2).
@@ -66,6 +68,27 @@ TACTILE_COLUMNS = tuple(f"front_{r}" for r in TACTILE_REGIONS) + tuple(
 TRUTH_COLUMNS = ("time", "angle", "torque", "grip")
 #: Required columns of each channel file. tactile.csv needs ``time`` and the used patches.
 CHANNELS = {"ft": FT_COLUMNS, "mocap": MOCAP_COLUMNS, "tactile": ("time",)}
+#: (channel file, column) -> (low, high, unit, what the range is): readings outside cannot
+#: come from the rig, so they stop preprocessing unless ``accept_out_of_range=True``. The F/T
+#: ranges are those of an ATI Mini45 SI-145-5 (a sensor cannot read beyond its range); the
+#: grip range is what a hand can squeeze (the strongest power grips reach about 500 N).
+PHYSICAL_RANGES = {
+    ("ft.csv", "torque_z"): (-5.0, 5.0, "N·m", "the F/T sensor's torque range"),
+    ("ft.csv", "force_z"): (-290.0, 290.0, "N", "the F/T sensor's force range"),
+    ("mocap.csv", "hand_x"): (-5.0, 5.0, "m", "a motion-capture volume"),
+    ("mocap.csv", "hand_y"): (-5.0, 5.0, "m", "a motion-capture volume"),
+    ("mocap.csv", "hand_z"): (-5.0, 5.0, "m", "a motion-capture volume"),
+    ("tactile.csv", "grip"): (-50.0, 500.0, "N", "a hand's plausible grip force"),
+}
+#: The usual cause of a reading out of its range, per unit.
+UNIT_HINTS = {
+    "N·m": "torque written in N·mm instead of N·m (x1000)?",
+    "N": "force written in another unit (mN, or grams-force)?",
+    "m": "positions written in mm instead of m (x1000)?",
+}
+_GRIP_HINT = ("patch pressures in Pa instead of kPa, or patch_area in cm^2 or mm^2 instead "
+              "of m^2 (meta.json)?")
+
 _META_REQUIRED = {"setup": str, "bottle": str, "cap": str, "repetition": int,
                   "used_patches": list, "patch_area": (dict, float, int)}
 
@@ -81,7 +104,9 @@ class RecordingError(ValueError):
         The individual problems when several recordings are bad (else ``[self]``).
     """
 
-    def __init__(self, message: str, *, folder=None, file=None, column=None, errors=None):
+    def __init__(self, message: str, *, folder=None, file=None, column=None, errors=None,
+                 fix=None):
+        self.fix = fix
         self.folder = None if folder is None else str(folder)
         self.file = file
         self.column = column
@@ -100,13 +125,16 @@ class RecordingError(ValueError):
     def collect(cls, errors: list[RecordingError], what: str) -> RecordingError:
         """One error that lists every bad recording (keeping folder/file/column if only one)."""
         hint = "Fix or remove them, or pass on_error='skip' to leave them out with a warning."
+        fixes = {e.fix for e in errors if e.fix}
+        fix = (fixes.pop() if len(fixes) == 1 else
+               "fix or remove them, or on_error='skip' to leave them out with a warning")
         if len(errors) == 1:
             e = errors[0]
             return cls(f"{e.detail}\n(1 bad recording while {what}. {hint})", folder=e.folder,
-                       file=e.file, column=e.column, errors=errors)
+                       file=e.file, column=e.column, errors=errors, fix=fix)
         lines = "\n".join(f"  - {e}" for e in errors)
         return cls(f"{len(errors)} bad recording(s) while {what}:\n{lines}\n{hint}",
-                   errors=errors)
+                   errors=errors, fix=fix)
 
 
 @dataclass(eq=False)
@@ -251,15 +279,48 @@ def write_dataset(recordings, folder, *, progress: bool = False) -> list[Path]:
 
 # ---- reading ---------------------------------------------------------------------------
 
+def _decode(folder: Path, file: str, raw: bytes) -> str:
+    """UTF-8 text of a channel file; a RecordingError naming the line for any other encoding."""
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line = raw.count(b"\n", 0, error.start) + 1
+        column = error.start - (raw.rfind(b"\n", 0, error.start) + 1) + 1
+        byte = raw[error.start:error.start + 1]
+        guess = byte.decode("latin-1")
+        raise RecordingError(
+            f"line {line}, character {column}: byte 0x{byte.hex()} is not UTF-8; the file "
+            f"was written in another encoding (in latin-1 / Windows-1252 it would be "
+            f"{guess!r}, e.g. 'temp_°C'). Save it as UTF-8, or write the column names in "
+            "plain ASCII", folder=folder, file=file,
+            fix=f"re-save {file} as UTF-8 (or on_error='skip' to leave this recording out)"
+        ) from None
+
+
+def _header_cause(header: str, columns: list[str]) -> str | None:
+    """The likely reason a header does not name the required columns, if one is visible."""
+    if header.startswith("\ufeff"):
+        return ("the file starts with a UTF-8 byte-order mark (BOM, added by e.g. Excel's "
+                "'CSV UTF-8'); save it without the BOM")
+    if any(len(c) >= 2 and c[0] == c[-1] and c[0] in "\"'" for c in columns):
+        return "the column names are in quotes; write them without quotes"
+    if ";" in header and len(columns) == 1:
+        return ("the columns are separated by ';' (a spreadsheet's export in a locale with "
+                "comma decimals); write ',' between columns and '.' as the decimal point")
+    if "\t" in header and len(columns) == 1:
+        return "the columns are separated by tabs; write ',' between columns"
+    return None
+
+
 def _read_csv(folder: Path, file: str, required: tuple) -> dict:
     path = folder / file
     if not path.is_file():
         raise RecordingError(
             "missing channel file; every recording needs meta.json, ft.csv, mocap.csv and "
             "tactile.csv (see docs/recording-format.md)", folder=folder, file=file)
-    with open(path, encoding="utf-8") as handle:
-        header = handle.readline().strip()
-        text = handle.read()
+    content = _decode(folder, file, path.read_bytes())
+    header, _, text = content.partition("\n")
+    header = header.strip("\r\n ")
     columns = [c.strip() for c in header.split(",")] if header else []
     if not columns or any(not c for c in columns):
         raise RecordingError(f"bad or empty header line {header!r}; the first line must name the "
@@ -269,8 +330,12 @@ def _read_csv(folder: Path, file: str, required: tuple) -> dict:
         raise RecordingError(f"duplicate column(s) {duplicates}", folder=folder, file=file)
     for column in required:
         if column not in columns:
-            raise RecordingError(f"missing column; required columns are {list(required)}",
-                                 folder=folder, file=file, column=column)
+            cause = _header_cause(header, columns)
+            raise RecordingError(
+                f"missing column; required columns are {list(required)}; the header as read "
+                f"is {header!r}" + (f"; likely cause: {cause}" if cause else ""),
+                folder=folder, file=file, column=column,
+                fix=cause.rpartition("; ")[2] if cause else None)
     rows = [line for line in text.splitlines() if line.strip()]
     if not rows:
         raise RecordingError("no data rows", folder=folder, file=file, column=columns[0])
@@ -405,7 +470,43 @@ def read_dataset(folder, *, on_error: str = "raise", progress: bool = False) -> 
             recordings.append(read_recording(sub))
         except RecordingError as exc:
             errors.append(exc)
-    return handle_errors(recordings, errors, on_error, "reading " + str(folder))
+    recordings, duplicates = _drop_duplicates(recordings)
+    return handle_errors(recordings, errors + duplicates, on_error, "reading " + str(folder))
+
+
+def _content_digest(folder: Path) -> str:
+    digest = hashlib.sha256()
+    for name in ("ft.csv", "mocap.csv", "tactile.csv"):
+        digest.update((folder / name).read_bytes())
+    return digest.hexdigest()
+
+
+def _drop_duplicates(recordings: list[Recording]) -> tuple[list[Recording], list]:
+    """Keep the first of recordings that are copies, or that claim the same setup and
+    repetition; a RecordingError for each later one."""
+    kept, errors = [], []
+    by_digest, by_key = {}, {}
+    for rec in recordings:
+        digest = _content_digest(Path(rec.source)) if rec.source else None
+        key = (rec.setup, rec.repetition)
+        if digest is not None and digest in by_digest:
+            errors.append(RecordingError(
+                f"is a copy of {by_digest[digest]} (the same ft.csv, mocap.csv and "
+                "tactile.csv); it would be used twice. Remove the copy",
+                folder=rec.source, fix=f"remove the folder {rec.source}"))
+            continue
+        if key in by_key:
+            errors.append(RecordingError(
+                f"claims setup {key[0]!r} repetition {key[1]}, as {by_key[key]} does; each "
+                "(setup, repetition) may appear once (held-out splits go by repetition). "
+                "Fix 'repetition' or remove one of them", folder=rec.source, file="meta.json",
+                column="repetition", fix=f"fix 'repetition' in {rec.source}/meta.json"))
+            continue
+        if digest is not None:
+            by_digest[digest] = rec.source
+        by_key[key] = rec.source
+        kept.append(rec)
+    return kept, errors
 
 
 def handle_errors(good: list, errors: list, on_error: str, what: str) -> list:
