@@ -224,3 +224,95 @@ def test_read_dataset_lists_every_bad_folder(clean, tmp_path):
     assert [r.source for r in good] == [str(folders[1])]
     with pytest.raises(RecordingError, match="data set folder does not exist"):
         read_dataset(tmp_path / "nowhere")
+
+
+# ---- issue 13: encodings, headers, duplicates, physical ranges -------------------------
+
+def test_latin1_header_names_the_file_and_is_skippable(clean, tmp_path):
+    folders = write_dataset(clean, tmp_path / "set")
+    path = folders[0] / "ft.csv"
+    text = path.read_text(encoding="utf-8").splitlines()
+    text[0] += ",temp_°C"
+    text[1:] = [line + ",21.5" for line in text[1:]]
+    path.write_bytes(("\n".join(text) + "\n").encode("latin-1"))
+    with pytest.raises(RecordingError, match="byte 0xb0 is not UTF-8") as info:
+        read_recording(folders[0])
+    assert info.value.file == "ft.csv" and str(folders[0]) in str(info.value)
+    assert "line 1" in str(info.value) and "'°'" in str(info.value)
+    with pytest.warns(UserWarning, match="not UTF-8"):
+        good = read_dataset(tmp_path / "set", on_error="skip")
+    assert [r.source for r in good] == [str(f) for f in folders[1:]]
+
+
+@pytest.mark.parametrize("mangle, cause", [
+    (lambda h, rows: ["\ufeff" + h] + rows, "byte-order mark"),
+    (lambda h, rows: [",".join(f'"{c}"' for c in h.split(","))] + rows, "in quotes"),
+    (lambda h, rows: [h.replace(",", ";")] + [r.replace(",", ";").replace(".", ",")
+                                             for r in rows], "separated by ';'"),
+], ids=["bom", "quoted", "semicolon"])
+def test_header_message_shows_the_header_and_the_likely_cause(clean, tmp_path, mangle, cause):
+    folder = write_recording(clean[0], tmp_path / "rec")
+    lines = (folder / "ft.csv").read_text(encoding="utf-8").splitlines()
+    mangled = mangle(lines[0], lines[1:])
+    (folder / "ft.csv").write_text("\n".join(mangled) + "\n", encoding="utf-8")
+    with pytest.raises(RecordingError, match="column 'time': missing column") as info:
+        read_recording(folder)
+    message = str(info.value)
+    assert f"the header as read is {mangled[0]!r}" in message
+    assert "likely cause: " in message and cause in message
+
+
+def test_a_copied_recording_is_detected(clean, tmp_path):
+    import shutil
+
+    folders = write_dataset(clean, tmp_path / "set")
+    shutil.copytree(folders[1], tmp_path / "set" / "zz_copy")
+    with pytest.raises(RecordingError, match="is a copy of") as info:
+        read_dataset(tmp_path / "set")
+    assert str(tmp_path / "set" / "zz_copy") in str(info.value)
+    assert str(folders[1]) in str(info.value)
+    with pytest.warns(UserWarning, match="is a copy of"):
+        assert len(read_dataset(tmp_path / "set", on_error="skip")) == 3
+    # a different recording that claims the same setup and repetition
+    shutil.rmtree(tmp_path / "set" / "zz_copy")
+    other = broken(clean[2])
+    other.meta["repetition"] = clean[0].repetition
+    other.ft["force_z"] = other.ft["force_z"] + 1e-3      # not a byte-for-byte copy
+    write_recording(other, tmp_path / "set" / "zz_other")
+    with pytest.raises(RecordingError, match="claims setup 'b2c3' repetition 1") as info:
+        read_dataset(tmp_path / "set")
+    assert info.value.file == "meta.json" and info.value.column == "repetition"
+
+
+@pytest.mark.parametrize("channel, column, scale, hint", [
+    ("ft", "torque_z", 1000.0, "N·mm"),
+    ("mocap", "hand_z", 1000.0, "mm instead of m"),
+    ("tactile", None, 1000.0, "Pa instead of kPa"),
+])
+def test_readings_outside_the_physical_range_stop_with_the_recording(clean, channel, column,
+                                                                       scale, hint):
+    rec = broken(clean[0])
+    table = rec.channel(channel)
+    columns = [column] if column else list(rec.meta["used_patches"])
+    for c in columns:
+        table[c] = table[c] * scale
+    file = f"{channel}.csv"
+    with pytest.raises(RecordingError, match="outside") as info:
+        preprocess([clean[1], rec])
+    message = str(info.value)
+    assert rec.name in message and f"file {file}" in message and hint in message
+    assert info.value.column == (column or "grip")
+    assert "accept_out_of_range=True" in message
+    # the explicit option accepts the data, with a warning (grip x1000 then breaks the
+    # contact detection, so that case stops later, at the cycle count)
+    with pytest.warns(UserWarning, match="out-of-range"):
+        demos = preprocess([clean[1], rec], accept_out_of_range=True, on_error="skip")
+    assert len(demos) == (4 if channel == "tactile" else 8)
+
+
+def test_clean_recordings_lie_inside_the_physical_ranges(clean):
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert len(preprocess(clean)) == 12
