@@ -1,18 +1,37 @@
 """Atomic file output shared by every stage: write to a temporary file, then rename.
 
 A crash or a full disk midway never leaves a half-written checkpoint, CSV or JSON behind;
-the previous file (if any) stays intact until the new one is complete.
+the previous file (if any) stays intact until the new one is complete. A temporary is
+locked (``flock``) while it is written, so :func:`remove_stale_temporaries` on the next
+start removes only those whose writer died (``kill -9``), never one that a concurrent run
+is writing. :func:`write_manifest` / :func:`check_manifest` record and verify the size and
+hash of every file of a folder (the synthetic data cache).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
+import re
+import shutil
 import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+try:
+    import fcntl
+except ImportError:                    # Windows: no flock; stale files then go by age only
+    fcntl = None
+
+#: A temporary younger than this (s) is never removed: its writer may not have locked it yet.
+MIN_STALE_AGE = 2.0
+#: On systems without flock a temporary counts as stale only after this long (s).
+NO_LOCK_STALE_AGE = 24 * 3600.0
+MANIFEST = "manifest.json"
 
 
 def _current_umask() -> int:
@@ -50,6 +69,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iter
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        lock(fd)                        # released when the file is closed or the writer dies
         # mkstemp creates 0600; give the file the usual permissions (0666 minus the umask)
         os.chmod(tmp, 0o666 & ~_current_umask())
         with os.fdopen(fd, mode, **kwargs) as handle:
@@ -81,3 +101,142 @@ def _json_default(obj: Any) -> Any:
     if hasattr(obj, "item"):
         return obj.item()
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
+
+
+# ---- locks and stale temporaries -------------------------------------------------------
+
+def lock(fd: int) -> None:
+    """Hold an exclusive ``flock`` on ``fd`` (a file or a folder) until it is closed."""
+    if fcntl is not None:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+
+
+def _is_abandoned(path: Path, now: float) -> bool:
+    """Whether no live process holds the lock of ``path`` (and it is not brand new)."""
+    try:
+        age = now - path.stat().st_mtime
+    except FileNotFoundError:
+        return False
+    if age < MIN_STALE_AGE:
+        return False
+    if fcntl is None:
+        return age > NO_LOCK_STALE_AGE
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return False                    # a live writer holds it
+    finally:
+        os.close(fd)                    # closing releases our probe lock
+    return True
+
+
+#: Names of the temporaries this package writes: ``.<name>.<random>.tmp`` (files, from
+#: :func:`atomic_open`) and ``.synthetic-<hash>.<random>`` (folders, the data cache).
+_TEMP_FILE = re.compile(r"^\..+\.tmp$")
+_TEMP_DIR = re.compile(r"^\.synthetic-[0-9a-f]+\.[^.]+$")
+
+
+def remove_stale_temporaries(root: str | os.PathLike, max_depth: int = 4) -> list[Path]:
+    """Remove temporaries under ``root`` that a killed run left behind.
+
+    Only names this package writes (``.<name>.<random>.tmp`` files and
+    ``.synthetic-<hash>.<random>`` folders) are considered, and only those no live process
+    has locked; a concurrent run's files are left alone.
+
+    Parameters
+    ----------
+    root : path-like
+        Folder to scan (for instance ``outputs/``); missing is fine.
+    max_depth : int
+        How many folder levels below ``root`` to look.
+
+    Returns
+    -------
+    list of Path
+        What was removed.
+    """
+    root = Path(root)
+    removed: list[Path] = []
+    if not root.is_dir():
+        return removed
+    now = time.time()
+    base = len(root.parts)
+    for folder, dirs, files in os.walk(root):
+        depth = len(Path(folder).parts) - base
+        for name in list(dirs):
+            path = Path(folder) / name
+            if _TEMP_DIR.match(name):
+                dirs.remove(name)
+                if _is_abandoned(path, now):
+                    shutil.rmtree(path, ignore_errors=True)
+                    removed.append(path)
+            elif depth >= max_depth or name in ("tensorboard", "__pycache__"):
+                dirs.remove(name)
+        for name in files:
+            path = Path(folder) / name
+            if _TEMP_FILE.match(name) and _is_abandoned(path, now):
+                with contextlib.suppress(FileNotFoundError):
+                    path.unlink()
+                    removed.append(path)
+    return removed
+
+
+# ---- manifests -------------------------------------------------------------------------
+
+def _file_digest(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _listing(folder: Path) -> list[str]:
+    return sorted(str(p.relative_to(folder).as_posix()) for p in folder.rglob("*")
+                  if p.is_file() and p.name != MANIFEST)
+
+
+def write_manifest(folder: str | os.PathLike) -> Path:
+    """Write ``manifest.json`` (size and SHA-256 of every file) into ``folder``, atomically."""
+    folder = Path(folder)
+    files = {name: {"size": (folder / name).stat().st_size,
+                    "sha256": _file_digest(folder / name)} for name in _listing(folder)}
+    path = folder / MANIFEST
+    atomic_write_json(path, {"files": files})
+    return path
+
+
+def check_manifest(folder: str | os.PathLike) -> str | None:
+    """Verify ``folder`` against its ``manifest.json``.
+
+    Returns
+    -------
+    str or None
+        None when every file is present with its recorded size and hash and there is no
+        other file; otherwise what is wrong (the first problem found).
+    """
+    folder = Path(folder)
+    try:
+        files = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))["files"]
+    except FileNotFoundError:
+        return f"no {MANIFEST}"
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as error:
+        return f"unreadable {MANIFEST} ({type(error).__name__})"
+    present = set(_listing(folder))
+    for name, entry in files.items():
+        path = folder / name
+        if name not in present:
+            return f"{name} is missing"
+        size = path.stat().st_size
+        if size != entry.get("size"):
+            return f"{name} has {size} bytes, the manifest says {entry.get('size')}"
+        if _file_digest(path) != entry.get("sha256"):
+            return f"{name} differs from the manifest (SHA-256)"
+    extra = sorted(present - set(files))
+    if extra:
+        return f"{extra[0]} is not in the manifest"
+    return None

@@ -115,7 +115,7 @@ def remove_unused_run_dir(run_dir: str | os.PathLike | None) -> bool:
     for entry in run_dir.iterdir():
         if entry.name == ".hydra" and entry.is_dir():
             continue
-        if entry.suffix == ".log" and entry.is_file():
+        if (entry.suffix == ".log" or entry.name == ".lock") and entry.is_file():
             continue
         return False
     shutil.rmtree(run_dir, ignore_errors=True)

@@ -17,6 +17,7 @@ Any bottle field can be overridden: ``bottle.seal_torque=2.0``.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import os
@@ -28,8 +29,8 @@ import hydra  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-from torchmosaic._io import atomic_write_json  # noqa: E402
-from torchmosaic.bottle import bottle_from_dict  # noqa: E402
+from torchmosaic._io import atomic_open, atomic_write_json  # noqa: E402
+from torchmosaic.bottle import bottle_from_dict, load_bottle  # noqa: E402
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict  # noqa: E402
 
 __all__ = ["run_robot_evaluation", "summarize", "evaluate", "main"]
@@ -98,6 +99,37 @@ def _rtf(results) -> float | None:
     sim = sum(r.sim_time for r in results if r.wall_time > 0)
     wall = sum(r.wall_time for r in results if r.wall_time > 0)
     return float(sim / wall) if wall > 0 else None
+
+
+def bottle_record(bottle) -> dict:
+    """The effective bottle of a run: every field, and those that differ from its file.
+
+    Parameters
+    ----------
+    bottle : Bottle
+        The bottle the episodes ran on (after overrides such as ``bottle.seal_torque=2.0``).
+
+    Returns
+    -------
+    dict
+        ``{"parameters": {field: value}, "overrides": {field: value} or None}``; the
+        overrides are the fields that differ from ``conf/bottle/<name>.yaml`` (None when
+        no such file exists).
+    """
+    parameters = {f.name: getattr(bottle, f.name) for f in dataclasses.fields(bottle)
+                  if f.name != "description"}
+    try:
+        stock = load_bottle(bottle.name)
+    except (FileNotFoundError, ValueError):
+        return {"parameters": parameters, "overrides": None}
+    overrides = {k: v for k, v in parameters.items() if getattr(stock, k) != v}
+    return {"parameters": parameters, "overrides": overrides}
+
+
+def _save_png(fig, path) -> None:
+    """Save a figure atomically (a kill never leaves a 0-byte PNG under its final name)."""
+    with atomic_open(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=90)
 
 
 def _trace_figure(result, title: str):
@@ -235,8 +267,11 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
 
     summary = {name: summarize(rs) for name, rs in results.items()}
     all_results = [r for rs in results.values() for r in rs]
+    record = bottle_record(bottle)
     metrics = {
         "bottle": bottle.name,
+        "bottle_parameters": record["parameters"],
+        "bottle_overrides": record["overrides"],
         "cap": robot.cap,
         "episodes": episodes,
         "cycle_angle": cycle_angle,
@@ -265,7 +300,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
             index = r.params.get("index", 0)
             fig = _trace_figure(r, f"{name} on {bottle.name}, episode {index}")
             path = out / f"trace_{name}_{index}.png"
-            fig.savefig(path, dpi=90)
+            _save_png(fig, path)
             figures.append(str(path))
             if writer is not None:
                 writer.add_figure(f"robot/trace_{name}_{index}", fig)
@@ -275,7 +310,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
                 if summary[name][key] is not None:
                     writer.add_scalar(f"robot/{name}/{key}", summary[name][key])
     fig = _comparison_figure(summary, bottle.name)
-    fig.savefig(out / "comparison.png", dpi=90)
+    _save_png(fig, out / "comparison.png")
     figures.append(str(out / "comparison.png"))
     if writer is not None:
         writer.add_figure("robot/comparison", fig)
@@ -298,8 +333,9 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
 
         run_dir = (HydraConfig.get().runtime.output_dir if HydraConfig.initialized()
                    else "outputs/evaluate")
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    from torchmosaic.train import prepare_run_dir, release_run_dir
+
+    run_dir = prepare_run_dir(run_dir)
     writer = None
     if cfg.logger.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -311,6 +347,7 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
     finally:
         if writer is not None:
             writer.close()
+        release_run_dir(run_dir)
     metrics = {"checkpoint": None if checkpoint is None else str(checkpoint), "robot": robot}
     atomic_write_json(run_dir / "metrics.json", metrics)
     log.info("wrote %s", run_dir / "metrics.json")

@@ -86,29 +86,60 @@ def data_hash(data: DataConfig) -> str:
 
 
 def _synthesize_cached(data: DataConfig, *, progress: bool) -> tuple[list, Path]:
-    from torchmosaic.data import read_dataset, synthesize, write_dataset
+    """Synthesize the data set, or read it from the cache (verified against its manifest).
+
+    A cache entry whose files do not match its ``manifest.json`` (a truncated or edited
+    file, a missing one) is removed and rebuilt; temporaries of killed runs are removed.
+    """
+    from torchmosaic._io import check_manifest, lock, remove_stale_temporaries, write_manifest
+    from torchmosaic.data import RecordingError, read_dataset, synthesize, write_dataset
 
     cache = Path(os.path.expanduser(data.cache_dir)) / f"synthetic-{data_hash(data)}"
+    for path in remove_stale_temporaries(cache.parent, max_depth=0):
+        log.info("data: removed %s, left behind by a killed run", path)
     if cache.is_dir():
-        log.info("data: reading cached synthetic recordings from %s", cache)
-        return read_dataset(cache, progress=progress), cache
+        problem = check_manifest(cache)
+        if problem is None:
+            log.info("data: reading cached synthetic recordings from %s", cache)
+            try:
+                return read_dataset(cache, progress=progress), cache
+            except RecordingError as error:
+                problem = str(error).splitlines()[0]
+        log.warning("data: the cached data set %s is damaged (%s); rebuilding it. The cache "
+                    "folder %s only holds synthesized data and can be deleted at any time",
+                    cache, problem, cache.parent)
+        _discard(cache)
     log.info("data: synthesizing %d setups x %d repetitions (seed %d) into %s",
              len(data.setups), data.repetitions, data.seed, cache)
     recordings = synthesize(list(data.setups), repetitions=data.repetitions, seed=data.seed,
                             progress=progress)
     cache.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{cache.name}.", dir=cache.parent))
+    fd = os.open(tmp, os.O_RDONLY)
     try:
+        lock(fd)                          # a later start leaves a locked folder alone
         write_dataset(recordings, tmp, progress=False)
+        write_manifest(tmp)
         try:
             os.replace(tmp, cache)        # atomic; another process may have won the race
         except OSError:
             if not cache.is_dir():
                 raise
     finally:
+        os.close(fd)
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return recordings, cache
+
+
+def _discard(folder: Path) -> None:
+    """Remove a folder by first renaming it aside, so no reader sees it half deleted."""
+    aside = folder.with_name(f".{folder.name}.damaged-{os.getpid()}")
+    try:
+        os.replace(folder, aside)
+    except OSError:
+        return                            # another process moved it already
+    shutil.rmtree(aside, ignore_errors=True)
 
 
 def load_demonstrations(data: DataConfig, *, progress: bool = False):

@@ -18,28 +18,36 @@ sweepers (``-m``, ``hparams_search=mosaic_optuna``) can optimize it.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import logging
 import math
+import os
+import re
 import time
 from datetime import datetime
 from pathlib import Path
 
 import hydra
 import torch
+
+try:
+    import fcntl
+except ImportError:                       # Windows: no flock, so no claim on the folder
+    fcntl = None
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from torchmosaic import __version__, figures
-from torchmosaic._io import atomic_write_json, atomic_write_text
+from torchmosaic._io import atomic_write_json, atomic_write_text, remove_stale_temporaries
 from torchmosaic.checkpoint import save_checkpoint
 from torchmosaic.cli import preflight, user_errors
-from torchmosaic.config import GROUP_SCHEMAS, Config, validate
+from torchmosaic.config import GROUP_SCHEMAS, Config, ConfigError, validate
 from torchmosaic.pipeline import LearningResult, learn
 from torchmosaic.progress import bar
 
-__all__ = ["train", "main", "register_configs", "metrics_from_result"]
+__all__ = ["train", "main", "register_configs", "metrics_from_result", "prepare_run_dir"]
 
 log = logging.getLogger("torchmosaic")
 
@@ -190,7 +198,63 @@ def _run_dir(run_dir) -> Path:
         return Path(run_dir)
     if HydraConfig.initialized():
         return Path(HydraConfig.get().runtime.output_dir)
-    return Path("outputs") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S")
+    return Path("outputs") / datetime.now().strftime("%Y-%m-%d/%H-%M-%S-%f")
+
+
+_DATE_FOLDER = re.compile(r"^\d{4}-\d{2}-\d{2}$")
+#: run folder -> file descriptor of its held ``.lock`` (see :func:`prepare_run_dir`)
+_CLAIMS: dict[Path, int] = {}
+LOCK_NAME = ".lock"
+
+
+def prepare_run_dir(run_dir: str | Path) -> Path:
+    """Claim ``run_dir`` for a new run and remove what killed runs left beside it.
+
+    A folder that already holds a run's ``metrics.json`` or ``checkpoint.pt`` is refused
+    (a run never overwrites another's outputs). Temporaries of killed runs (``.*.tmp``)
+    under the outputs root (``outputs/`` for ``outputs/<date>/<time>``, else the parent
+    folder) are removed, unless a live run still writes them.
+
+    While the run lasts it holds a lock on ``<run_dir>/.lock`` (released by
+    :func:`release_run_dir`, or by the OS when the process dies), so a second run started
+    into the same folder at the same time is refused too.
+
+    Raises
+    ------
+    ConfigError
+        ``run_dir`` holds another run's outputs, or another live run uses it.
+    """
+    run_dir = Path(run_dir)
+    for name in ("metrics.json", "checkpoint.pt"):
+        if (run_dir / name).exists():
+            raise ConfigError(
+                f"run folder {run_dir} already holds another run's {name}; a run never "
+                "overwrites another's outputs. Pick a new folder or delete that one",
+                key="hydra.run.dir", fix="hydra.run.dir=<a new folder>, or leave it unset")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / LOCK_NAME, os.O_CREAT | os.O_RDWR, 0o644)
+    try:
+        if fcntl is not None:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise ConfigError(f"run folder {run_dir} is in use by another run that is still "
+                          "running; a run never shares its folder", key="hydra.run.dir",
+                          fix="hydra.run.dir=<a new folder>, or leave it unset") from None
+    _CLAIMS[run_dir] = fd
+    root = run_dir.parent.parent if _DATE_FOLDER.match(run_dir.parent.name) else run_dir.parent
+    for path in remove_stale_temporaries(root):
+        log.info("removed %s, left behind by a killed run", path)
+    return run_dir
+
+
+def release_run_dir(run_dir: str | Path) -> None:
+    """Give up the claim of :func:`prepare_run_dir` (removes ``<run_dir>/.lock``)."""
+    fd = _CLAIMS.pop(Path(run_dir), None)
+    if fd is not None:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(Path(run_dir) / LOCK_NAME)
+        os.close(fd)
 
 
 def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
@@ -207,8 +271,7 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
         cfg = OmegaConf.structured(cfg) if not isinstance(cfg, dict) else OmegaConf.create(cfg)
     validate(cfg)
     plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
-    run_dir = _run_dir(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = prepare_run_dir(_run_dir(run_dir))
     progress = bool(cfg.logger.progress)
     writer = None
     if cfg.logger.tensorboard:
@@ -258,6 +321,7 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
         overall.close()
         if writer is not None:
             writer.close()
+        release_run_dir(run_dir)
     objective = _lookup(metrics, cfg.objective)
     log.info("wrote %s (objective %s = %s)", run_dir, cfg.objective, objective)
     log.info("  metrics: %s", run_dir / "metrics.json")
