@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -639,3 +640,27 @@ def test_cuda_path_normalized_gradient_matches_cpu():
         results[device] += [s.grad.cpu() for s in series]
     for a, b in zip(results["cpu"], results["cuda"]):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+def test_the_kernel_build_says_that_it_is_building(tmp_path, monkeypatch, capsys):
+    """The one-time build (about 30 s) announces itself; a cached build is silent."""
+    import torch.utils.cpp_extension
+
+    from torchmosaic import _dtw_ext
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
+    monkeypatch.delenv("TORCHMOSAIC_NO_EXT", raising=False)
+    calls = []
+
+    def fake_load(name, sources, build_directory, **kwargs):
+        calls.append(build_directory)
+        (Path(build_directory) / f"{name}.so").write_bytes(b"built")
+        return "module"
+
+    monkeypatch.setattr(torch.utils.cpp_extension, "load", fake_load)
+    assert _dtw_ext.load_extension() == "module"
+    err = capsys.readouterr().err
+    assert "building the C++ DTW kernel" in err and calls[0] in err
+    assert "DTW kernel built in" in err
+    assert _dtw_ext.load_extension() == "module"      # cached now: nothing to say
+    assert capsys.readouterr().err == ""

@@ -1,9 +1,9 @@
 """Lazy build of the C++ DTW kernel (``csrc/dtw_kernel.cpp``) with torch.utils.cpp_extension.
 
-The build is cached in ``$TORCH_EXTENSIONS_DIR/torchmosaic_dtw/<cpu>`` when that variable is
-set, else in ``$XDG_CACHE_HOME/torchmosaic/dtw_ext/<cpu>`` (default ``~/.cache/torchmosaic``),
-so it runs once per machine and CPU type (about a minute; torch rebuilds it when the source
-or flags change). Compiled with ``-O3 -march=native -ffast-math``; ``-ffast-math`` is not
+The build is cached in ``$TORCH_EXTENSIONS_DIR/torchmosaic_dtw/<cpu>-<checkout>`` when that
+variable is set, else in ``$XDG_CACHE_HOME/torchmosaic/dtw_ext/<cpu>-<checkout>`` (default
+``~/.cache/torchmosaic``), so it runs once per machine, CPU type and checkout (about 30 s,
+announced on stderr; torch rebuilds it when the source or flags change). Compiled with ``-O3 -march=native -ffast-math``; ``-ffast-math`` is not
 passed to the linker, so the process's floating-point mode (denormals) is left untouched. Set ``TORCHMOSAIC_NO_EXT=1`` to skip it entirely.
 """
 
@@ -12,6 +12,8 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import sys
+import time
 from pathlib import Path
 
 _SOURCE = Path(__file__).parent / "csrc" / "dtw_kernel.cpp"
@@ -35,27 +37,53 @@ def _cpu_tag() -> str:
 
 
 def _build_dir() -> Path:
+    # one build per CPU type and per checkout: torch rebuilds whenever the source path in
+    # its build file changes, so two checkouts sharing one folder would rebuild in turn
+    tag = _cpu_tag() + "-" + hashlib.sha1(str(_SOURCE.resolve()).encode()).hexdigest()[:8]
     root = os.environ.get("TORCH_EXTENSIONS_DIR")
     if root:
-        path = Path(root) / "torchmosaic_dtw" / _cpu_tag()
+        path = Path(root) / "torchmosaic_dtw" / tag
     else:
         cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-        path = Path(cache) / "torchmosaic" / "dtw_ext" / _cpu_tag()
+        path = Path(cache) / "torchmosaic" / "dtw_ext" / tag
     path.mkdir(parents=True, exist_ok=True)
     return path
 
 
+def needs_build(build_dir: Path) -> bool:
+    """Whether no built kernel newer than its source (and these flags) is in ``build_dir``."""
+    built = build_dir / "torchmosaic_dtw.so"
+    if not built.is_file():
+        return True
+    newest = max(_SOURCE.stat().st_mtime, Path(__file__).stat().st_mtime)
+    return built.stat().st_mtime < newest
+
+
 def load_extension():
-    """Build (first call) and import the kernel module; raises on any failure."""
+    """Build (first call) and import the kernel module; raises on any failure.
+
+    A build (about 30 s) says so on stderr when it starts and when it is done.
+    """
     if os.environ.get("TORCHMOSAIC_NO_EXT", "") not in ("", "0"):
         raise RuntimeError("disabled by TORCHMOSAIC_NO_EXT")
     from torch.utils.cpp_extension import load
 
-    return load(
+    build_dir = _build_dir()
+    building = needs_build(build_dir)
+    if building:
+        print(f"torchmosaic: building the C++ DTW kernel, a one-time step (about 30 s; "
+              f"cached in {build_dir}; TORCHMOSAIC_NO_EXT=1 skips it) ...", file=sys.stderr,
+              flush=True)
+    start = time.perf_counter()
+    module = load(
         name="torchmosaic_dtw",
         sources=[str(_SOURCE)],
         extra_cflags=_FLAGS,
         extra_ldflags=["-fopenmp", "-lmvec"],
-        build_directory=str(_build_dir()),
+        build_directory=str(build_dir),
         verbose=False,
     )
+    if building:
+        print(f"torchmosaic: DTW kernel built in {time.perf_counter() - start:.0f} s",
+              file=sys.stderr, flush=True)
+    return module
