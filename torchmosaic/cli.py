@@ -90,8 +90,7 @@ def format_error(error: BaseException, app: str) -> str:
     fields = _fields(error)
     if fields:
         out.append("")
-        width = max(len(label) for label, _ in fields)
-        out += [f"  {label + ':':<{width + 1}} {value}" for label, value in fields]
+        out += [f"  {label + ':':<7} {value}" for label, value in fields]
     return "\n".join(out)
 
 

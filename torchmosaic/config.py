@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -459,7 +460,12 @@ def validate(cfg: Any) -> Any:
     try:
         robot_config_from_dict(robot if isinstance(robot, RobotConfig) else dict(robot))
     except ValueError as error:
-        raise ConfigError(f"config group 'robot': {error}", key="robot") from None
+        # the robot schema's messages start with the key they are about
+        found = re.search(r"\brobot\.\w+", str(error))
+        key = found.group(0) if found else "robot"
+        raise ConfigError(f"config group 'robot': {error}", key=key,
+                          fix=f"{key}=<a valid value> (defaults: conf/robot/default.yaml)"
+                          ) from None
     return cfg
 
 

@@ -1,0 +1,219 @@
+"""Bad input through the entry points, as a user meets it: one block, exit 2, no folder left."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
+         "logger.progress=false", "logger.tensorboard=false", "data.setups=[b1c3,b4c3]",
+         "data.repetitions=2", "data.heldout_repetitions=[2]", "data.n_cycles=2",
+         "model.forward_candidates=[2,3]", "model.inverse_candidates=[2,3]",
+         "model.single_candidates=[2,3]", "cluster.reference=medoid"]
+
+
+def run_cli(app: str, args, cwd: Path, timeout: int = 300, **env) -> subprocess.CompletedProcess:
+    """``python -m torchmosaic.<app> ARGS`` in ``cwd`` with this checkout on the path."""
+    environ = {**os.environ, "PYTHONPATH": str(ROOT), **env}
+    environ.pop("HYDRA_FULL_ERROR", None)
+    return subprocess.run([sys.executable, "-m", f"torchmosaic.{app}", *args], cwd=cwd,
+                          env=environ, capture_output=True, text=True, timeout=timeout)
+
+
+def assert_clean_error(proc, *expected: str) -> str:
+    """Exit 2, one block naming the fix, no traceback, no Hydra 'Error executing job'."""
+    err = proc.stderr
+    assert proc.returncode == 2, proc.stdout[-2000:] + err[-4000:]
+    assert "Traceback" not in err and "Error executing job" not in err, err
+    assert "stopped by a" in err and "fix:" in err, err
+    flat = re.sub(r" +", " ", err)           # the block aligns its labels
+    for text in expected:
+        assert re.sub(r" +", " ", text) in flat, err
+    return err
+
+
+@pytest.mark.parametrize("override, expected", [
+    ("+mixer.smothing=0.5", ["did you mean mixer.smoothing?", "fix:    mixer.smoothing=0.5"]),
+    ("mixer.smothing=0.5", ["did you mean mixer.smoothing?", "fix:    mixer.smoothing=0.5"]),
+    ("mixer.smoothing=1.5", ["field: mixer.smoothing", "mixer.smoothing=0.95"]),
+    ("robot.physics_dt=0.1", ["field: robot.physics_dt", "<= 0.005"]),
+], ids=["plus-typo", "typo", "bad-value", "robot-key"])
+def test_config_errors_are_one_block_and_leave_no_run_folder(tmp_path, override, expected):
+    proc = run_cli("train", [override, f"data.cache_dir={tmp_path / 'cache'}"], tmp_path)
+    err = assert_clean_error(proc, *expected)
+    assert "+mixer.smothing" not in err.split("fix:")[1]   # not Hydra's advice
+    assert not (tmp_path / "outputs").exists()
+    assert not (tmp_path / "cache").exists()
+
+
+def test_evaluate_rejects_zero_episodes(tmp_path):
+    proc = run_cli("evaluate", ["+exp=b4", "episodes=0"], tmp_path)
+    assert_clean_error(proc, "field: episodes", "integer >= 1")
+    assert not (tmp_path / "outputs").exists()
+
+
+@pytest.fixture(scope="module")
+def recordings():
+    from torchmosaic.data import synthesize
+
+    return synthesize(["b1c3", "b4c3"], repetitions=3, seed=5)
+
+
+def _dataset(recordings, folder: Path) -> list[Path]:
+    from torchmosaic.data import write_dataset
+
+    return write_dataset(recordings, folder)
+
+
+def test_recording_errors_give_the_fix_in_command_line_syntax(tmp_path, recordings):
+    folders = _dataset(recordings, tmp_path / "set")
+    (folders[1] / "mocap.csv").unlink()
+    proc = run_cli("train", ["data=recorded", f"data.folder={tmp_path / 'set'}",
+                             "logger=quiet"], tmp_path)
+    err = assert_clean_error(proc, "data.on_error=skip", f"folder: {folders[1]}",
+                             "file:   mocap.csv")
+    assert "on_error='skip'" not in err
+
+
+def test_a_latin1_header_is_skippable_from_the_command_line(tmp_path, recordings):
+    folders = _dataset(recordings, tmp_path / "set")
+    path = folders[2] / "tactile.csv"                # b1c3_r3
+    path.write_bytes(path.read_bytes().replace(b"time,", "temp_°C,".encode("latin-1"), 1))
+    args = ["data=recorded", f"data.folder={tmp_path / 'set'}", "logger=quiet"]
+    proc = run_cli("train", args, tmp_path)
+    assert_clean_error(proc, "not UTF-8", "file:   tactile.csv", "data.on_error=skip")
+    # data.on_error=skip leaves it out with a warning and the run goes on
+    proc = run_cli("train", [*args, *SMALL[1:], "logger=quiet", "data.on_error=skip"],
+                   tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "skipping bad recording" in proc.stderr and str(folders[2]) in proc.stderr
+    metrics = json.loads(next((tmp_path / "outputs").rglob("metrics.json")).read_text())
+    assert metrics["n_segments"]["total"] == 5 * 2
+
+
+def test_out_of_range_torque_names_the_recording_and_the_option(tmp_path, recordings):
+    from torchmosaic.data import write_recording
+
+    folders = _dataset(recordings, tmp_path / "set")
+    rec = recordings[2]
+    rec_mm = type(rec)(meta=rec.meta, ft={**rec.ft, "torque_z": rec.ft["torque_z"] * 1000},
+                       mocap=rec.mocap, tactile=rec.tactile, truth=rec.truth)
+    write_recording(rec_mm, folders[2])
+    proc = run_cli("train", ["data=recorded", f"data.folder={tmp_path / 'set'}",
+                             "logger=quiet"], tmp_path)
+    err = assert_clean_error(proc, f"folder: {folders[2]}", "field:  torque_z",
+                             "data.accept_out_of_range=true", "N·mm")
+    assert "accept_out_of_range=True" not in err
+
+
+def _checkpoint(tmp_path: Path) -> Path:
+    from test_checkpoint import _mixers
+
+    from torchmosaic.checkpoint import save_checkpoint
+
+    mosaic, single = _mixers()
+    return save_checkpoint(tmp_path / "checkpoint.pt", mosaic=mosaic, single=single)
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_checkpoint_errors_through_evaluate(tmp_path):
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "torchmosaic-checkpoint", "payload": _Evil()}, evil)
+    proc = run_cli("evaluate", ["+exp=b4", f"checkpoint={evil}", "episodes=1",
+                                "logger=quiet"], tmp_path)
+    err = assert_clean_error(proc, "not a torchmosaic checkpoint", "must not be trusted",
+                             f"file:   {evil}")
+    assert "this must never run" not in proc.stdout + err
+    assert "weights_only=False" not in err and "safe_globals" not in err
+    # NaN weights: refused at load, not 20 failed episodes and exit 0
+    path = _checkpoint(tmp_path)
+    checkpoint = torch.load(path, weights_only=True)
+    state = checkpoint["controllers"]["single"]["state_dict"]
+    key = next(k for k, v in state.items() if v.is_floating_point())
+    state[key] = torch.full_like(state[key], float("nan"))
+    torch.save(checkpoint, path)
+    proc = run_cli("evaluate", ["+exp=b4", f"checkpoint={path}", "episodes=1",
+                                "logger=quiet"], tmp_path)
+    assert_clean_error(proc, "non-finite parameters", f"single.{key}")
+    assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob(
+        "metrics.json"))
+
+
+def test_a_bug_still_shows_its_traceback(tmp_path):
+    code = ("import runpy, sys, torchmosaic.pipeline as pipeline\n"
+            "def broken(*a, **k):\n    raise ZeroDivisionError('a real bug')\n"
+            "pipeline.learn = broken\n"
+            f"sys.argv = ['train', 'logger=quiet', 'data.cache_dir={tmp_path / 'c'}']\n"
+            "runpy.run_module('torchmosaic.train', run_name='__main__', alter_sys=True)\n")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"})
+    assert proc.returncode == 1
+    assert "Traceback" in proc.stderr and "ZeroDivisionError: a real bug" in proc.stderr
+
+
+def test_play_with_a_stale_display_leaves_nothing_behind(tmp_path):
+    pytest.importorskip("glfw")
+    proc = run_cli("play", ["+exp=b4"], tmp_path, DISPLAY=":97", WAYLAND_DISPLAY="",
+                   MUJOCO_GL="glfw")
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    assert "DISPLAY=:97 does not answer" in proc.stderr
+    assert "render=true" in proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == []     # no MUJOCO_LOG.TXT, no outputs/
+    assert "MUJOCO_LOG.TXT" in (ROOT / ".gitignore").read_text().split()
+
+
+def test_evaluate_records_the_effective_bottle(tmp_path):
+    run = tmp_path / "run"
+    proc = run_cli("evaluate", ["+exp=b4", "bottle.seal_torque=2.0", "episodes=1",
+                                "robot.controllers=[ramp]", "robot.workers=1", "logger=quiet",
+                                f"hydra.run.dir={run}"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    robot = json.loads((run / "metrics.json").read_text())["robot"]
+    assert robot["bottle"] == "b4"
+    assert robot["bottle_overrides"] == {"seal_torque": 2.0}
+    assert robot["bottle_parameters"]["seal_torque"] == 2.0
+    assert robot["bottle_parameters"]["kinetic_torque"] == 1.0      # b4's own value
+    # every figure came through the atomic writer: no temporaries, no empty PNGs
+    pngs = list((run / "robot").glob("*.png"))
+    assert pngs and all(p.stat().st_size > 1000 for p in pngs)
+    assert not list(run.rglob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_two_runs_started_in_the_same_second_keep_their_own_folders(tmp_path):
+    cache = tmp_path / "cache"
+    first = run_cli("train", [*SMALL, "logger=quiet", f"data.cache_dir={cache}"], tmp_path)
+    assert first.returncode == 0, first.stderr[-3000:]   # fills the cache and the build
+    shutil.rmtree(tmp_path / "outputs")
+    environ = {**os.environ, "PYTHONPATH": str(ROOT)}
+    procs = [subprocess.Popen([sys.executable, "-m", "torchmosaic.train", *SMALL,
+                               "logger=quiet", f"data.cache_dir={cache}", f"seed={seed}"],
+                              cwd=tmp_path, env=environ, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE, text=True) for seed in (0, 1)]
+    for proc in procs:
+        _, err = proc.communicate(timeout=600)
+        assert proc.returncode == 0, err[-3000:]
+    runs = sorted(p.parent for p in (tmp_path / "outputs").rglob("metrics.json"))
+    assert len(runs) == 2 and runs[0] != runs[1]
+    seeds = []
+    for run in runs:
+        overrides = (run / ".hydra" / "overrides.yaml").read_text()
+        seed = 0 if "seed=0" in overrides else 1
+        checkpoint = torch.load(run / "checkpoint.pt", weights_only=True)
+        assert checkpoint["config"]["seed"] == seed          # outputs and overrides agree
+        seeds.append(seed)
+    assert sorted(seeds) == [0, 1]
