@@ -1,0 +1,303 @@
+"""Crashes and concurrency: kills at random moments, damaged caches, stale temporaries.
+
+``test_random_kills_lose_nothing`` is the measurement behind README.md's "Reliability"
+section: it kills a small training run (``kill -9``) at random moments over its stages, at
+least 20 times, and after each kill checks that every file under the run folder parses or
+loads, that the next run succeeds and cleans up, and that no earlier run lost a file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from torchmosaic._io import (
+    MIN_STALE_AGE,
+    atomic_open,
+    check_manifest,
+    remove_stale_temporaries,
+    write_manifest,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
+         "logger.progress=false", "logger.tensorboard=false", "logger.figures=true",
+         "data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
+         "data.n_cycles=2", "model.forward_candidates=[2,3]", "model.inverse_candidates=[2,3]",
+         "model.single_candidates=[2,3]", "cluster.reference=medoid"]
+STAGES = ("data", "cluster", "model", "evaluate")
+
+
+def _age(path: Path, seconds: float) -> None:
+    past = time.time() - seconds
+    os.utime(path, (past, past))
+
+
+# ---- stale temporaries -----------------------------------------------------------------
+
+def test_stale_temporaries_go_and_a_live_writers_stay(tmp_path):
+    run = tmp_path / "outputs" / "2026-01-01" / "10-00-00-000001"
+    run.mkdir(parents=True)
+    dead = run / ".metrics.json.abc123.tmp"
+    dead.write_text("{half")
+    _age(dead, 60)
+    young = run / ".checkpoint.pt.def456.tmp"    # just created: its writer may lock it next
+    young.write_text("x")
+    cache = tmp_path / "outputs" / ".cache"
+    partial = cache / ".synthetic-0123abcd.k2j3h4"
+    (partial / "b1c3_r1").mkdir(parents=True)
+    _age(partial, 60)
+    keep = run / "metrics.json"
+    keep.write_text("{}")
+    with atomic_open(run / "table2.md") as handle:   # a live writer holds its lock
+        handle.write("| b4 |")
+        live = next(run.glob(".table2.md.*.tmp"))
+        _age(live, 60)
+        removed = remove_stale_temporaries(tmp_path / "outputs")
+        assert live.exists()
+    assert sorted(removed) == sorted([dead, partial])
+    assert young.exists() and keep.exists() and (run / "table2.md").read_text() == "| b4 |"
+    _age(young, MIN_STALE_AGE + 1)
+    assert remove_stale_temporaries(tmp_path / "outputs") == [young]
+
+
+def test_a_damaged_cache_entry_is_rebuilt(tmp_path, caplog):
+    from torchmosaic.config import DataConfig
+    from torchmosaic.pipeline import _synthesize_cached
+
+    data = DataConfig(setups=["b1c3"], repetitions=2, cache_dir=str(tmp_path / "cache"))
+    first, cache = _synthesize_cached(data, progress=False)
+    assert check_manifest(cache) is None
+    victim = cache / "b1c3_r1" / "ft.csv"
+    victim.write_bytes(victim.read_bytes()[:1000])          # truncated, as by a full disk
+    assert "b1c3_r1/ft.csv has 1000 bytes" in check_manifest(cache)
+    with caplog.at_level("WARNING", logger="torchmosaic"):
+        again, cache2 = _synthesize_cached(data, progress=False)
+    assert cache2 == cache and check_manifest(cache) is None
+    assert [r.equals(s) for r, s in zip(first, again)] == [True, True]
+    warning = caplog.text
+    assert "damaged" in warning and "can be deleted" in warning and str(cache.parent) in warning
+    # an added file is damage too
+    (cache / "stray.txt").write_text("x")
+    assert check_manifest(cache) == "stray.txt is not in the manifest"
+
+
+def test_manifest_round_trip(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "x.csv").write_text("1,2\n")
+    write_manifest(tmp_path)
+    assert check_manifest(tmp_path) is None
+    (tmp_path / "a" / "x.csv").write_text("1,3\n")             # same size, other bytes
+    assert check_manifest(tmp_path) == "a/x.csv differs from the manifest (SHA-256)"
+    (tmp_path / "a" / "x.csv").unlink()
+    assert check_manifest(tmp_path) == "a/x.csv is missing"
+
+
+# ---- run folders -----------------------------------------------------------------------
+
+def test_a_run_never_takes_over_another_runs_folder(tmp_path):
+    from torchmosaic.config import ConfigError
+    from torchmosaic.train import prepare_run_dir, release_run_dir
+
+    run = prepare_run_dir(tmp_path / "run")
+    try:
+        # another run started into the same folder while the first is still running
+        code = ("import sys; from torchmosaic.train import prepare_run_dir\n"
+                f"prepare_run_dir({str(run)!r})\n")
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
+        assert proc.returncode == 1 and "is in use by another run" in proc.stderr
+    finally:
+        release_run_dir(run)
+    assert not (run / ".lock").exists()
+    (run / "metrics.json").write_text("{}")
+    with pytest.raises(ConfigError, match="already holds another run's metrics.json"):
+        prepare_run_dir(run)
+    assert (run / "metrics.json").read_text() == "{}"
+
+
+def test_run_folder_names_are_unique_within_a_second():
+    text = (ROOT / "conf" / "hydra" / "default.yaml").read_text()
+    config = yaml.safe_load(text)
+    assert config["run"]["dir"].endswith("${now:%H-%M-%S-%f}")
+    assert config["sweep"]["dir"].endswith("${now:%H-%M-%S-%f}")
+
+
+def test_evaluate_figures_are_written_atomically(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    from torchmosaic.evaluate import _save_png
+
+    fig = Figure()
+    fig.subplots().plot([0, 1])
+    path = tmp_path / "trace_mosaic_0.png"
+
+    def killed(self, handle, **kwargs):
+        handle.write(b"\x89PNG partial")
+        raise KeyboardInterrupt               # as a kill midway would stop it
+
+    monkeypatch.setattr(Figure, "savefig", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _save_png(fig, path)
+    assert list(tmp_path.iterdir()) == []     # no 0-byte or partial PNG under the final name
+    monkeypatch.undo()
+    _save_png(fig, path)
+    assert path.read_bytes()[:4] == b"\x89PNG"
+
+
+# ---- random kills ----------------------------------------------------------------------
+
+def _check_file(path: Path) -> None:
+    """Parse or load one file of a run folder; raise if it is damaged."""
+    if path.name == ".lock":
+        assert path.stat().st_size == 0, path
+    elif path.suffix == ".json":
+        json.loads(path.read_text(encoding="utf-8"))
+    elif path.suffix == ".pt":
+        from torchmosaic.checkpoint import load_checkpoint, load_controllers
+
+        load_controllers(load_checkpoint(path), source=path)
+    elif path.suffix == ".png":
+        from PIL import Image
+
+        with Image.open(path) as image:
+            image.verify()
+    elif path.suffix == ".yaml":
+        yaml.safe_load(path.read_text(encoding="utf-8"))
+    elif path.suffix in (".md", ".log"):
+        path.read_text(encoding="utf-8")
+    else:
+        raise AssertionError(f"unexpected file {path}")
+
+
+def _check_run(run: Path) -> int:
+    """Check every file of a run folder (temporaries aside); return how many were checked."""
+    checked = 0
+    for path in sorted(p for p in run.rglob("*") if p.is_file()):
+        if path.name.endswith(".tmp") and path.name.startswith("."):
+            continue                        # a killed writer's temporary: removed next start
+        _check_file(path)
+        checked += 1
+    return checked
+
+
+def _temporaries(*roots: Path) -> list[Path]:
+    found = []
+    for root in roots:
+        found += [p for p in root.rglob(".*.tmp")]
+        found += [p for p in root.glob(".synthetic-*")]
+    return found
+
+
+def _run_folders(outputs: Path) -> set[Path]:
+    return {p.parent for p in outputs.rglob(".hydra")} if outputs.is_dir() else set()
+
+
+def _stage_at_kill(run: Path | None, cache: Path) -> str:
+    if run is None:
+        return "startup"
+    log = (run / "train.log").read_text(encoding="utf-8") if (run / "train.log").exists() else ""
+    done = [s for s in STAGES if f"stage {s} " in log]
+    if not done:
+        return "data (writing the cache)" if list(cache.glob(".synthetic-*")) else "data"
+    if len(done) == len(STAGES):
+        return "save"
+    return STAGES[len(done)]
+
+
+def _start(cwd: Path, cache: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "torchmosaic.train", *SMALL,
+                             f"data.cache_dir={cache}"], cwd=cwd,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _finish(proc: subprocess.Popen) -> None:
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 0, err[-3000:]
+
+
+def _fingerprint(run: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(run)): p.read_bytes() for p in run.rglob("*")
+            if p.is_file() and p.name != ".lock" and not p.name.endswith(".tmp")}
+
+
+@pytest.mark.slow
+def test_random_kills_lose_nothing(tmp_path):
+    outputs, cache = tmp_path / "outputs", tmp_path / "cache"
+    rng = random.Random(13)
+    # a reference run: when the run folder appears, when the stages end
+    before = _run_folders(outputs)
+    start = time.perf_counter()
+    proc = _start(tmp_path, cache)
+    t_folder = None
+    while proc.poll() is None:
+        if t_folder is None and _run_folders(outputs) - before:
+            t_folder = time.perf_counter() - start
+        time.sleep(0.02)
+    _finish(proc)
+    t_end = time.perf_counter() - start
+    completed = {run: _fingerprint(run) for run in _run_folders(outputs)}
+    assert len(completed) == 1 and t_folder is not None
+
+    n_kills = 24
+    kills, stages, checked = 0, {}, 0
+    for i in range(n_kills):
+        if i % 6 == 0:                    # also kill while the synthetic cache is written
+            shutil.rmtree(cache)
+        # stratified over the run's life after the folder appears
+        delay = t_folder + (t_end - t_folder) * (i % 6 + rng.random()) / 6
+        before = _run_folders(outputs)
+        proc = _start(tmp_path, cache)
+        deadline = time.perf_counter() + delay
+        while proc.poll() is None and time.perf_counter() < deadline:
+            time.sleep(0.005)
+        if proc.poll() is not None:       # it finished first: not a kill
+            _finish(proc)
+            completed.update({r: _fingerprint(r) for r in _run_folders(outputs) - before})
+            continue
+        new = _run_folders(outputs) - before
+        run = next(iter(new)) if new else None
+        stage = _stage_at_kill(run, cache)
+        proc.kill()
+        proc.wait()
+        kills += 1
+        stages[stage] = stages.get(stage, 0) + 1
+        killed_at = time.perf_counter()
+        # every file the killed run left parses or loads
+        if run is not None:
+            checked += _check_run(run)
+        for entry in cache.glob("synthetic-*") if cache.is_dir() else []:
+            assert check_manifest(entry) is None, entry
+        # the next run succeeds and removes the killed run's temporaries (those older than
+        # MIN_STALE_AGE: a younger one could belong to a writer that has not locked it yet)
+        time.sleep(max(0.0, MIN_STALE_AGE - (time.perf_counter() - killed_at)))
+        before = _run_folders(outputs)
+        proc = _start(tmp_path, cache)
+        _finish(proc)
+        new_runs = _run_folders(outputs) - before
+        assert len(new_runs) == 1
+        completed.update({r: _fingerprint(r) for r in new_runs})
+        assert _temporaries(outputs, cache) == []
+        # no completed run lost or changed a file
+        for done, files in completed.items():
+            assert _fingerprint(done) == files, done
+            checked += _check_run(done) if done in new_runs else 0
+    lost = sum(1 for done, files in completed.items() for name in files
+               if not (done / name).is_file())
+    print(f"\nkills survived: {kills}; by stage: {stages}; files checked: {checked}; "
+          f"completed runs: {len(completed)}; files lost: {lost}")
+    assert kills >= 20 and lost == 0
+    assert len(stages) >= 4, stages       # the kills spread over the stages
