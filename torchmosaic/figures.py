@@ -24,6 +24,8 @@ __all__ = [
     "responsibility_figure",
     "table2_markdown",
     "save_figure",
+    "segment_group",
+    "group_runs",
 ]
 
 
@@ -41,6 +43,43 @@ def save_figure(fig: Figure, path) -> None:
         fig.savefig(handle, format="png", dpi=110, bbox_inches="tight")
 
 
+def segment_group(name: str) -> str:
+    """The setup-and-phase group of a segment name ``"b4c3_2 r1"``: ``"b4c3 cycles 2+"``.
+
+    Phase 1 is a demonstration's first turning cycle (it breaks the seal), phase 2 the later
+    ones. A name in another form is its own group.
+    """
+    label = name.split(" ")[0]
+    setup, _, cycle = label.rpartition("_")
+    if not setup or not cycle.isdigit():
+        return name
+    return f"{setup} cycle 1" if int(cycle) == 1 else f"{setup} cycles 2+"
+
+
+def group_runs(groups: Sequence[str]) -> list[tuple[int, int, str]]:
+    """Runs of equal consecutive groups: ``(start, stop, group)``, ``stop`` exclusive."""
+    runs: list[tuple[int, int, str]] = []
+    for i, group in enumerate(groups):
+        if runs and runs[-1][2] == group:
+            runs[-1] = (runs[-1][0], i + 1, group)
+        else:
+            runs.append((i, i + 1, group))
+    return runs
+
+
+def _label_groups(ax, groups: Sequence[str], axis: str, positions=None, fontsize: float = 6
+                  ) -> None:
+    """One tick label per run of equal groups (at its centre) instead of one per item."""
+    positions = np.arange(len(groups)) if positions is None else np.asarray(positions)
+    runs = group_runs(groups)
+    ticks = [(positions[a] + positions[b - 1]) / 2 for a, b, _ in runs]
+    names = [f"{g} ({b - a})" for a, b, g in runs]
+    if axis == "x":
+        ax.set_xticks(ticks, names, rotation=90, fontsize=fontsize)
+    else:
+        ax.set_yticks(ticks, names, fontsize=fontsize)
+
+
 def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: float | None = None
                        ) -> Figure:
     """Pairwise distances ordered by cluster (paper Fig. 8).
@@ -51,11 +90,15 @@ def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: fl
     labels : Tensor or array, shape (N,)
         Cluster of each series.
     names : sequence of str, length N
-        Series labels (e.g. ``"b4c3_1 r2"``).
+        Series labels (e.g. ``"b4c3_1 r2"``); the axes are labelled by their setup-and-phase
+        groups (:func:`segment_group`), once per run of a group.
     """
     d = _np(distances)
     lab = _np(labels).astype(int)
-    order = np.lexsort((np.arange(len(lab)), lab))
+    groups = [segment_group(n) for n in names]
+    group_rank = {g: k for k, g in enumerate(dict.fromkeys(groups))}
+    # by cluster, then by setup-and-phase group, so each group is labelled once
+    order = np.lexsort((np.arange(len(lab)), [group_rank[g] for g in groups], lab))
     fig = Figure(figsize=(9, 8))
     ax = fig.subplots()
     image = ax.imshow(d[np.ix_(order, order)], cmap="viridis", interpolation="nearest")
@@ -64,10 +107,9 @@ def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: fl
     for b in bounds:
         ax.axhline(b, color="white", lw=1.2)
         ax.axvline(b, color="white", lw=1.2)
-    step = max(1, len(order) // 42)
-    ticks = np.arange(0, len(order), step)
-    ax.set_xticks(ticks, [names[order[i]] for i in ticks], rotation=90, fontsize=5)
-    ax.set_yticks(ticks, [names[order[i]] for i in ticks], fontsize=5)
+    ordered = [groups[i] for i in order]
+    _label_groups(ax, ordered, "x")
+    _label_groups(ax, ordered, "y")
     title = "Pairwise soft-DTW distances, ordered by cluster"
     if threshold is not None:
         title += f" (threshold {threshold:.3g})"
@@ -84,7 +126,11 @@ def dendrogram_figure(linkage, names: Sequence[str], *, threshold: float | None 
     ax = fig.subplots()
     if len(z):
         # Algorithm 1 merges need not be monotonic; dendrogram draws them as given
-        dendrogram(z, labels=list(names), ax=ax, leaf_font_size=5, color_threshold=threshold)
+        tree = dendrogram(z, no_labels=True, ax=ax, color_threshold=threshold)
+        leaves = tree["leaves"]
+        # scipy puts leaf k at x = 5 + 10 k
+        _label_groups(ax, [segment_group(names[i]) for i in leaves], "x",
+                      positions=5 + 10 * np.arange(len(leaves)))
     if threshold is not None:
         ax.axhline(threshold, color="red", ls="--", lw=1, label=f"threshold {threshold:.3g}")
         ax.legend(loc="upper right")
