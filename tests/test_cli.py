@@ -217,3 +217,10 @@ def test_two_runs_started_in_the_same_second_keep_their_own_folders(tmp_path):
         assert checkpoint["config"]["seed"] == seed          # outputs and overrides agree
         seeds.append(seed)
     assert sorted(seeds) == [0, 1]
+
+
+def test_a_missing_data_folder_is_a_clean_error(tmp_path):
+    proc = run_cli("train", ["data=recorded", f"data.folder={tmp_path / 'nowhere'}",
+                             "logger=quiet"], tmp_path)
+    assert_clean_error(proc, "field: data.folder", "is not a folder of recordings")
+    assert not (tmp_path / "outputs").exists()

@@ -205,20 +205,8 @@ def _run_folders(outputs: Path) -> set[Path]:
     return {p.parent for p in outputs.rglob(".hydra")} if outputs.is_dir() else set()
 
 
-def _stage_at_kill(run: Path | None, cache: Path) -> str:
-    if run is None:
-        return "startup"
-    log = (run / "train.log").read_text(encoding="utf-8") if (run / "train.log").exists() else ""
-    done = [s for s in STAGES if f"stage {s} " in log]
-    if not done:
-        return "data (writing the cache)" if list(cache.glob(".synthetic-*")) else "data"
-    if len(done) == len(STAGES):
-        return "save"
-    return STAGES[len(done)]
-
-
-def _start(cwd: Path, cache: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "torchmosaic.train", *SMALL,
+def _start(cwd: Path, cache: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "torchmosaic.train", *SMALL, *extra,
                              f"data.cache_dir={cache}"], cwd=cwd,
                             env={**os.environ, "PYTHONPATH": str(ROOT)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -227,6 +215,28 @@ def _start(cwd: Path, cache: Path) -> subprocess.Popen:
 def _finish(proc: subprocess.Popen) -> None:
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err[-3000:]
+
+
+#: stage -> the log line that ends the stage before it (None: the job has started)
+_AFTER = {"data": None, "cluster": "stage data ", "model": "stage cluster ",
+          "evaluate": "stage model ", "save": "stage evaluate "}
+
+
+def _wait_for_stage(proc, stage: str, outputs: Path, cache: Path, before: set) -> Path | None:
+    """Block until ``proc`` enters ``stage``; return its run folder (None if it ended)."""
+    while proc.poll() is None:
+        if stage == "cache":
+            if list(cache.glob(".synthetic-*")):
+                new = _run_folders(outputs) - before
+                return next(iter(new)) if new else None
+        else:
+            new = _run_folders(outputs) - before
+            log = next(iter(new)) / "train.log" if new else None
+            if log is not None and log.exists():
+                if _AFTER[stage] is None or _AFTER[stage] in log.read_text(encoding="utf-8"):
+                    return next(iter(new))
+        time.sleep(0.002)
+    return None
 
 
 def _fingerprint(run: Path) -> dict[str, bytes]:
@@ -238,45 +248,35 @@ def _fingerprint(run: Path) -> dict[str, bytes]:
 def test_random_kills_lose_nothing(tmp_path):
     outputs, cache = tmp_path / "outputs", tmp_path / "cache"
     rng = random.Random(13)
-    # a reference run: when the run folder appears, when the stages end
-    before = _run_folders(outputs)
-    start = time.perf_counter()
+    # a reference run: fills the cache, and gives the length of each stage
     proc = _start(tmp_path, cache)
-    t_folder = None
-    while proc.poll() is None:
-        if t_folder is None and _run_folders(outputs) - before:
-            t_folder = time.perf_counter() - start
-        time.sleep(0.02)
     _finish(proc)
-    t_end = time.perf_counter() - start
     completed = {run: _fingerprint(run) for run in _run_folders(outputs)}
-    assert len(completed) == 1 and t_folder is not None
+    (reference,) = completed
+    seconds = json.loads((reference / "metrics.json").read_text())["stage_seconds"]
+    length = {"cache": 0.05, **seconds}
 
-    n_kills = 24
-    kills, stages, checked = 0, {}, 0
-    for i in range(n_kills):
-        if i % 6 == 0:                    # also kill while the synthetic cache is written
-            shutil.rmtree(cache)
-        # stratified over the run's life after the folder appears
-        delay = t_folder + (t_end - t_folder) * (i % 6 + rng.random()) / 6
+    plan = ["cache", "data", "cluster", "model", "evaluate", "save"]
+    kills, attempts, stages, checked = 0, 0, {}, 0
+    while kills < 20 and attempts < 60:
+        stage = plan[attempts % len(plan)]
+        attempts += 1
+        if stage == "cache":              # kill while the synthetic cache is being written
+            shutil.rmtree(cache, ignore_errors=True)
         before = _run_folders(outputs)
         proc = _start(tmp_path, cache)
-        deadline = time.perf_counter() + delay
-        while proc.poll() is None and time.perf_counter() < deadline:
-            time.sleep(0.005)
+        run = _wait_for_stage(proc, stage, outputs, cache, before)
+        time.sleep(rng.uniform(0.0, length[stage]))   # a random moment inside the stage
         if proc.poll() is not None:       # it finished first: not a kill
             _finish(proc)
             completed.update({r: _fingerprint(r) for r in _run_folders(outputs) - before})
             continue
-        new = _run_folders(outputs) - before
-        run = next(iter(new)) if new else None
-        stage = _stage_at_kill(run, cache)
         proc.kill()
         proc.wait()
+        killed_at = time.perf_counter()
         kills += 1
         stages[stage] = stages.get(stage, 0) + 1
-        killed_at = time.perf_counter()
-        # every file the killed run left parses or loads
+        # every file the killed run left parses or loads; every cache entry is whole
         if run is not None:
             checked += _check_run(run)
         for entry in cache.glob("synthetic-*") if cache.is_dir() else []:
@@ -285,19 +285,19 @@ def test_random_kills_lose_nothing(tmp_path):
         # MIN_STALE_AGE: a younger one could belong to a writer that has not locked it yet)
         time.sleep(max(0.0, MIN_STALE_AGE - (time.perf_counter() - killed_at)))
         before = _run_folders(outputs)
-        proc = _start(tmp_path, cache)
-        _finish(proc)
+        _finish(_start(tmp_path, cache, "logger.figures=false"))
         new_runs = _run_folders(outputs) - before
         assert len(new_runs) == 1
-        completed.update({r: _fingerprint(r) for r in new_runs})
+        for done in new_runs:
+            checked += _check_run(done)
+            completed[done] = _fingerprint(done)
         assert _temporaries(outputs, cache) == []
         # no completed run lost or changed a file
         for done, files in completed.items():
             assert _fingerprint(done) == files, done
-            checked += _check_run(done) if done in new_runs else 0
     lost = sum(1 for done, files in completed.items() for name in files
                if not (done / name).is_file())
-    print(f"\nkills survived: {kills}; by stage: {stages}; files checked: {checked}; "
-          f"completed runs: {len(completed)}; files lost: {lost}")
+    print(f"\nkills survived: {kills} of {attempts} attempts; by stage: {stages}; files "
+          f"checked: {checked}; completed runs: {len(completed)}; files lost: {lost}")
     assert kills >= 20 and lost == 0
-    assert len(stages) >= 4, stages       # the kills spread over the stages
+    assert set(stages) == set(plan), stages      # every stage was hit

@@ -24,6 +24,7 @@ from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
 __all__ = [
     "ConfigError",
+    "MissingPathError",
     "DataConfig",
     "ClusterConfig",
     "ModelConfig",
@@ -45,6 +46,9 @@ _SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
 class ConfigError(ValueError):
     """An invalid config value; the message names the key, the value and the fix.
 
+    :class:`MissingPathError` is the kind for a path key that names nothing (also a
+    :class:`FileNotFoundError`).
+
     Attributes
     ----------
     key : str or None
@@ -57,6 +61,16 @@ class ConfigError(ValueError):
         super().__init__(message)
         self.key = key
         self.fix = fix
+
+
+class MissingPathError(ConfigError, FileNotFoundError):
+    """A config key names a file or folder that does not exist."""
+
+    def __init__(self, message: str, *, key: str | None = None, fix: str | None = None):
+        ConfigError.__init__(self, message, key=key, fix=fix)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 @dataclass

@@ -67,7 +67,7 @@ def group_runs(groups: Sequence[str]) -> list[tuple[int, int, str]]:
     return runs
 
 
-def _label_groups(ax, groups: Sequence[str], axis: str, positions=None, fontsize: float = 6
+def _label_groups(ax, groups: Sequence[str], axis: str, positions=None, fontsize: float = 7
                   ) -> None:
     """One tick label per run of equal groups (at its centre) instead of one per item."""
     positions = np.arange(len(groups)) if positions is None else np.asarray(positions)

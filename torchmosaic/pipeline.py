@@ -151,13 +151,16 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
     source : str
         The folder the recordings came from (the cache folder when synthesized).
     """
+    from torchmosaic.config import MissingPathError
     from torchmosaic.data import preprocess, read_dataset
 
     if data.source == "folder":
         folder = Path(os.path.expanduser(str(data.folder)))
         if not folder.is_dir():
-            raise FileNotFoundError(f"data.folder={folder} is not a folder of recordings; "
-                                    "point data.folder at one or use data.source=synthetic")
+            raise MissingPathError(f"data.folder={folder} is not a folder of recordings; "
+                                   "point data.folder at one or use data.source=synthetic",
+                                   key="data.folder",
+                                   fix="data.folder=<folder of recordings>")
         recordings = read_dataset(folder, on_error=data.on_error, progress=progress)
         source = folder
     else:
