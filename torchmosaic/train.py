@@ -30,11 +30,6 @@ from pathlib import Path
 
 import hydra
 import torch
-
-try:
-    import fcntl
-except ImportError:                       # Windows: no flock, so no claim on the folder
-    fcntl = None
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
@@ -47,7 +42,13 @@ from torchmosaic.config import GROUP_SCHEMAS, Config, ConfigError, validate
 from torchmosaic.pipeline import LearningResult, learn
 from torchmosaic.progress import bar
 
-__all__ = ["train", "main", "register_configs", "metrics_from_result", "prepare_run_dir"]
+try:
+    import fcntl
+except ImportError:                       # Windows: no flock, so no claim on the folder
+    fcntl = None
+
+__all__ = ["train", "main", "register_configs", "metrics_from_result", "prepare_run_dir",
+           "release_run_dir", "hydra_run_dir"]
 
 log = logging.getLogger("torchmosaic")
 
