@@ -17,6 +17,7 @@ Any bottle field can be overridden: ``bottle.seal_torque=2.0``.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import os
@@ -28,8 +29,8 @@ import hydra  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-from torchmosaic._io import atomic_write_json  # noqa: E402
-from torchmosaic.bottle import bottle_from_dict  # noqa: E402
+from torchmosaic._io import atomic_open, atomic_write_json  # noqa: E402
+from torchmosaic.bottle import bottle_from_dict, load_bottle  # noqa: E402
 from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict  # noqa: E402
 
@@ -216,6 +217,37 @@ def _rtf(results) -> float | None:
     return float(sim / wall) if wall > 0 else None
 
 
+def bottle_record(bottle) -> dict:
+    """The effective bottle of a run: every field, and those that differ from its file.
+
+    Parameters
+    ----------
+    bottle : Bottle
+        The bottle the episodes ran on (after overrides such as ``bottle.seal_torque=2.0``).
+
+    Returns
+    -------
+    dict
+        ``{"parameters": {field: value}, "overrides": {field: value} or None}``; the
+        overrides are the fields that differ from ``conf/bottle/<name>.yaml`` (None when
+        no such file exists).
+    """
+    parameters = {f.name: getattr(bottle, f.name) for f in dataclasses.fields(bottle)
+                  if f.name != "description"}
+    try:
+        stock = load_bottle(bottle.name)
+    except (FileNotFoundError, ValueError):
+        return {"parameters": parameters, "overrides": None}
+    overrides = {k: v for k, v in parameters.items() if getattr(stock, k) != v}
+    return {"parameters": parameters, "overrides": overrides}
+
+
+def _save_png(fig, path) -> None:
+    """Save a figure atomically (a kill never leaves a 0-byte PNG under its final name)."""
+    with atomic_open(path, "wb") as handle:
+        fig.savefig(handle, format="png", dpi=90)
+
+
 def _trace_figure(result, title: str, expected: dict | None = None):
     import matplotlib
 
@@ -335,7 +367,6 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
     seed = int(_get(cfg, "seed", 0))
     run_dir = Path(run_dir)
     out = run_dir / "robot"
-    out.mkdir(parents=True, exist_ok=True)
 
     sources: dict[str, tuple] = {}
     cycle_angle = robot.cycle_angle
@@ -344,7 +375,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
         from torchmosaic.checkpoint import load_checkpoint, load_controllers
 
         checkpoint = load_checkpoint(checkpoint_path)
-        controllers = load_controllers(checkpoint)
+        controllers = load_controllers(checkpoint, source=checkpoint_path)
         for name in ("mosaic", "single", "hard_switch"):
             if name in robot.controllers:
                 sources[name] = mixer_policy_source(controllers[name])
@@ -358,6 +389,7 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
         cycle_angle = DEFAULT_CYCLE_ANGLE
         notes.append(f"cycle angle {DEFAULT_CYCLE_ANGLE} rad (none in config or checkpoint)")
 
+    out.mkdir(parents=True, exist_ok=True)      # after the checkpoint is known to be good
     specs = make_episodes(bottle, robot, episodes, seed)
     results = run_episodes(specs, sources, robot, cycle_angle, video_dir=out)
 
@@ -399,8 +431,11 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
     if human is not None and human_profiles:
         summary["human"]["distance_to_human"] = _nanmean(
             profile_distance(human_profiles, human_profiles, scale, exclude_self=True))
+    record = bottle_record(bottle)
     metrics = {
         "bottle": bottle.name,
+        "bottle_parameters": record["parameters"],
+        "bottle_overrides": record["overrides"],
         "previous_action": robot.previous_action,
         "compensation": robot.compensation,
         "expected_modules": None if reference is None else {
@@ -435,17 +470,22 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
             fig = _trace_figure(r, f"{name} on {bottle.name}, episode {index}",
                                 expected if name in ("mosaic", "hard_switch") else None)
             path = out / f"trace_{name}_{index}.png"
-            fig.savefig(path, dpi=90)
+            _save_png(fig, path)
             figures.append(str(path))
             if writer is not None:
                 writer.add_figure(f"robot/trace_{name}_{index}", fig)
             plt.close(fig)
-        if writer is not None:
-            for key in ("success_rate", "cycles_to_open", "mean_peak_grip", "slip_events"):
-                if summary[name][key] is not None:
-                    writer.add_scalar(f"robot/{name}/{key}", summary[name][key])
-    fig = _comparison_figure({k: v for k, v in summary.items()}, bottle.name)
-    fig.savefig(out / "comparison.png", dpi=90)
+    if writer is not None:
+        for name, entry in summary.items():
+            values = dict(entry, torque_tracking=(entry.get("tracking") or {}).get("torque"),
+                          module_agreement=(entry.get("module_agreement") or {}).get("share"))
+            for key in ("success_rate", "cycles_to_open", "turning_peak_grip",
+                        "turning_grip_impulse", "distance_to_human", "out_of_data_share",
+                        "torque_tracking", "module_agreement", "slip_events"):
+                if isinstance(values.get(key), (int, float)):
+                    writer.add_scalar(f"robot/{name}/{key}", values[key])
+    fig = _comparison_figure(summary, bottle.name)
+    _save_png(fig, out / "comparison.png")
     figures.append(str(out / "comparison.png"))
     if writer is not None:
         writer.add_figure("robot/comparison", fig)
@@ -469,8 +509,9 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
 
         run_dir = (HydraConfig.get().runtime.output_dir if HydraConfig.initialized()
                    else "outputs/evaluate")
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    from torchmosaic.train import prepare_run_dir, release_run_dir
+
+    run_dir = prepare_run_dir(run_dir)
     writer = None
     if cfg.logger.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -482,6 +523,7 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
     finally:
         if writer is not None:
             writer.close()
+        release_run_dir(run_dir)
     metrics = {"checkpoint": None if checkpoint is None else str(checkpoint), "robot": robot}
     atomic_write_json(run_dir / "metrics.json", metrics)
     log.info("wrote %s", run_dir / "metrics.json")
@@ -500,7 +542,11 @@ _register()
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     """Entry point of ``python -m torchmosaic.evaluate``; returns MOSAIC's success rate."""
-    metrics = evaluate(cfg)
+    from torchmosaic.cli import user_errors
+    from torchmosaic.train import hydra_run_dir
+
+    with user_errors("torchmosaic.evaluate", run_dir=hydra_run_dir()):
+        metrics = evaluate(cfg)
     controllers = metrics["robot"]["controllers"]
     name = "mosaic" if "mosaic" in controllers else next(iter(controllers))
     value = controllers[name]["success_rate"]
@@ -508,4 +554,7 @@ def main(cfg: DictConfig) -> float:
 
 
 if __name__ == "__main__":
+    from torchmosaic.cli import preflight
+
+    preflight("torchmosaic.evaluate")
     main()
