@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import sys
+import types
 from dataclasses import dataclass
 
 import numpy as np
@@ -668,6 +669,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"wrote {len(folders)} demonstrations to {options['out']}")
     return 0
 
+
+class _CallableModule(types.ModuleType):
+    """This module, callable as :func:`synthesize`.
+
+    Importing ``torchmosaic.data.synthesize`` binds the name ``synthesize`` of the
+    ``torchmosaic.data`` package to this module, over the function the package exports
+    lazily; calling the module keeps ``from torchmosaic.data import synthesize`` working
+    whichever of the two it finds.
+    """
+
+    def __call__(self, *args, **kwargs):
+        return synthesize(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
 
 if __name__ == "__main__":
     raise SystemExit(main())
