@@ -9,6 +9,8 @@ repeats the learning half (no robot) over EM seeds and data seeds and prints, pe
   model, the error MOSAIC would reach with perfect responsibilities;
 - the rollout RMSE (``heldout_rmse_rollout``: own previous commands fed back);
 - the per-cluster teacher-forced RMSE of mosaic, single and the oracle;
+- the log-likelihood per sample of the held-out repetition under its own cluster's forward
+  and inverse GMMs (``loglik``), and the numbers of Gaussians chosen;
 
 then how many runs each controller beats the single GMM. It is a study, not a speed
 benchmark: no peer library takes part.
@@ -18,6 +20,7 @@ Usage::
     python benchmarks/heldout_study.py                         # default model, 12 runs
     python benchmarks/heldout_study.py --overrides model=fast  # the test suite's settings
     python benchmarks/heldout_study.py --seeds 0,1 --data-seeds "" --json study.json
+    python benchmarks/heldout_study.py --overrides model.selection=heldout   # one criterion
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def run_once(overrides: list[str]) -> dict:
     plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
     result = learn(plain, progress=False)
     held = result.heldout
+    loglik = heldout_log_likelihood(result)
     return {"overrides": overrides,
             # with one module, perfect responsibilities are the mixer itself
             "teacher": {**held["rmse"], "oracle": held["rmse_oracle"].get("mosaic",
@@ -61,7 +65,41 @@ def run_once(overrides: list[str]) -> dict:
             "rollout": dict(held["rmse_rollout"]),
             "by_cluster": held["rmse_by_cluster"],
             "cluster_sizes": [int((result.clustering.labels == j).sum())
-                              for j in range(result.clustering.n_clusters)]}
+                              for j in range(result.clustering.n_clusters)],
+            "loglik": loglik,
+            "n_components": [f["n_components"] for f in result.module_fits],
+            "single_n_components": result.single_fit["n_components"]}
+
+
+def heldout_log_likelihood(result) -> dict:
+    """Log-likelihood per sample of the held-out repetition under the fitted GMMs.
+
+    Each held-out segment is scored by its own cluster's forward and inverse model
+    (physical units, ``log_prob`` of the rows of ``forward_data`` / ``inverse_data``).
+    Returns ``per_module`` (a list of {"forward", "inverse"} means per sample, None for a
+    cluster without held-out segments) and ``pooled`` (over every held-out row).
+    """
+    import torch
+
+    demos, labels = result.demos, result.clustering.labels
+    per_module, sums, counts = [], {"forward": 0.0, "inverse": 0.0}, {"forward": 0, "inverse": 0}
+    for j, module in enumerate(result.mosaic.internal_models):
+        members = [i for i in result.heldout_indices if int(labels[i]) == j]
+        if not members:
+            per_module.append(None)
+            continue
+        entry = {}
+        with torch.no_grad():
+            for kind, model, rows in (
+                    ("forward", module.forward_model, demos.forward_data(members)),
+                    ("inverse", module.inverse_model, demos.inverse_data(members))):
+                values = model.log_prob(rows)
+                entry[kind] = float(values.mean())
+                sums[kind] += float(values.sum())
+                counts[kind] += values.numel()
+        per_module.append(entry)
+    return {"per_module": per_module,
+            "pooled": {k: sums[k] / max(counts[k], 1) for k in sums}}
 
 
 def main(argv=None) -> dict:
@@ -90,9 +128,12 @@ def main(argv=None) -> dict:
         clusters = "  ".join(
             f"c{j + 1}({n}) {_num(c['mosaic'][j])}/{_num(c['single'][j])}/{_num(oracle[j])}"
             for j, n in enumerate(run["cluster_sizes"]))
+        ll = run["loglik"]["pooled"]
+        ks = " ".join(f"{f['forward']}/{f['inverse']}" for f in run["n_components"])
         print(f"{' '.join(extra):13s} {t['mosaic']:7.4f} {t['single']:7.4f} "
               f"{t['hard_switch']:7.4f} {t['oracle']:7.4f} | {r['mosaic']:7.3f} "
-              f"{r['single']:7.3f} | {clusters}   ({run['seconds']:.0f} s)", flush=True)
+              f"{r['single']:7.3f} | {clusters} | loglik fwd {ll['forward']:.3f} "
+              f"inv {ll['inverse']:.3f} | K {ks}   ({run['seconds']:.0f} s)", flush=True)
 
     n = len(runs)
     summary = {
@@ -101,11 +142,15 @@ def main(argv=None) -> dict:
         "rollout_below_single": {k: sum(x["rollout"][k] < x["rollout"]["single"] for x in runs)
                                  for k in ("mosaic", "hard_switch")},
         "runs": n,
+        "heldout_loglik_mean": {k: sum(x["loglik"]["pooled"][k] for x in runs) / n
+                                for k in ("forward", "inverse")},
     }
     print(f"\nbelow the single GMM in {n} runs: teacher-forced "
           + ", ".join(f"{k} {v}/{n}" for k, v in summary["teacher_below_single"].items())
           + "; rollout " + ", ".join(f"{k} {v}/{n}"
                                      for k, v in summary["rollout_below_single"].items()))
+    print("held-out log-likelihood per sample (repetition 3, own cluster's models), mean over "
+          "runs: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["heldout_loglik_mean"].items()))
     if args.json:
         from torchmosaic._io import atomic_write_json
 

@@ -35,6 +35,9 @@ __all__ = [
 ]
 
 _SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
+_CANDIDATES = [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
+SELECTIONS = ("bic", "bic_effective", "heldout")
+FEATURE_SCALES = ("physical", "zscore")
 
 
 class ConfigError(ValueError):
@@ -67,6 +70,12 @@ class DataConfig:
     heldout_repetitions : list of int
         Repetitions held out for evaluation; the models train on the others. The clustering
         (module discovery) uses every repetition, as the paper does.
+    feature_scale : str
+        What the clustering divides ``[angle, torque, grip]`` by before soft-DTW:
+        ``"physical"`` (fixed physical scales, 2 pi rad, 1 N·m and 500 N:
+        :data:`torchmosaic.data.preprocess.DEFAULT_FEATURE_SCALE`) or ``"zscore"`` (each
+        channel's standard deviation over all segments). README.md, "Calibration", gives
+        the effect on the clustering.
     cache_dir : str
         Cache of synthesized data sets (relative paths are relative to the working directory).
     on_error : str
@@ -82,6 +91,7 @@ class DataConfig:
     cutoff_hz: float | None = None
     n_cycles: int = 4
     heldout_repetitions: list[int] = field(default_factory=lambda: [3])
+    feature_scale: str = "physical"
     cache_dir: str = "outputs/.cache"
     on_error: str = "raise"
 
@@ -136,8 +146,16 @@ class ModelConfig:
 
     Parameters
     ----------
+    selection : str
+        How the number of Gaussians is chosen (:func:`torchmosaic.gmm.select_n_components`):
+        ``"bic"`` (the paper's Fig. 9, every 100 Hz sample counted as independent),
+        ``"bic_effective"`` (BIC with the effective sample size: each segment's samples
+        divided by the integrated autocorrelation time of its features) or ``"heldout"``
+        (the likelihood of held-out segments, leaving one training repetition out in turn,
+        then a refit on all of them). README.md, "Number of Gaussians", gives the
+        measurements behind the default.
     forward_candidates : list of int
-        Numbers of Gaussians tried by BIC for each forward model (paper Fig. 9).
+        Numbers of Gaussians tried for each forward model (paper Fig. 9).
     inverse_candidates : list of int
         The same for each inverse model.
     single_candidates : list of int
@@ -178,9 +196,10 @@ class ModelConfig:
         Segments per fine-tuning step.
     """
 
-    forward_candidates: list[int] = field(default_factory=lambda: [2, 4, 6, 8, 12, 16, 20, 25])
-    inverse_candidates: list[int] = field(default_factory=lambda: [2, 4, 6, 8, 12, 16, 20, 25])
-    single_candidates: list[int] = field(default_factory=lambda: [2, 4, 6, 8, 12, 16, 20, 25])
+    selection: str = "bic"
+    forward_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
+    inverse_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
+    single_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     max_iter: int = 100
     tol: float = 1e-4
     n_init: int = 1
@@ -382,6 +401,7 @@ def validate(cfg: Any) -> Any:
              f"must be a non-empty list of repetitions in 1..{reps} that leaves at least one "
              "for training", "set data.heldout_repetitions=[3]")
     choice("data.on_error", ("raise", "skip"))
+    choice("data.feature_scale", FEATURE_SCALES)
     # cluster
     choice("cluster.method", ("divergence", "soft", "dtw"))
     positive("cluster.gamma")
@@ -397,6 +417,7 @@ def validate(cfg: Any) -> Any:
     positive("cluster.barycenter_gamma")
     integer("cluster.barycenter_max_iter", 1)
     # model
+    choice("model.selection", SELECTIONS)
     for key in ("model.forward_candidates", "model.inverse_candidates", "model.single_candidates"):
         candidates(key)
     integer("model.max_iter", 1)

@@ -93,17 +93,32 @@ def dendrogram_figure(linkage, names: Sequence[str], *, threshold: float | None 
     return fig
 
 
+_CRITERION_LABELS = {
+    "bic": "BIC",
+    "aic": "AIC",
+    "bic_effective": "BIC, effective sample size",
+    "heldout": "held-out -2 log-likelihood",
+}
+
+
 def bic_figure(curves: Sequence[Mapping[str, Mapping[int, float]]],
-               names: Sequence[str] | None = None) -> Figure:
-    """BIC against the number of Gaussians per module (paper Fig. 9).
+               names: Sequence[str] | None = None, *, criterion: str = "bic") -> Figure:
+    """The selection criterion against the number of Gaussians per module (paper Fig. 9).
+
+    Each curve marks its minimum (the chosen K) with a filled marker and a dotted line, and
+    the legend gives that K and the criterion's value there.
 
     Parameters
     ----------
-    curves : sequence of {"forward": {K: bic}, "inverse": {K: bic}}
+    curves : sequence of {"forward": {K: score}, "inverse": {K: score}}
+        The criterion per candidate (lower is better), as ``select_n_components`` returns.
     names : sequence of str, optional
+    criterion : str
+        The criterion's name (``model.selection``), shown in the title and the axis label.
     """
+    label = _CRITERION_LABELS.get(criterion, criterion)
     n = len(curves)
-    fig = Figure(figsize=(4.2 * n, 3.4))
+    fig = Figure(figsize=(4.2 * n, 3.6))
     axes = np.atleast_1d(fig.subplots(1, n))
     for j, (ax, curve) in enumerate(zip(axes, curves)):
         for kind, marker in (("forward", "o"), ("inverse", "s")):
@@ -111,13 +126,19 @@ def bic_figure(curves: Sequence[Mapping[str, Mapping[int, float]]],
                 continue
             ks = sorted(int(k) for k in curve[kind])
             values = [curve[kind][k] if k in curve[kind] else curve[kind][str(k)] for k in ks]
-            best = ks[int(np.argmin(values))]
-            ax.plot(ks, values, marker=marker, ms=3, label=f"{kind} (best K={best})")
-            ax.axvline(best, color=ax.lines[-1].get_color(), ls=":", lw=1)
-        ax.set_xlabel("number of Gaussians")
-        ax.set_ylabel("BIC")
-        ax.set_title(names[j] if names else f"cluster {j + 1}")
+            at = int(np.argmin(values))
+            best = ks[at]
+            line, = ax.plot(ks, values, marker=marker, ms=3,
+                            label=f"{kind}: K={best} (min {values[at]:.4g})")
+            ax.plot([best], [values[at]], marker=marker, ms=8, color=line.get_color(),
+                    markeredgecolor="black")
+            ax.axvline(best, color=line.get_color(), ls=":", lw=1)
+        ax.set_xlabel("number of Gaussians K")
+        ax.set_ylabel(label)
+        ax.set_title(names[j] if names else f"cluster {j + 1}", fontsize=9)
         ax.legend(fontsize=7)
+    fig.suptitle(f"Number of Gaussians chosen by model.selection={criterion} ({label}; "
+                 "lower is better)", fontsize=10)
     fig.tight_layout()
     return fig
 

@@ -1076,7 +1076,7 @@ def _standardization(z_raw: Tensor) -> tuple[Tensor, Tensor]:
 
 def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bool,
                 reg_covar: float, max_iter: int, tol: float, n_init: int, seed: int,
-                progress: bool):
+                progress: bool, selection: str = "bic", groups=None, folds=None):
     probe = cls(GaussianMixture(1, data.shape[1], dtype=data.dtype), differences=differences)
     z_raw = probe.latent(data) if differences else data
     loc, scale = _standardization(z_raw)
@@ -1084,18 +1084,19 @@ def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bo
     candidates = sorted({int(k) for k in candidates if int(k) <= z.shape[0]})
     if not candidates:
         raise ValueError(f"no candidate number of Gaussians fits {z.shape[0]} samples")
-    best, scores = select_n_components(z, candidates, criterion="bic", reg_covar=reg_covar,
-                                       max_iter=max_iter, tol=tol, n_init=n_init, seed=seed,
-                                       progress=progress)
+    best, scores = select_n_components(z, candidates, criterion=selection, groups=groups,
+                                       folds=folds, reg_covar=reg_covar, max_iter=max_iter,
+                                       tol=tol, n_init=n_init, seed=seed, progress=progress)
     model = cls(best, differences=differences, loc=loc, scale=scale)
     return model, {int(k): float(v) for k, v in scores.items()}
 
 
 def fit_forward_model(data: Tensor, candidates: Sequence[int], *, differences: bool = True,
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
-                      n_init: int = 1, seed: int = 0, progress: bool = False
+                      n_init: int = 1, seed: int = 0, progress: bool = False,
+                      selection: str = "bic", groups=None, folds=None
                       ) -> tuple[ForwardModel, dict[int, float]]:
-    """EM with BIC selection of the number of Gaussians (paper sec. 4.3.2, Fig. 9).
+    """EM with selection of the number of Gaussians (paper sec. 4.3.2, Fig. 9: BIC).
 
     Parameters
     ----------
@@ -1103,36 +1104,49 @@ def fit_forward_model(data: Tensor, candidates: Sequence[int], *, differences: b
         Rows ``[s_t, s_{t-1}, tau_{t-1}, F_{t-1}]`` (``DemoSet.forward_data``).
     candidates : sequence of int
         Numbers of Gaussians to try.
+    selection : {"bic", "bic_effective", "heldout", "aic"}
+        The criterion of :func:`torchmosaic.gmm.select_n_components`.
+    groups : Tensor, shape (M,), optional
+        The segment of each row (``bic_effective``'s autocorrelation times; ``heldout``'s
+        folds when ``folds`` is not given).
+    folds : Tensor, shape (M,), optional
+        The held-out fold of each row for ``heldout`` (e.g. the repetition of its segment).
 
     Returns
     -------
     model : ForwardModel
-    bic : dict int -> float
-        The BIC curve (in the standardized latent coordinates; a constant shift from raw).
+    scores : dict int -> float
+        The selection criterion per candidate (in the standardized latent coordinates; for
+        the BIC variants a constant shift from raw units).
     """
     return _fit_latent(ForwardModel, torch.as_tensor(data, dtype=torch.float64), candidates,
                        differences=differences, reg_covar=reg_covar, max_iter=max_iter,
-                       tol=tol, n_init=n_init, seed=seed, progress=progress)
+                       tol=tol, n_init=n_init, seed=seed, progress=progress,
+                       selection=selection, groups=groups, folds=folds)
 
 
 def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: bool = True,
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
-                      n_init: int = 1, seed: int = 0, progress: bool = False
+                      n_init: int = 1, seed: int = 0, progress: bool = False,
+                      selection: str = "bic", groups=None, folds=None
                       ) -> tuple[InverseModel, dict[int, float]]:
     """As :func:`fit_forward_model` for rows ``[s_t, s_{t+1}, tau_{t-1}, F_{t-1}, tau_t, F_t]``
     (``DemoSet.inverse_data``), data : Tensor, shape (M, 6)."""
     return _fit_latent(InverseModel, torch.as_tensor(data, dtype=torch.float64), candidates,
                        differences=differences, reg_covar=reg_covar, max_iter=max_iter,
-                       tol=tol, n_init=n_init, seed=seed, progress=progress)
+                       tol=tol, n_init=n_init, seed=seed, progress=progress,
+                       selection=selection, groups=groups, folds=folds)
 
 
 def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        forward_candidates: Sequence[int], inverse_candidates: Sequence[int],
                        reference: Tensor | None = None, name: str = "",
                        inverse_reg_covar: float | None = None,
-                       forward_reg_covar: float | None = None, **fit_kwargs
+                       forward_reg_covar: float | None = None,
+                       forward_groups=None, inverse_groups=None, forward_folds=None,
+                       inverse_folds=None, **fit_kwargs
                        ) -> tuple[InternalModel, dict[str, dict[int, float]]]:
-    """Fit one module's forward and inverse models by EM + BIC.
+    """Fit one module's forward and inverse models by EM and a selection criterion.
 
     Parameters
     ----------
@@ -1143,18 +1157,25 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
         ``reg_covar`` of the inverse model only (default: the shared ``reg_covar``).
     forward_reg_covar : float, optional
         ``reg_covar`` of the forward model only (default: the shared ``reg_covar``).
+    forward_groups, forward_folds : Tensor, shape (M,), optional
+    inverse_groups, inverse_folds : Tensor, shape (M',), optional
+        Segment and held-out fold of each row (see :func:`fit_forward_model`).
+    **fit_kwargs
+        ``selection``, ``reg_covar``, ``max_iter``, ... of :func:`fit_forward_model`.
 
     Returns
     -------
     module : InternalModel
-    bic : dict with ``"forward"`` and ``"inverse"`` BIC curves.
+    scores : dict with the ``"forward"`` and ``"inverse"`` criterion curves.
     """
     def with_reg(reg: float | None) -> dict:
         return fit_kwargs if reg is None else {**fit_kwargs, "reg_covar": float(reg)}
 
     forward_model, bic_f = fit_forward_model(forward_data, forward_candidates,
+                                             groups=forward_groups, folds=forward_folds,
                                              **with_reg(forward_reg_covar))
     inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates,
+                                             groups=inverse_groups, folds=inverse_folds,
                                              **with_reg(inverse_reg_covar))
     return InternalModel(forward_model, inverse_model, reference, name), \
         {"forward": bic_f, "inverse": bic_i}

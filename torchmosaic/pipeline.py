@@ -6,7 +6,8 @@ Stages (paper sec. 4.2-4.3):
    recorded folder, then preprocess into a :class:`~torchmosaic.data.DemoSet`;
 2. :func:`discover_modules`: pairwise soft-DTW matrix, the threshold rule, Algorithm 1;
 3. :func:`fit_modules` / :func:`fit_single`: one forward and one inverse GMM per module by
-   EM, the number of Gaussians by BIC, plus each cluster's soft-DTW barycenter;
+   EM, the number of Gaussians by ``model.selection``, plus each cluster's soft-DTW
+   barycenter;
 4. :func:`evaluate_heldout`: teacher-forced action RMSE on the held-out repetitions for the
    MOSAIC mixer, the single GMM and hard switching.
 
@@ -135,6 +136,11 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
     if data.cutoff_hz is not None:
         kwargs["cutoff_hz"] = data.cutoff_hz
     demos = preprocess(recordings, **kwargs)
+    if data.feature_scale == "zscore":
+        # soft-DTW compares values across series, so a common shift changes no distance:
+        # dividing by each channel's standard deviation is the whole z-score here
+        stacked = torch.cat([s.stacked() for s in demos.segments]).to(torch.float64)
+        demos.feature_scale = stacked.std(0).clamp_min(1e-12)
     return demos, str(source)
 
 
@@ -199,7 +205,8 @@ def _reference(demos, indices: Sequence[int], cluster: ClusterConfig,
 
 
 def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
-    return {"differences": model.differences, "reg_covar": model.reg_covar,
+    return {"selection": model.selection,
+            "differences": model.differences, "reg_covar": model.reg_covar,
             "max_iter": model.max_iter, "tol": model.tol, "n_init": model.n_init,
             "seed": seed, "progress": progress}
 
@@ -240,9 +247,24 @@ def size_aware_reg_covar(model: ModelConfig, per_demo: float, n_segments: int) -
     return max(float(model.reg_covar), float(per_demo) / max(n_segments, 1))
 
 
+def row_segments(demos, indices: Sequence[int], lag: int) -> tuple[Tensor, Tensor]:
+    """Segment and repetition of each row of ``forward_data`` (``lag=1``) or
+    ``inverse_data`` (``lag=2``) of the segments ``indices``, each shape (M,)."""
+    counts = [len(demos[i].angle) - lag for i in indices]
+    segment = torch.repeat_interleave(torch.as_tensor(list(indices)), torch.as_tensor(counts))
+    repetition = torch.repeat_interleave(
+        torch.as_tensor([int(demos[i].repetition) for i in indices]), torch.as_tensor(counts))
+    return segment, repetition
+
+
 def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=None):
     regs = {kind: size_aware_reg_covar(model, getattr(model, f"{kind}_reg_per_demo"),
                                        len(members)) for kind in ("forward", "inverse")}
+    # heldout selection leaves one training repetition out in turn; with a single training
+    # repetition it falls back to leaving one segment out
+    forward_groups, forward_reps = row_segments(demos, members, 1)
+    inverse_groups, inverse_reps = row_segments(demos, members, 2)
+    one_repetition = len(torch.unique(forward_reps)) < 2
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
         forward_candidates=model.forward_candidates,
@@ -250,9 +272,13 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         else model.single_candidates,
         reference=_reference(demos, members, cluster, distances), name=name,
         inverse_reg_covar=regs["inverse"], forward_reg_covar=regs["forward"],
+        forward_groups=forward_groups, inverse_groups=inverse_groups,
+        forward_folds=None if one_repetition else forward_reps,
+        inverse_folds=None if one_repetition else inverse_reps,
         **_fit_kwargs(model, seed, progress))
     info = {
         "bic": bic,
+        "selection": model.selection,
         "em": {"forward": list(module.forward_model.gmm.lower_bounds_),
                "inverse": list(module.inverse_model.gmm.lower_bounds_)},
         "n_components": {"forward": module.forward_model.n_components,

@@ -92,6 +92,16 @@ def metrics_from_result(result: LearningResult) -> dict:
         "heldout_rmse_by_cluster": result.heldout["rmse_by_cluster"],
         "heldout_rmse_oracle": result.heldout["rmse_oracle"],
         "single_n_components": result.single_fit["n_components"],
+        # the criterion that chose each model's number of Gaussians, and the choice
+        "model_selection": {
+            "criterion": result.single_fit.get("selection", "bic"),
+            "modules": [{kind: {"criterion": f.get("selection", "bic"),
+                                "n_components": f["n_components"][kind]}
+                         for kind in ("forward", "inverse")} for f in result.module_fits],
+            "single": {kind: {"criterion": result.single_fit.get("selection", "bic"),
+                              "n_components": result.single_fit["n_components"][kind]}
+                       for kind in ("forward", "inverse")},
+        },
         "threshold": result.threshold,
         "clustering_passes": result.clustering.n_passes,
         "bic": [{kind: {str(k): v for k, v in curve.items()} for kind, curve in f["bic"].items()}
@@ -128,7 +138,8 @@ def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
         "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), names,
                                                         threshold=result.threshold),
         "bic": lambda: figures.bic_figure([f["bic"] for f in result.module_fits],
-                                          module_names),
+                                          module_names,
+                                          criterion=result.single_fit.get("selection", "bic")),
         "profiles": lambda: figures.profiles_figure(demos.segments, labels),
         "responsibilities": lambda: figures.responsibility_figure(
             [traces[b] for b in order], [trace_names[b] for b in order], module_names),

@@ -8,5 +8,6 @@ rate: 100.0
 cutoff_hz: null         # null: the preprocessing's default
 n_cycles: 4
 heldout_repetitions: [3]   # train on repetitions 1-2, evaluate on 3
+feature_scale: physical    # clustering features: physical (angle / 2 pi, torque / 1 N m, grip / 500 N) | zscore
 cache_dir: outputs/.cache  # synthesized sets, keyed by the hash of this group
 on_error: raise

@@ -1,7 +1,12 @@
-# Forward/inverse GMMs per module (paper sec. 3.2.3, 4.3.2); BIC picks the number of Gaussians
-forward_candidates: [2, 4, 6, 8, 12, 16, 20, 25]
-inverse_candidates: [2, 4, 6, 8, 12, 16, 20, 25]
-single_candidates: [2, 4, 6, 8, 12, 16, 20, 25]
+# Forward/inverse GMMs per module (paper sec. 3.2.3, 4.3.2)
+# selection: how the number of Gaussians is chosen among the candidates:
+#   bic (the paper's Fig. 9; every 100 Hz sample counted as independent) | bic_effective
+#   (BIC with the effective sample size from the autocorrelation times) | heldout
+#   (likelihood of held-out segments, one training repetition left out in turn)
+selection: bic
+forward_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
+inverse_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
+single_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 max_iter: 100
 tol: 1.0e-4
 n_init: 1
