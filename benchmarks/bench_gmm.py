@@ -1,10 +1,12 @@
 """Benchmark torchmosaic.gmm against scikit-learn (EM, BIC sweep) and gmr (regression).
 
 Workload (issue 2): N=12,000 points in D=4 drawn from a 40-component mixture; K=40; float64;
-CPU. Every timing is the best of ``--repeats`` runs, the peer measured in the same process
+CPU. The selection sweeps try K = 1..60 (issue 11): plain BIC, and the held-out criterion
+with 3 folds (each K fitted on two thirds of the rows and scored on the rest, against the
+same loop of scikit-learn fits). Every timing is the best of ``--repeats`` runs, the peer measured in the same process
 on the same data.
 
-    python benchmarks/bench_gmm.py            # full workload (the sklearn BIC sweep takes ~25 s)
+    python benchmarks/bench_gmm.py            # full workload (the sklearn sweeps take ~2 min)
     python benchmarks/bench_gmm.py --quick    # small smoke run
 """
 
@@ -87,8 +89,8 @@ def main() -> None:
                         help="threads for torch and for numpy's BLAS alike (default 1: the "
                              "machine's cores are shared, and oversubscribed threads make "
                              "timings erratic)")
-    parser.add_argument("--only", default="em,sweep,query,batch",
-                        help="comma-separated subset of em,sweep,query,batch")
+    parser.add_argument("--only", default="em,sweep,heldout,query,batch",
+                        help="comma-separated subset of em,sweep,heldout,query,batch")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", category=ConvergenceWarning)
     torch.set_grad_enabled(False)
@@ -99,7 +101,7 @@ def main() -> None:
     if args.quick:
         n, d, k_true, k, n_iter, sweep, n_batch = 2000, 4, 10, 10, 20, range(1, 13), 1000
     else:
-        n, d, k_true, k, n_iter, sweep, n_batch = 12000, 4, 40, 40, 100, range(1, 51), 10000
+        n, d, k_true, k, n_iter, sweep, n_batch = 12000, 4, 40, 40, 100, range(1, 61), 10000
     x = make_data(n, d, k_true)
     xt = torch.from_numpy(x)
     w0, m0, c0 = initial_parameters(x, k)
@@ -149,6 +151,35 @@ def main() -> None:
                      f"(BIC {sk_scores[sk_best_k]:.1f}): "
                      + ("no worse" if ours_best <= sk_scores[sk_best_k]
                         + 1e-6 * abs(sk_scores[sk_best_k]) else "WORSE")))
+
+    # 2b. held-out selection, 3 folds of contiguous thirds
+    folds = np.arange(n) * 3 // n
+
+    def ours_heldout():
+        return select_n_components(xt, sweep, criterion="heldout", folds=folds, tol=1e-3,
+                                   max_iter=100)
+
+    def sk_heldout():
+        scores = dict.fromkeys(sweep, 0.0)
+        for v in range(3):
+            train, test = x[folds != v], x[folds == v]
+            for kk in sweep:
+                m = SkGaussianMixture(kk, covariance_type="full", tol=1e-3, max_iter=100,
+                                      random_state=0).fit(train)
+                scores[kk] += -2.0 * m.score_samples(test).sum()
+        best_k = min(scores, key=scores.get)
+        SkGaussianMixture(best_k, covariance_type="full", tol=1e-3, max_iter=100,
+                          random_state=0).fit(x)
+        return scores
+
+    if "heldout" in only:
+        t_ours_h, (best_h, scores_h), t_sk_h, sk_h = paired(ours_heldout, sk_heldout,
+                                                            args.sweep_repeats)
+        sk_k = min(sk_h, key=sk_h.get)
+        rows.append((f"held-out sweep K={sweep.start}..{sweep.stop - 1}, 3 folds", t_ours_h,
+                     t_sk_h, "scikit-learn",
+                     f"best K {best_h.n_components} (score {scores_h[best_h.n_components]:.1f})"
+                     f" vs K {sk_k} ({sk_h[sk_k]:.1f})"))
 
     # 3./4. regression 3 -> 1 with the fitted K-component model
     peer = GMM(n_components=k, priors=g.weights.numpy(), means=g.means.numpy(),

@@ -20,6 +20,8 @@ from torchmosaic.gmm import (
     GaussianMixtureRegression,
     _EMState,
     _run_em,
+    autocorrelation_time,
+    effective_sample_size,
     mixture_log_prob,
     select_n_components,
 )
@@ -503,6 +505,89 @@ def test_select_n_components_finds_the_true_number():
     assert aic[4] < aic[3]
     assert aic[4] == pytest.approx(best_aic.aic(t64(x)) if best_aic.n_components == 4
                                    else aic[4], rel=1e-10)
+
+
+def _autocorrelated_segments(seed: int, *, phi: float = 0.99, n_segments: int = 36,
+                             length: int = 400):
+    """Segments of a stationary AR(1) process inside one component each of a known 3-component
+    mixture: the rows' marginal is exactly the mixture, but ``length`` rows of one segment
+    carry only about ``length (1 - phi) / (1 + phi)`` independent samples."""
+    rng = np.random.default_rng(seed)
+    means = np.array([[0.0, 0.0], [6.0, 1.0], [2.0, 6.0]])
+    covs = np.array([[[1.0, 0.5], [0.5, 1.0]], [[1.0, -0.3], [-0.3, 0.6]],
+                     [[0.5, 0.0], [0.0, 1.5]]])
+    chol = np.linalg.cholesky(covs)
+    rows, segment, fold = [], [], []
+    for s in range(n_segments):
+        c = s % 3
+        x = np.empty((length, 2))
+        x[0] = means[c] + chol[c] @ rng.normal(size=2)
+        innovations = rng.normal(size=(length, 2)) @ chol[c].T * math.sqrt(1 - phi ** 2)
+        for t in range(1, length):
+            x[t] = means[c] + phi * (x[t - 1] - means[c]) + innovations[t]
+        rows.append(x)
+        segment += [s] * length
+        fold += [(s // 3) % 3] * length  # 3 "repetitions", each holding every component
+    return t64(np.concatenate(rows)), np.array(segment), np.array(fold)
+
+
+def test_autocorrelation_time_matches_ar1_theory():
+    # AR(1): tau = (1 + phi) / (1 - phi). On 100,000 samples the estimate's standard error
+    # is about sqrt(2 (2M + 1) / N) ~ 6 % of tau at phi = 0.9 (M ~ 5 tau), so 20 % is ~3 sigma
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(3)
+    for phi in (0.0, 0.5, 0.9):
+        x = lfilter([1.0], [1.0, -phi], rng.normal(size=(100000, 2)), axis=0)
+        tau = autocorrelation_time(t64(x)).numpy()
+        np.testing.assert_allclose(tau, (1 + phi) / (1 - phi), rtol=0.2)
+    assert float(autocorrelation_time(t64(np.ones(50)))) == 1.0
+    # effective sample size: sum of T / tau over the segments, T / tau for one series
+    x, segment, _ = _autocorrelated_segments(0, n_segments=6, length=300)
+    n_eff = effective_sample_size(x, segment)
+    by_hand = sum(300 / float(autocorrelation_time(x[segment == s]).max()) for s in range(6))
+    assert n_eff == pytest.approx(by_hand)
+    assert 6 <= n_eff < 0.2 * len(x)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_selection_on_autocorrelated_trajectories(seed):
+    x, segment, fold = _autocorrelated_segments(seed)
+    chosen = {}
+    for criterion in ("bic", "bic_effective", "heldout"):
+        best, scores = select_n_components(x, range(1, 11), criterion=criterion,
+                                           groups=segment, folds=fold, seed=0)
+        assert best.n_components == min(scores, key=scores.get)
+        chosen[criterion] = best.n_components
+    # plain BIC counts 14,400 rows as independent and overshoots the true 3 ...
+    assert chosen["bic"] > 3
+    # ... the effective sample size and the held-out segments recover it
+    assert chosen["bic_effective"] == 3
+    assert chosen["heldout"] == 3
+    # heldout's score is -2 x the held-out log-likelihood: check it for K=1, whose fit on a
+    # fold's training rows is their mean and (biased) covariance, by scipy
+    from scipy.stats import multivariate_normal
+
+    _, scores = select_n_components(x, [1, 2], criterion="heldout", folds=fold, reg_covar=1e-6)
+    xn, expected = x.numpy(), 0.0
+    for v in np.unique(fold):
+        train, test = xn[fold != v], xn[fold == v]
+        cov = np.cov(train.T, bias=True) + 1e-6 * np.eye(2)
+        expected += -2 * multivariate_normal(train.mean(0), cov).logpdf(test).sum()
+    assert scores[1] == pytest.approx(expected, rel=1e-9)
+    # the returned model is refitted on all rows: for K=1, the overall mean
+    best1, _ = select_n_components(x, [1], criterion="heldout", folds=fold)
+    np.testing.assert_allclose(best1.means.detach().numpy()[0], xn.mean(0), atol=1e-9)
+
+
+def test_selection_input_errors():
+    x, segment, fold = _autocorrelated_segments(0, n_segments=3, length=50)
+    with pytest.raises(ValueError, match=r"needs folds"):
+        select_n_components(x, [1, 2], criterion="heldout")
+    with pytest.raises(ValueError, match=r"at least 2 folds"):
+        select_n_components(x, [1, 2], criterion="heldout", folds=np.zeros(len(x)))
+    with pytest.raises(ValueError, match=r"groups has 3 entries"):
+        select_n_components(x, [1, 2], criterion="bic_effective", groups=[0, 1, 2])
 
 
 # ------------------------------------------------------------------------------------------

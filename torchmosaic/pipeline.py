@@ -48,6 +48,7 @@ from torchmosaic.mosaic import (
 __all__ = [
     "data_hash",
     "load_demonstrations",
+    "zscore_feature_scale",
     "discover_modules",
     "fit_modules",
     "fit_single",
@@ -137,11 +138,16 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
         kwargs["cutoff_hz"] = data.cutoff_hz
     demos = preprocess(recordings, **kwargs)
     if data.feature_scale == "zscore":
-        # soft-DTW compares values across series, so a common shift changes no distance:
-        # dividing by each channel's standard deviation is the whole z-score here
-        stacked = torch.cat([s.stacked() for s in demos.segments]).to(torch.float64)
-        demos.feature_scale = stacked.std(0).clamp_min(1e-12)
+        demos.feature_scale = zscore_feature_scale(demos)
     return demos, str(source)
+
+
+def zscore_feature_scale(demos) -> Tensor:
+    """Each channel's standard deviation over all segments, shape (3,): ``data.feature_scale=
+    zscore``. Soft-DTW compares values across series, so a common shift changes no distance,
+    and dividing by the standard deviations is the whole z-score here."""
+    stacked = torch.cat([s.stacked() for s in demos.segments]).to(torch.float64)  # (sum T, 3)
+    return stacked.std(0).clamp_min(1e-12)
 
 
 def split_repetitions(demos, heldout: Sequence[int]) -> tuple[list[int], list[int]]:

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from torchmosaic.bottle import CAPS, Cap, CapFriction, load_bottle
+from torchmosaic.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
 from torchmosaic.progress import progress
 
 from .recording import (
@@ -342,11 +342,18 @@ def _small_rotations(vectors: np.ndarray) -> np.ndarray:
 
 
 def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
-                   person: Demonstrator | None = None) -> Recording:
-    """Simulate one demonstration of ``setup`` (e.g. ``"b2c3"``) and its sensor streams."""
+                   person: Demonstrator | None = None, bottle: Bottle | None = None
+                   ) -> Recording:
+    """Simulate one demonstration of ``setup`` (e.g. ``"b2c3"``) and its sensor streams.
+
+    ``bottle`` replaces the setup's bottle from ``conf/bottle/`` (e.g. with other friction
+    values, for a sensitivity study); its name must match the setup's."""
     person = person or Demonstrator()
     bottle_name, cap_name = setup[:2], setup[2:]
-    bottle = load_bottle(bottle_name)
+    if bottle is None:
+        bottle = load_bottle(bottle_name)
+    elif bottle.name != bottle_name:
+        raise ValueError(f"setup {setup!r} needs bottle {bottle_name!r}, got {bottle.name!r}")
     if cap_name not in CAPS:
         raise ValueError(f"setup {setup!r}: unknown cap {cap_name!r}; caps are {sorted(CAPS)}")
     cap = CAPS[cap_name]
@@ -537,7 +544,8 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
 
 
 def synthesize(setups=DEFAULT_SETUPS, *, repetitions: int = 3, seed: int = 0,
-               progress: bool = False, person: Demonstrator | None = None) -> list[Recording]:
+               progress: bool = False, person: Demonstrator | None = None,
+               bottles: dict[str, Bottle] | None = None) -> list[Recording]:
     """Simulate ``repetitions`` demonstrations of each setup.
 
     Parameters
@@ -552,6 +560,10 @@ def synthesize(setups=DEFAULT_SETUPS, *, repetitions: int = 3, seed: int = 0,
         Show a progress bar.
     person : Demonstrator, optional
         The simulated person (defaults to :class:`Demonstrator`).
+    bottles : dict name -> Bottle, optional
+        Bottles that replace those of ``conf/bottle/`` (``{"b4": load_bottle("b4",
+        kinetic_torque=0.8)}``); the random draws stay the same, so a change to one
+        bottle leaves the other setups' recordings identical.
 
     Returns
     -------
@@ -566,7 +578,8 @@ def synthesize(setups=DEFAULT_SETUPS, *, repetitions: int = 3, seed: int = 0,
     streams = np.random.SeedSequence(seed).spawn(len(jobs))
     out = []
     for (setup, rep), stream in _progress(zip(jobs, streams), progress, len(jobs)):
-        out.append(synthesize_one(setup, rep, np.random.default_rng(stream), person))
+        bottle = None if bottles is None else bottles.get(setup[:2])
+        out.append(synthesize_one(setup, rep, np.random.default_rng(stream), person, bottle))
     return out
 
 
