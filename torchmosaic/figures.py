@@ -19,6 +19,7 @@ from matplotlib.figure import Figure  # noqa: E402
 __all__ = [
     "dtw_heatmap_figure",
     "dendrogram_figure",
+    "demonstration_figure",
     "bic_figure",
     "profiles_figure",
     "responsibility_figure",
@@ -75,21 +76,85 @@ def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: fl
     return fig
 
 
-def dendrogram_figure(linkage, names: Sequence[str], *, threshold: float | None = None) -> Figure:
-    """The merge tree of the clustering (scipy linkage format, shape (N-1, 4))."""
+def dendrogram_figure(linkage, names: Sequence[str], *, threshold: float | None = None,
+                      log_scale: bool = True) -> Figure:
+    """The merge tree of the clustering (scipy linkage format, shape (N-1, 4)).
+
+    The merge heights span orders of magnitude (same-setup merges near 1e-3, the last
+    merge across strategies near 1), so the height axis is logarithmic by default, and the
+    clustering threshold is drawn across it.
+
+    Parameters
+    ----------
+    linkage : array, shape (N-1, 4)
+    names : sequence of str, length N
+    threshold : float, optional
+        Drawn as a dashed line; merges below it are coloured by cluster.
+    log_scale : bool
+        Logarithmic height axis (default) or linear.
+    """
     from scipy.cluster.hierarchy import dendrogram
 
     z = _np(linkage).astype(float)
-    fig = Figure(figsize=(12, 5))
+    fig = Figure(figsize=(12, 5.5))
     ax = fig.subplots()
     if len(z):
         # Algorithm 1 merges need not be monotonic; dendrogram draws them as given
-        dendrogram(z, labels=list(names), ax=ax, leaf_font_size=5, color_threshold=threshold)
+        dendrogram(z, labels=list(names), ax=ax, leaf_font_size=5, color_threshold=threshold,
+                   above_threshold_color="0.45")
+        if log_scale:
+            heights = z[:, 2][z[:, 2] > 0]
+            if heights.size:
+                low = float(heights.min()) / 2.0
+                high = max(float(heights.max()), threshold or 0.0) * 2.0
+                ax.set_yscale("log", nonpositive="clip")
+                ax.set_ylim(low, high)
+                ax.grid(True, axis="y", which="both", lw=0.3, alpha=0.5)
     if threshold is not None:
-        ax.axhline(threshold, color="red", ls="--", lw=1, label=f"threshold {threshold:.3g}")
-        ax.legend(loc="upper right")
-    ax.set_ylabel("average distance")
-    ax.set_title("Dendrogram (Algorithm 1 merges, then average linkage above the threshold)")
+        ax.axhline(threshold, color="red", ls="--", lw=1.2, label=f"threshold {threshold:.3g}")
+        ax.legend(loc="upper left")
+    ax.set_ylabel("merge height: average distance" + (" (log scale)" if log_scale else ""))
+    ax.set_title("Dendrogram: Algorithm 1 merges below the threshold, average linkage above it")
+    return fig
+
+
+def demonstration_figure(aligned, *, n_cycles: int = 4) -> Figure:
+    """One aligned demonstration: torque, grip and angle over time (the paper's Fig. 7).
+
+    The first turning cycle (phase I) is shaded blue and the later ones (phase II) green,
+    as in the paper.
+
+    Parameters
+    ----------
+    aligned : AlignedRecording
+        With ``t``, ``torque``, ``grip``, ``angle`` (each shape (T,)) and ``cycles`` (index
+        ranges ``[start, stop)`` of the turning cycles).
+    n_cycles : int
+        Cycles shaded (the ones the segments keep).
+    """
+    t = _np(aligned.t)
+    rows = (("torque", "torque (N·m)"), ("grip", "grip force (N)"), ("angle", "cap angle (rad)"))
+    cycles = list(aligned.cycles)[:n_cycles]
+    fig = Figure(figsize=(10, 6.5))
+    axes = fig.subplots(3, 1, sharex=True)
+    for ax, (attr, label) in zip(axes, rows):
+        ax.plot(t, _np(getattr(aligned, attr)), color="black", lw=0.9)
+        for c, (start, stop) in enumerate(cycles):
+            phase_one = c == 0
+            ax.axvspan(t[start], t[min(stop, len(t)) - 1],
+                       color="tab:blue" if phase_one else "tab:green", alpha=0.18, lw=0,
+                       label=("phase I (cycle 1)" if phase_one else "phase II (cycles 2-"
+                              f"{len(cycles)})") if c <= 1 else None)
+        ax.set_ylabel(label)
+    for c, (start, stop) in enumerate(cycles):
+        axes[0].text(0.5 * (t[start] + t[min(stop, len(t)) - 1]), 1.0, f"{c + 1}",
+                     transform=axes[0].get_xaxis_transform(), ha="center", va="bottom",
+                     fontsize=8)
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time since the last synchronisation tap (s)")
+    fig.suptitle(f"Aligned demonstration {aligned.setup} repetition {aligned.repetition}: "
+                 "turning cycles shaded by phase")
+    fig.tight_layout()
     return fig
 
 
@@ -144,7 +209,7 @@ def bic_figure(curves: Sequence[Mapping[str, Mapping[int, float]]],
 
 
 def profiles_figure(segments: Sequence, labels, *, rate: float = 100.0) -> Figure:
-    """Torque, grip and angle against time, one column per cluster (paper Figs. 4 and 7).
+    """Torque, grip and angle against time, one column per cluster (paper Fig. 4).
 
     Parameters
     ----------

@@ -116,6 +116,16 @@ def metrics_from_result(result: LearningResult) -> dict:
     return metrics
 
 
+def _figure7_recording(demos):
+    """The aligned recording of Fig. 7: b4c3 repetition 1 (both phases distinct), else the
+    first one; None when the demonstrations kept none."""
+    aligned = list(getattr(demos, "aligned", []) or [])
+    for rec in aligned:
+        if rec.setup == "b4c3" and int(rec.repetition) == 1:
+            return rec
+    return aligned[0] if aligned else None
+
+
 def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
     """PNG figures and table2.md; the same figures go to TensorBoard."""
     demos = result.demos
@@ -141,9 +151,13 @@ def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
                                           module_names,
                                           criterion=result.single_fit.get("selection", "bic")),
         "profiles": lambda: figures.profiles_figure(demos.segments, labels),
+        "demonstration": lambda: figures.demonstration_figure(
+            _figure7_recording(demos), n_cycles=max(s.cycle for s in demos.segments)),
         "responsibilities": lambda: figures.responsibility_figure(
             [traces[b] for b in order], [trace_names[b] for b in order], module_names),
     }
+    if _figure7_recording(demos) is None:
+        del makers["demonstration"]
     written = []
     for name, make in makers.items():
         fig = make()
