@@ -48,7 +48,8 @@ def distances(demos):
 
 
 def table2_labels(demos: DemoSet) -> torch.Tensor:
-    """The paper's Table 2, written from the labels only (setup and phase)."""
+    """The paper's Table 2, written from the labels only (setup and phase): the calibration
+    target of the bottle parameters (docs/calibration.md)."""
     out = []
     for s in demos:
         if s.setup == "b4c3" and s.phase == 1:
@@ -270,8 +271,11 @@ def test_command_line_writes_a_data_set(tmp_path, capsys):
 
 
 # -- the clustering chain (paper sec. 4.3.1, Table 2) ---------------------------------------
+# The bottle parameters were calibrated so that this chain reproduces Table 2 (see
+# docs/calibration.md; with the sourced values it finds 4-5 clusters). These tests check that
+# the calibrated demonstrator keeps reproducing it, not that Table 2 emerges from the physics.
 
-def test_clustering_finds_the_papers_three_strategies(demos, distances):
+def test_calibrated_bottles_reproduce_table2(demos, distances):
     clustering, threshold = cluster_chain(demos, distances)
     assert threshold > 0
     assert clustering.n_clusters == 3
@@ -300,7 +304,7 @@ def test_cap_size_matters_less_than_friction(demos, distances):
 
 
 @pytest.mark.slow
-def test_clustering_is_robust_across_seeds():
+def test_calibrated_table2_holds_across_seeds():
     hits = 0
     for seed in range(10):
         demos = preprocess(synthesize(seed=seed))

@@ -68,12 +68,29 @@ def test_end_to_end_default_data(default_run, cache_dir):
     assert set(metrics["heldout_rmse_oracle"]) == {"mosaic"}
     assert {"data", "cluster", "model", "evaluate", "save"} <= set(metrics["stage_seconds"])
     assert metrics["robot"] is None                      # robot.evaluate=false
-    for name in ("dtw_heatmap", "dendrogram", "bic", "profiles", "responsibilities"):
+    for name in ("dtw_heatmap", "dendrogram", "bic", "profiles", "demonstration",
+                 "responsibilities"):
         assert (run / f"{name}.png").stat().st_size > 1000
+    # the criterion and the chosen number of Gaussians of every model
+    selection = metrics["model_selection"]
+    config = load_checkpoint(run / "checkpoint.pt")["config"]
+    assert selection["criterion"] == config["model"]["selection"]
+    assert [{kind: m[kind]["n_components"] for kind in m} for m in selection["modules"]] \
+        == metrics["n_components"]
+    assert all(m[kind]["criterion"] == selection["criterion"]
+               for m in selection["modules"] + [selection["single"]] for kind in m)
+    for module, curves in zip(selection["modules"], metrics["bic"]):
+        for kind, curve in curves.items():  # the chosen K is the curve's minimum
+            assert int(min(curve, key=curve.get)) == module[kind]["n_components"]
     table = (run / "table2.md").read_text()
     assert "| b4 | I |" in table and "Cluster" in table
     events = list((run / "tensorboard").glob("events.out.tfevents.*"))
     assert events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    logged = EventAccumulator(str(run / "tensorboard"), size_guidance={"images": 0}).Reload()
+    assert {"figures/bic", "figures/dendrogram", "figures/demonstration"} \
+        <= set(logged.Tags()["images"])
     # the checkpoint round-trips into the three controllers
     checkpoint = load_checkpoint(run / "checkpoint.pt")
     assert checkpoint["config"]["bottle"]["name"] == "b4"

@@ -11,8 +11,10 @@ Magnitudes and their sources (see also ``shared/reference/bottle-cap-physics.md`
 - Breakaway (removal) torques of hand-tightened closures span about 0.5-1.4 N·m for 28 mm
   caps (Vision Packaging closure torque chart) and 1.1-2.0 N·m for beverage caps (PETplanet
   Insider 09/2016 p. 45); 2 N·m is openable by 97.6 % of people aged 50-94 (Voorbij &
-  Steenbekkers 2002, Appl. Ergon. 33:105). Our lubricated b1 breaks at 0.3 N·m and the
-  adhesive b4 at 3 N·m, the ends of the range the paper's bottles suggest.
+  Steenbekkers 2002, Appl. Ergon. 33:105). Our lubricated b1 breaks at 0.3 N·m, below
+  that range, and the adhesive b4 at 3 N·m: both were calibrated so that the clustering
+  reproduces the paper's Table 2 (docs/calibration.md lists every parameter as sourced
+  or calibrated, and benchmarks/table2_sensitivity.py measures what changes without it).
 - Kinetic friction is "a few times smaller than static" (paper, sec. 4.2.3); plastic on
   plastic mu_k/mu_s is about 0.58 (PP datasheet figures), and the seal breaks once, so the
   running torque is a further factor below the seal torque.
@@ -20,8 +22,10 @@ Magnitudes and their sources (see also ``shared/reference/bottle-cap-physics.md`
   tamper-evident bridges break after the thread, at "a lower bridge-break peak" (Mecmesin
   Orbis-TE application note), and b4's adhesive keeps dragging. ``seal_drag`` keeps that
   fraction of ``seal_torque - kinetic_torque`` over the first ``seal_release_angle`` of
-  travel (an estimate, ~110 deg, about 0.8 mm of rise on the 2.7 mm pitch). This is what
-  makes a first turning cycle (phase I) hard all along, not only at its first instant.
+  travel (~110 deg, about 0.8 mm of rise on the 2.7 mm pitch). No source gives either
+  number: both were calibrated to reproduce Table 2 (without the drag, no seed of five
+  does). This is what makes a first turning cycle (phase I) hard all along, not only at
+  its first instant.
 - Re-stiction at each restart after a regrasp: about 1.3 x kinetic, a reduced inverse of
   mu_k/mu_s = 0.58-0.69 for a short dwell (an estimate; no source measured it).
 - Thread travel: 4-6 turning strokes of 90-120 deg (paper, sec. 4.1), about 500 deg in all.
@@ -82,11 +86,12 @@ class Bottle:
         kinetic_torque``) that keeps resisting after the first break, while the seal is
         still engaged: the compressed liner and the tamper-evident bridges, which break
         after the thread does, at "a lower bridge-break peak" (Mecmesin Orbis-TE note), or
-        the adhesive of b4. 0 gives a seal that lets go at once. Estimate [E].
+        the adhesive of b4. 0 gives a seal that lets go at once. Unsourced: calibrated to
+        reproduce Table 2 (docs/calibration.md).
     seal_release_angle : float
         Thread travel (rad) over which that drag is released, as ``1 - (angle / release)**3``
         (the liner decompresses and the bridges snap as the cap rises; ~110 deg, i.e. about
-        0.8 mm of rise on a 2.7 mm pitch). Estimate [E].
+        0.8 mm of rise on a 2.7 mm pitch). Unsourced: calibrated to reproduce Table 2.
     """
 
     name: str

@@ -1,12 +1,16 @@
-# Lubricated bottle (paper sec. 4.1.1): the easiest. Low end of the 0.54-1.42 N·m removal
-# range for 28 mm closures (Vision Packaging chart), reduced further by the lubricant.
-# Kinetic torque 0.4 x seal: the lubricant lowers the running friction less than the
-# breakaway (erucamide slip agents set both; Dulal et al. 2018, J. Appl. Polym. Sci.).
+# Lubricated bottle (paper sec. 4.1.1): the easiest. See docs/calibration.md.
+# seal_torque: CALIBRATED to reproduce Table 2 (b1's phase I with the other bottles' phase
+#   II). 0.30 N·m lies below the sourced 0.54-1.42 N·m removal range of 28 mm closures
+#   (Vision Packaging chart; the reference note suggests 0.6); the lubricant is the reason
+#   given, not a measured value. At 0.54 N·m Table 2 appears on 3 of 5 seeds.
+# kinetic_torque: CALIBRATED, 0.4 x seal (an estimate: the lubricant lowers the running
+#   friction less than the breakaway; Dulal et al. 2018 is qualitative).
+# restiction_torque: estimate, ~1.3 x kinetic (no source measured re-stiction).
 name: b1
 seal_torque: 0.30
 kinetic_torque: 0.12
 restiction_torque: 0.16
-open_angle: 8.7          # ~500 deg of thread: 4-6 strokes of 90-120 deg (paper sec. 4.1)
+open_angle: 8.7          # sourced: ~500 deg of thread, 4-6 strokes of 90-120 deg (paper sec. 4.1)
 kinetic_slope: 0.0
-thread_pitch: 0.0027     # PCO 1881, 2.7 mm
+thread_pitch: 0.0027     # sourced: PCO 1881, 2.7 mm
 description: lubricated cap and bottle surfaces

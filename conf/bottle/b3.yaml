@@ -1,5 +1,9 @@
-# Tighter bottle: 1.35 N·m, below the 2 N·m that 97.6 % of people aged 50-94 can open
-# (Voorbij & Steenbekkers 2002); dry surfaces run a little harder than b2's.
+# Tighter bottle. See docs/calibration.md.
+# seal_torque: CALIBRATED, retuned toward b2's so that b3's phases cluster with b2's (Table
+#   2). The source gives only a bound: 2 N·m is openable by 97.6 % of people aged 50-94
+#   (Voorbij & Steenbekkers 2002); the reference note suggests 2.0 N·m.
+# kinetic_torque: CALIBRATED, ~0.27 x seal ("dry surfaces run a little harder than b2's").
+# restiction_torque: estimate, 1.3 x kinetic.
 name: b3
 seal_torque: 1.35
 kinetic_torque: 0.36

@@ -529,6 +529,8 @@ def preprocess(recordings, *, rate: float = 100.0, cutoff_hz: float = 10.0, n_cy
                 cap=meta["cap"], repetition=int(meta["repetition"]), cycle=cycle,
                 phase=1 if cycle == 1 else 2,
                 t=torch.from_numpy(aligned.t[a:b].copy()),
+                # departure: s restarts at 0 each cycle (the paper's s accumulates over the
+                # cycles), so every cycle's models see the same displacement range
                 angle=torch.from_numpy(angle - angle[0]),
                 torque=torch.from_numpy(aligned.torque[a:b].copy()),
                 grip=torch.from_numpy(aligned.grip[a:b].copy()),

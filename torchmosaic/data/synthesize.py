@@ -2,8 +2,11 @@
 
 The paper's recordings (sec. 4.1) are not public, so this module stands in for the person and
 the three sensor rigs. It is *not* a template per cluster: a simulated hand and wrist turn the
-cap of :class:`torchmosaic.bottle.CapFriction` under a human-like feedback policy, and the
-strategies the paper reports (Table 2) come out of the physics:
+cap of :class:`torchmosaic.bottle.CapFriction` under a human-like feedback policy, and no code
+branches on a bottle, setup or cluster. The Table 2 membership, however, is a calibration
+target: several bottle parameters (b1's seal, the kinetic torques, the seal drag) were tuned
+until the clustering reproduced it, and with the sourced values it does not appear
+(docs/calibration.md, benchmarks/table2_sensitivity.py). The policy:
 
 - **Load.** The person grips with a small preload, then ramps the wrist torque until the cap
   moves (they do not know the tightness in advance, paper sec. 4).
