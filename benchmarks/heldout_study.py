@@ -149,8 +149,8 @@ def main(argv=None) -> dict:
           + ", ".join(f"{k} {v}/{n}" for k, v in summary["teacher_below_single"].items())
           + "; rollout " + ", ".join(f"{k} {v}/{n}"
                                      for k, v in summary["rollout_below_single"].items()))
-    print("held-out log-likelihood per sample (repetition 3, own cluster's models), mean over "
-          "runs: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["heldout_loglik_mean"].items()))
+    print("held-out log-likelihood per sample (held-out repetitions, own cluster's models), mean "
+          "over runs: " + ", ".join(f"{k} {v:.4f}" for k, v in summary["heldout_loglik_mean"].items()))
     if args.json:
         from torchmosaic._io import atomic_write_json
 

@@ -267,10 +267,16 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
     regs = {kind: size_aware_reg_covar(model, getattr(model, f"{kind}_reg_per_demo"),
                                        len(members)) for kind in ("forward", "inverse")}
     # heldout selection leaves one training repetition out in turn; with a single training
-    # repetition it falls back to leaving one segment out
+    # repetition it leaves one segment out, and with a single segment it cannot hold
+    # anything out and falls back to bic_effective (recorded in the fit's "selection")
     forward_groups, forward_reps = row_segments(demos, members, 1)
     inverse_groups, inverse_reps = row_segments(demos, members, 2)
     one_repetition = len(torch.unique(forward_reps)) < 2
+    kwargs = _fit_kwargs(model, seed, progress)
+    if kwargs["selection"] == "heldout" and len(members) < 2:
+        log.warning("model: %s has a single training segment, so model.selection=heldout has "
+                    "nothing to hold out; using bic_effective for it", name)
+        kwargs["selection"] = "bic_effective"
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
         forward_candidates=model.forward_candidates,
@@ -281,10 +287,10 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         forward_groups=forward_groups, inverse_groups=inverse_groups,
         forward_folds=None if one_repetition else forward_reps,
         inverse_folds=None if one_repetition else inverse_reps,
-        **_fit_kwargs(model, seed, progress))
+        **kwargs)
     info = {
         "bic": bic,
-        "selection": model.selection,
+        "selection": kwargs["selection"],
         "em": {"forward": list(module.forward_model.gmm.lower_bounds_),
                "inverse": list(module.inverse_model.gmm.lower_bounds_)},
         "n_components": {"forward": module.forward_model.n_components,
@@ -427,6 +433,7 @@ class LearningResult:
     cycle_angle: float
     gradient: dict | None = None
     stage_seconds: dict = field(default_factory=dict)
+    selection: str = "bic"
 
 
 def learn(cfg: Config, *, progress: bool = True,
@@ -510,4 +517,5 @@ def learn(cfg: Config, *, progress: bool = True,
         clustering=clustering, train_indices=train_idx, heldout_indices=test_idx,
         mosaic=mosaic, single=single, hard_switch=hard, module_fits=fits,
         single_fit=single_fit, heldout=heldout, heldout_sequences=heldout_seq,
-        cycle_angle=cycle_angle(demos, train_idx), gradient=gradient, stage_seconds=seconds)
+        cycle_angle=cycle_angle(demos, train_idx), gradient=gradient, stage_seconds=seconds,
+        selection=cfg.model.selection)

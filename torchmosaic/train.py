@@ -94,7 +94,7 @@ def metrics_from_result(result: LearningResult) -> dict:
         "single_n_components": result.single_fit["n_components"],
         # the criterion that chose each model's number of Gaussians, and the choice
         "model_selection": {
-            "criterion": result.single_fit.get("selection", "bic"),
+            "criterion": result.selection,
             "modules": [{kind: {"criterion": f.get("selection", "bic"),
                                 "n_components": f["n_components"][kind]}
                          for kind in ("forward", "inverse")} for f in result.module_fits],
@@ -147,9 +147,12 @@ def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
                                                           threshold=result.threshold),
         "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), names,
                                                         threshold=result.threshold),
-        "bic": lambda: figures.bic_figure([f["bic"] for f in result.module_fits],
-                                          module_names,
-                                          criterion=result.single_fit.get("selection", "bic")),
+        "bic": lambda: figures.bic_figure(
+            [f["bic"] for f in result.module_fits],
+            [name if f.get("selection", result.selection) == result.selection
+             else f"{name} ({f['selection']}: one segment)"
+             for name, f in zip(module_names, result.module_fits)],
+            criterion=result.selection),
         "profiles": lambda: figures.profiles_figure(demos.segments, labels),
         "demonstration": lambda: figures.demonstration_figure(
             _figure7_recording(demos), n_cycles=max(s.cycle for s in demos.segments)),
