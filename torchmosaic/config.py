@@ -196,7 +196,7 @@ class ModelConfig:
         Segments per fine-tuning step.
     """
 
-    selection: str = "bic"
+    selection: str = "heldout"
     forward_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     inverse_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     single_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))

@@ -3,7 +3,7 @@
 #   bic (the paper's Fig. 9; every 100 Hz sample counted as independent) | bic_effective
 #   (BIC with the effective sample size from the autocorrelation times) | heldout
 #   (likelihood of held-out segments, one training repetition left out in turn)
-selection: bic
+selection: heldout       # the best held-out likelihood on repetition 3 in 12 runs (README.md)
 forward_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 inverse_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 single_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
