@@ -1,9 +1,11 @@
-"""Gaussian mixture models: EM and gradient fitting, regression (GMR), model selection (BIC).
+"""Gaussian mixture models: EM and gradient fitting, regression (GMR), model selection.
 
 The paper encodes every forward and inverse model as a full-covariance Gaussian mixture over
 the joint space of states and actions (sec. 3.2.3, eqs. 1-2) and reads predictions and motor
-commands out of it with Gaussian mixture regression (sec. 3.3.1, eqs. 5-12). The number of
-components is chosen by the Bayesian information criterion (Fig. 9).
+commands out of it with Gaussian mixture regression (sec. 3.3.1, eqs. 5-12). The paper chooses
+the number of components by the Bayesian information criterion (Fig. 9); `select_n_components`
+also offers BIC with the effective sample size of autocorrelated segments and held-out
+likelihood, because 100 Hz trajectory samples are far from independent.
 
 `GaussianMixture` stores its parameters as unconstrained ``raw_*`` tensors (mixing logits,
 means, lower-Cholesky factors whose diagonal is stored as a logarithm), so the same module is
