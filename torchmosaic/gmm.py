@@ -1410,7 +1410,7 @@ def autocorrelation_time(x, *, window: float = 5.0) -> Tensor:
     Tensor, shape (D,) (or () for a 1-D input)
         Each column's ``tau``, clipped to ``[1, T]``; 1 for a constant column.
     """
-    x = torch.as_tensor(x, dtype=torch.float64)
+    x = torch.as_tensor(x).detach().to("cpu", torch.float64)
     squeeze = x.dim() == 1
     x = x.reshape(x.shape[0], -1)
     t = x.shape[0]
@@ -1452,7 +1452,7 @@ def effective_sample_size(x, groups=None, *, window: float = 5.0) -> float:
     -------
     float, between ``number of segments`` and ``N``.
     """
-    x = torch.as_tensor(x, dtype=torch.float64)
+    x = torch.as_tensor(x).detach().to("cpu", torch.float64)
     if groups is None:
         return float(x.shape[0] / autocorrelation_time(x, window=window).amax())
     groups = torch.as_tensor(np.asarray(groups)).reshape(-1)
