@@ -6,7 +6,8 @@ Stages (paper sec. 4.2-4.3):
    recorded folder, then preprocess into a :class:`~torchmosaic.data.DemoSet`;
 2. :func:`discover_modules`: pairwise soft-DTW matrix, the threshold rule, Algorithm 1;
 3. :func:`fit_modules` / :func:`fit_single`: one forward and one inverse GMM per module by
-   EM, the number of Gaussians by BIC, plus each cluster's soft-DTW barycenter;
+   EM, the number of Gaussians by ``model.selection``, plus each cluster's soft-DTW
+   barycenter;
 4. :func:`evaluate_heldout`: teacher-forced action RMSE on the held-out repetitions for the
    MOSAIC mixer, the single GMM and hard switching.
 
@@ -47,6 +48,7 @@ from torchmosaic.mosaic import (
 __all__ = [
     "data_hash",
     "load_demonstrations",
+    "zscore_feature_scale",
     "discover_modules",
     "fit_modules",
     "fit_single",
@@ -171,7 +173,17 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
     if data.cutoff_hz is not None:
         kwargs["cutoff_hz"] = data.cutoff_hz
     demos = preprocess(recordings, **kwargs)
+    if data.feature_scale == "zscore":
+        demos.feature_scale = zscore_feature_scale(demos)
     return demos, str(source)
+
+
+def zscore_feature_scale(demos) -> Tensor:
+    """Each channel's standard deviation over all segments, shape (3,): ``data.feature_scale=
+    zscore``. Soft-DTW compares values across series, so a common shift changes no distance,
+    and dividing by the standard deviations is the whole z-score here."""
+    stacked = torch.cat([s.stacked() for s in demos.segments]).to(torch.float64)  # (sum T, 3)
+    return stacked.std(0).clamp_min(1e-12)
 
 
 def split_repetitions(demos, heldout: Sequence[int]) -> tuple[list[int], list[int]]:
@@ -235,7 +247,8 @@ def _reference(demos, indices: Sequence[int], cluster: ClusterConfig,
 
 
 def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
-    return {"differences": model.differences, "reg_covar": model.reg_covar,
+    return {"selection": model.selection,
+            "differences": model.differences, "reg_covar": model.reg_covar,
             "max_iter": model.max_iter, "tol": model.tol, "n_init": model.n_init,
             "seed": seed, "progress": progress}
 
@@ -276,9 +289,30 @@ def size_aware_reg_covar(model: ModelConfig, per_demo: float, n_segments: int) -
     return max(float(model.reg_covar), float(per_demo) / max(n_segments, 1))
 
 
+def row_segments(demos, indices: Sequence[int], lag: int) -> tuple[Tensor, Tensor]:
+    """Segment and repetition of each row of ``forward_data`` (``lag=1``) or
+    ``inverse_data`` (``lag=2``) of the segments ``indices``, each shape (M,)."""
+    counts = [len(demos[i].angle) - lag for i in indices]
+    segment = torch.repeat_interleave(torch.as_tensor(list(indices)), torch.as_tensor(counts))
+    repetition = torch.repeat_interleave(
+        torch.as_tensor([int(demos[i].repetition) for i in indices]), torch.as_tensor(counts))
+    return segment, repetition
+
+
 def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=None):
     regs = {kind: size_aware_reg_covar(model, getattr(model, f"{kind}_reg_per_demo"),
                                        len(members)) for kind in ("forward", "inverse")}
+    # heldout selection leaves one training repetition out in turn; with a single training
+    # repetition it leaves one segment out, and with a single segment it cannot hold
+    # anything out and falls back to bic_effective (recorded in the fit's "selection")
+    forward_groups, forward_reps = row_segments(demos, members, 1)
+    inverse_groups, inverse_reps = row_segments(demos, members, 2)
+    one_repetition = len(torch.unique(forward_reps)) < 2
+    kwargs = _fit_kwargs(model, seed, progress)
+    if kwargs["selection"] == "heldout" and len(members) < 2:
+        log.warning("model: %s has a single training segment, so model.selection=heldout has "
+                    "nothing to hold out; using bic_effective for it", name)
+        kwargs["selection"] = "bic_effective"
     module, bic = fit_internal_model(
         demos.forward_data(members), demos.inverse_data(members),
         forward_candidates=model.forward_candidates,
@@ -286,9 +320,13 @@ def _fit_one(demos, members, model, cluster, *, seed, progress, name, distances=
         else model.single_candidates,
         reference=_reference(demos, members, cluster, distances), name=name,
         inverse_reg_covar=regs["inverse"], forward_reg_covar=regs["forward"],
-        **_fit_kwargs(model, seed, progress))
+        forward_groups=forward_groups, inverse_groups=inverse_groups,
+        forward_folds=None if one_repetition else forward_reps,
+        inverse_folds=None if one_repetition else inverse_reps,
+        **kwargs)
     info = {
         "bic": bic,
+        "selection": kwargs["selection"],
         "em": {"forward": list(module.forward_model.gmm.lower_bounds_),
                "inverse": list(module.inverse_model.gmm.lower_bounds_)},
         "n_components": {"forward": module.forward_model.n_components,
@@ -431,6 +469,7 @@ class LearningResult:
     cycle_angle: float
     gradient: dict | None = None
     stage_seconds: dict = field(default_factory=dict)
+    selection: str = "bic"
 
 
 def learn(cfg: Config, *, progress: bool = True,
@@ -514,4 +553,5 @@ def learn(cfg: Config, *, progress: bool = True,
         clustering=clustering, train_indices=train_idx, heldout_indices=test_idx,
         mosaic=mosaic, single=single, hard_switch=hard, module_fits=fits,
         single_fit=single_fit, heldout=heldout, heldout_sequences=heldout_seq,
-        cycle_angle=cycle_angle(demos, train_idx), gradient=gradient, stage_seconds=seconds)
+        cycle_angle=cycle_angle(demos, train_idx), gradient=gradient, stage_seconds=seconds,
+        selection=cfg.model.selection)

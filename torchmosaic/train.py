@@ -102,6 +102,16 @@ def metrics_from_result(result: LearningResult) -> dict:
         "heldout_rmse_by_cluster": result.heldout["rmse_by_cluster"],
         "heldout_rmse_oracle": result.heldout["rmse_oracle"],
         "single_n_components": result.single_fit["n_components"],
+        # the criterion that chose each model's number of Gaussians, and the choice
+        "model_selection": {
+            "criterion": result.selection,
+            "modules": [{kind: {"criterion": f.get("selection", "bic"),
+                                "n_components": f["n_components"][kind]}
+                         for kind in ("forward", "inverse")} for f in result.module_fits],
+            "single": {kind: {"criterion": result.single_fit.get("selection", "bic"),
+                              "n_components": result.single_fit["n_components"][kind]}
+                       for kind in ("forward", "inverse")},
+        },
         "threshold": result.threshold,
         "clustering_passes": result.clustering.n_passes,
         "bic": [{kind: {str(k): v for k, v in curve.items()} for kind, curve in f["bic"].items()}
@@ -114,6 +124,16 @@ def metrics_from_result(result: LearningResult) -> dict:
     if result.gradient is not None:
         metrics["gradient"] = {k: v for k, v in result.gradient.items() if k != "losses"}
     return metrics
+
+
+def _figure7_recording(demos):
+    """The aligned recording of Fig. 7: b4c3 repetition 1 (both phases distinct), else the
+    first one; None when the demonstrations kept none."""
+    aligned = list(getattr(demos, "aligned", []) or [])
+    for rec in aligned:
+        if rec.setup == "b4c3" and int(rec.repetition) == 1:
+            return rec
+    return aligned[0] if aligned else None
 
 
 def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
@@ -137,12 +157,20 @@ def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
                                                           threshold=result.threshold),
         "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), names,
                                                         threshold=result.threshold),
-        "bic": lambda: figures.bic_figure([f["bic"] for f in result.module_fits],
-                                          module_names),
+        "bic": lambda: figures.bic_figure(
+            [f["bic"] for f in result.module_fits],
+            [name if f.get("selection", result.selection) == result.selection
+             else f"{name} ({f['selection']}: one segment)"
+             for name, f in zip(module_names, result.module_fits)],
+            criterion=result.selection),
         "profiles": lambda: figures.profiles_figure(demos.segments, labels),
+        "demonstration": lambda: figures.demonstration_figure(
+            _figure7_recording(demos), n_cycles=max(s.cycle for s in demos.segments)),
         "responsibilities": lambda: figures.responsibility_figure(
             [traces[b] for b in order], [trace_names[b] for b in order], module_names),
     }
+    if _figure7_recording(demos) is None:
+        del makers["demonstration"]
     written = []
     for name, make in makers.items():
         fig = make()

@@ -2,8 +2,11 @@
 
 The paper's recordings (sec. 4.1) are not public, so this module stands in for the person and
 the three sensor rigs. It is *not* a template per cluster: a simulated hand and wrist turn the
-cap of :class:`torchmosaic.bottle.CapFriction` under a human-like feedback policy, and the
-strategies the paper reports (Table 2) come out of the physics:
+cap of :class:`torchmosaic.bottle.CapFriction` under a human-like feedback policy, and no code
+branches on a bottle, setup or cluster. The Table 2 membership, however, is a calibration
+target: several bottle parameters (b1's seal, the kinetic torques, the seal drag) were tuned
+until the clustering reproduced it, and with the sourced values it does not appear
+(docs/calibration.md, benchmarks/table2_sensitivity.py). The policy:
 
 - **Load.** The person grips with a small preload, then ramps the wrist torque until the cap
   moves (they do not know the tightness in advance, paper sec. 4).
@@ -49,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from torchmosaic.bottle import CAPS, Cap, CapFriction, load_bottle
+from torchmosaic.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
 from torchmosaic.progress import progress
 
 from .recording import (
@@ -409,11 +412,18 @@ def _small_rotations(vectors: np.ndarray) -> np.ndarray:
 
 
 def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
-                   person: Demonstrator | None = None) -> Recording:
-    """Simulate one demonstration of ``setup`` (e.g. ``"b2c3"``) and its sensor streams."""
+                   person: Demonstrator | None = None, bottle: Bottle | None = None
+                   ) -> Recording:
+    """Simulate one demonstration of ``setup`` (e.g. ``"b2c3"``) and its sensor streams.
+
+    ``bottle`` replaces the setup's bottle from ``conf/bottle/`` (e.g. with other friction
+    values, for a sensitivity study); its name must match the setup's."""
     person = person or Demonstrator()
     bottle_name, cap_name = setup[:2], setup[2:]
-    bottle = load_bottle(bottle_name)
+    if bottle is None:
+        bottle = load_bottle(bottle_name)
+    elif bottle.name != bottle_name:
+        raise ValueError(f"setup {setup!r} needs bottle {bottle_name!r}, got {bottle.name!r}")
     if cap_name not in CAPS:
         raise ValueError(f"setup {setup!r}: unknown cap {cap_name!r}; caps are {sorted(CAPS)}")
     cap = CAPS[cap_name]
@@ -604,7 +614,8 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
 
 
 def synthesize(setups=DEFAULT_SETUPS, *, repetitions: int = 3, seed: int = 0,
-               progress: bool = False, person: Demonstrator | None = None) -> list[Recording]:
+               progress: bool = False, person: Demonstrator | None = None,
+               bottles: dict[str, Bottle] | None = None) -> list[Recording]:
     """Simulate ``repetitions`` demonstrations of each setup.
 
     Parameters
@@ -619,6 +630,10 @@ def synthesize(setups=DEFAULT_SETUPS, *, repetitions: int = 3, seed: int = 0,
         Show a progress bar.
     person : Demonstrator, optional
         The simulated person (defaults to :class:`Demonstrator`).
+    bottles : dict name -> Bottle, optional
+        Bottles that replace those of ``conf/bottle/`` (``{"b4": load_bottle("b4",
+        kinetic_torque=0.8)}``); the random draws stay the same, so a change to one
+        bottle leaves the other setups' recordings identical.
 
     Returns
     -------
@@ -633,7 +648,8 @@ def synthesize(setups=DEFAULT_SETUPS, *, repetitions: int = 3, seed: int = 0,
     streams = np.random.SeedSequence(seed).spawn(len(jobs))
     out = []
     for (setup, rep), stream in _progress(zip(jobs, streams), progress, len(jobs)):
-        out.append(synthesize_one(setup, rep, np.random.default_rng(stream), person))
+        bottle = None if bottles is None else bottles.get(setup[:2])
+        out.append(synthesize_one(setup, rep, np.random.default_rng(stream), person, bottle))
     return out
 
 
