@@ -197,3 +197,37 @@ def test_tracking_and_module_agreement_by_hand():
     assert agreement["cycles"] == [[1, 0, 0], [2, 1, 0]]
     # cycles past the last expected one repeat its module (phase II)
     assert module_agreement([dict(second, cycle=5)], {1: 0, 2: 1}, 0.01)["share"] == 1.0
+
+
+def test_commanded_grip_is_never_negative_in_the_trace():
+    """The trace's grip is the squeeze asked for, never the fingers' opening force (the old
+    trace dipped to about -15 N at the start of every cycle)."""
+    from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
+
+    cfg = _cfg(max_cycles=5)
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.75)
+    assert result.trace["grip"].min() >= 0.0
+    reaching = result.trace["phase"] == 0
+    assert np.all(result.trace["grip"][reaching] > 0.0)
+
+
+def test_every_controller_is_rendered_and_a_gif_fallback_says_so(tmp_path, monkeypatch, caplog):
+    import logging
+    import sys
+
+    from torchmosaic.robot.episodes import _tasks, _VideoRecorder, make_episodes
+    from torchmosaic.robot.scene import Scene
+
+    cfg = _cfg(render=True)
+    specs = make_episodes(load_bottle("b1"), cfg, 2, seed=0)
+    sources = {"mosaic": ("ramp", {}), "single": ("ramp", {}), "ramp": ("ramp", {})}
+    videos = [t[-1] for t in _tasks(specs, sources, cfg, 1.75, tmp_path) if t[-1]]
+    assert sorted(videos) == sorted(str(tmp_path / f"episode_{n}_0.mp4") for n in sources)
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # not installed
+    recorder = _VideoRecorder(Scene(load_bottle("b1"), CAPS["c3"]), RobotConfig(render_fps=50))
+    for _ in range(4):
+        recorder()
+    with caplog.at_level(logging.WARNING, logger="torchmosaic"):
+        written = recorder.write(str(tmp_path / "episode.mp4"))
+    assert written.endswith(".gif") and "GIF" in caplog.text

@@ -217,6 +217,19 @@ def _work(task):
                                          video_path=video_path)
 
 
+def _tasks(specs, sources: dict, cfg: RobotConfig, cycle_angle: float, video_dir) -> list:
+    """One task per (controller, episode); episode 0 of every controller is rendered."""
+    tasks = []
+    for name, source in sources.items():
+        for spec in specs:
+            video = None
+            if cfg.render and video_dir is not None and spec.index == 0:
+                video = str(Path(video_dir) / f"episode_{name}_{spec.index}.mp4")
+            tasks.append((name, spec, source, cfg, cycle_angle,
+                          spec.index < cfg.trace_episodes, video))
+    return tasks
+
+
 def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: RobotConfig,
                  cycle_angle: float, *, video_dir: str | os.PathLike | None = None
                  ) -> dict[str, list]:
@@ -242,14 +255,7 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
     dict
         Controller name -> list of EpisodeResult in episode order.
     """
-    tasks = []
-    for name, source in sources.items():
-        for spec in specs:
-            video = None
-            if cfg.render and video_dir is not None and spec.index == 0:
-                video = str(Path(video_dir) / f"episode_{name}_{spec.index}.mp4")
-            tasks.append((name, spec, source, cfg, cycle_angle,
-                          spec.index < cfg.trace_episodes, video))
+    tasks = _tasks(specs, sources, cfg, cycle_angle, video_dir)
     workers = cfg.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(tasks)))
     results: dict[str, dict[int, object]] = {name: {} for name in sources}
