@@ -44,8 +44,6 @@ def honesty_rows(metrics: dict) -> list[str]:
     robot = metrics.get("robot", metrics)
     out = []
     for name, e in robot["controllers"].items():
-        if name == "human":
-            continue
         tracking = e.get("tracking") or {}
         agreement = (e.get("module_agreement") or {}).get("share")
         out.append(f"| {robot['bottle']} | {name} | {_fmt(tracking.get('torque'), 3)} | "

@@ -431,6 +431,11 @@ def run_robot_evaluation(cfg, checkpoint_path, run_dir, writer=None) -> dict:
     if human is not None and human_profiles:
         summary["human"]["distance_to_human"] = _nanmean(
             profile_distance(human_profiles, human_profiles, scale, exclude_self=True))
+        if reference:  # the metric's own floor: the demonstrator's states, as the robot logs them
+            summary["human"]["out_of_data_share"] = out_of_data_share(
+                controllers["single"],
+                [{"s": p[:, 0], "torque_measured": p[:, 1], "grip_measured": p[:, 2]}
+                 for run in human_profiles for p in run], reference["threshold"])
     record = bottle_record(bottle)
     metrics = {
         "bottle": bottle.name,
