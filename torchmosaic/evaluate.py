@@ -271,9 +271,6 @@ def _trace_figure(result, title: str, expected: dict | None = None):
     axes[0].legend(loc="upper left", fontsize=8)
     axes[1].plot(t, tr["torque"], label="commanded (models)")
     axes[1].plot(t, tr["bottle_torque"], alpha=0.7, label="bottle F/T sensor")
-    if "applied_torque" in tr:
-        axes[1].plot(t, tr["applied_torque"], alpha=0.4, lw=0.8,
-                     label="arm, with line 16's compensation")
     axes[1].set_ylabel("torque (N·m)")
     axes[1].legend(loc="upper left", fontsize=8)
     axes[2].plot(t, tr["grip"], label="commanded")
