@@ -185,18 +185,24 @@ def test_distance_to_human_is_zero_on_itself_and_positive_on_a_scaled_copy():
 def test_tracking_and_module_agreement_by_hand():
     from torchmosaic.robot.metrics import module_agreement, tracking
 
-    turn = {"s": [0, 0, 0, 0], "torque": [1.0, 1.0, 1.0, 1.0],
+    turn = {"s": [0, 0, 0.1, 0.3], "torque": [1.0, 1.0, 1.0, 1.0],
             "torque_measured": [1.0, 0.0, 1.0, 1.0], "grip": [2.0] * 4,
             "grip_measured": [2.0] * 4, "cycle": 1,
             "responsibilities": [[0.9, 0.1], [0.8, 0.2], [0.2, 0.8], [0.7, 0.3]]}
     ratios = tracking([turn])
     assert ratios["torque"] == pytest.approx(0.5) and ratios["grip"] == 0.0
     second = dict(turn, cycle=2, responsibilities=[[0.1, 0.9]] * 2)
-    agreement = module_agreement([turn, second], {1: 0, 2: 0}, dt=0.01)
+    agreement = module_agreement([turn, second], {1: 0, 2: 1}, dt=0.01)
+    assert agreement["share"] == 1.0
+    assert agreement["cycles"] == [[1, 1, 0, 0], [2, 2, 1, 1]]
+    # a robot that never breaks the seal stays in phase I: its cycle 2 is the human's cycle 1
+    stuck = dict(turn, s=[0.0] * 4)
+    agreement = module_agreement([stuck, dict(second, s=[0.0] * 2)], {1: 0, 2: 1}, dt=0.01)
+    assert agreement["cycles"] == [[1, 1, 0, 0], [2, 1, 1, 0]]
     assert agreement["share"] == pytest.approx(4 / 6)
-    assert agreement["cycles"] == [[1, 0, 0], [2, 1, 0]]
     # cycles past the last expected one repeat its module (phase II)
-    assert module_agreement([dict(second, cycle=5)], {1: 0, 2: 1}, 0.01)["share"] == 1.0
+    many = [turn] + [dict(second, cycle=c) for c in (2, 3, 4, 5)]
+    assert module_agreement(many, {1: 0, 2: 1}, 0.01)["share"] == 1.0
 
 
 def test_commanded_grip_is_never_negative_in_the_trace():

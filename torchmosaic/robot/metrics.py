@@ -173,35 +173,56 @@ def out_of_data_share(single, turns: Sequence[dict], threshold: float) -> float 
     return float((ll < threshold).double().mean())
 
 
-def module_agreement(turns: Sequence[dict], expected: dict[int, int], dt: float) -> dict:
+def module_agreement(turns: Sequence[dict], expected: dict[int, int], dt: float,
+                     moved: float = 0.2) -> dict:
     """Share of turning time whose cycle's most responsible module is the expected one.
+
+    The robot's cycles are matched to the human's by phase, not by number: phase I lasts
+    up to and including the first cycle whose stroke turned the cap at least ``moved`` rad
+    (the seal broke in it) and is matched with the human's cycle 1; the cycles after it
+    are matched with the human's cycles 2, 3, ... A robot that never breaks the seal stays
+    in phase I.
 
     Parameters
     ----------
     turns : list of dict
-        One episode's (or several episodes') turns, with ``cycle`` and ``responsibilities``.
+        The turns of one or more episodes in order (a turn with ``cycle`` 1 starts an
+        episode), each with ``s`` and ``responsibilities``.
     expected : dict
-        Cycle number -> expected module index (0-based); cycles past the largest key take
-        that key's module (phase II repeats).
+        Human cycle number -> expected module index (0-based); cycles past the largest key
+        take that key's module (phase II repeats).
     dt : float
         Control period (s).
+    moved : float
+        Turn (rad) that counts as the cap having moved.
 
     Returns
     -------
     dict
-        ``{"share": agreeing time / turning time, "cycles": [[cycle, chosen, expected], ...]}``.
+        ``{"share": agreeing time / turning time, "cycles": [[cycle, human cycle, chosen,
+        expected], ...]}``.
     """
     last = max(expected) if expected else 0
     agree = total = 0.0
     rows = []
+    phase_two = 0  # phase II cycles so far in this episode
+    broken = False  # whether an earlier cycle of this episode broke the seal
     for turn in turns:
+        if int(turn["cycle"]) == 1:
+            broken, phase_two = False, 0
+        if broken:
+            phase_two += 1
+        human_cycle = 1 + phase_two if broken else 1
+        s = np.asarray(turn["s"], dtype=float)
+        if not broken and s.size and s.max() >= moved:
+            broken = True
         resp = np.asarray(turn["responsibilities"], dtype=float)
         if resp.ndim != 2 or resp.shape[0] == 0 or resp.shape[1] == 0:
             continue
         chosen = int(resp.mean(axis=0).argmax())
-        want = expected.get(int(turn["cycle"]), expected.get(last))
+        want = expected.get(human_cycle, expected.get(last))
         duration = resp.shape[0] * dt
         total += duration
         agree += duration if chosen == want else 0.0
-        rows.append([int(turn["cycle"]), chosen, want])
+        rows.append([int(turn["cycle"]), human_cycle, chosen, want])
     return {"share": agree / total if total else None, "cycles": rows}
