@@ -285,14 +285,18 @@ def _trace_figure(result, title: str, expected: dict | None = None):
                 resp[i] = r
         for k in range(width):
             axes[3].plot(t, resp[:, k], color=f"C{k}", label=f"module {k + 1}")
-        if expected:  # the human's cluster of the same cycle (Figs. 12-13 style)
-            last = max(expected)
+        if expected:  # the human's cluster of the same cycle and phase (Figs. 12-13 style)
+            from torchmosaic.robot.metrics import module_agreement
+
+            rows = module_agreement(result.turns, expected, 0.01)["cycles"]
+            wanted = {cycle: want for cycle, _, _, want in rows}
             for c in np.unique(cycles[turning]):
-                sel = t[turning & (cycles == c)]
-                k = expected.get(int(c), expected[last])
-                axes[3].axvspan(sel[0], sel[-1], color=f"C{k}", alpha=0.15, zorder=0)
-            axes[3].set_title("shaded: the module of the human's segment of that cycle",
-                              fontsize=8)
+                if int(c) in wanted:
+                    sel = t[turning & (cycles == c)]
+                    axes[3].axvspan(sel[0], sel[-1], color=f"C{wanted[int(c)]}", alpha=0.15,
+                                    zorder=0)
+            axes[3].set_title("shaded: the module of the human's segment of the same cycle and"
+                              " phase (phase I until the seal breaks)", fontsize=8)
         axes[3].legend(loc="upper left", fontsize=8)
     else:
         axes[3].text(0.5, 0.5, "no modules (fixed ramp)", ha="center", va="center",
