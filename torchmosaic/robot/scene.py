@@ -107,6 +107,8 @@ def build_model(bottle: Bottle, cap: Cap, *, physics_dt: float = 0.002,
 _CONTACT_TYPES = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
                   int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
                   int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC))
+assert _CONTACT_TYPES == tuple(range(_CONTACT_TYPES[0], _CONTACT_TYPES[0] + 3)) and \
+    _CONTACT_TYPES[-1] == max(int(v) for v in mujoco.mjtConstraint.__members__.values())
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
                 mujoco.mjtWarning.mjWARN_BADQVEL)
@@ -168,7 +170,7 @@ class CapHinge:
         if self.data.eq_active[self.lock_id]:
             rows = (types == _EQUALITY) & (ids == self.lock_id)
             return float(-(jac[rows] * force[rows]).sum())
-        rows = np.isin(types, _CONTACT_TYPES)
+        rows = types >= _CONTACT_TYPES[0]  # the contact types close mjtConstraint
         return float((jac[rows] * force[rows]).sum())
 
     def update(self) -> None:
