@@ -237,3 +237,15 @@ def test_every_controller_is_rendered_and_a_gif_fallback_says_so(tmp_path, monke
     with caplog.at_level(logging.WARNING, logger="torchmosaic"):
         written = recorder.write(str(tmp_path / "episode.mp4"))
     assert written.endswith(".gif") and "GIF" in caplog.text
+
+
+def test_the_thread_running_out_is_felt_and_ends_the_episode_early():
+    """Without LIFTCAP tries before cycle 15, only the felt free thread (the wrist turns, the
+    F/T torque vanishes) can start LIFTCAP: the cap still comes off in about 5 cycles."""
+    from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
+
+    cfg = _cfg(cycles=15, max_cycles=15)
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.75, record=False)
+    assert result.success and result.detected, result.reason
+    assert result.cycles < 8

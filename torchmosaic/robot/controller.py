@@ -335,7 +335,7 @@ class Episode:
             self._hold(sensors, self.q_grasp, k7=cfg.joint_stiffness, d7=cfg.joint_damping)
         return float(sensors.pad_forces.sum())
 
-    def _measured_action(self, sensors) -> np.ndarray:
+    def _measured_action(self) -> np.ndarray:
         """a_{t-1} as sensed (Algorithm 2 line 4): F/T torque and fingertip grip, noisy."""
         return np.array([self._period_torque,
                          self._period_grip + self.rng.normal(0.0, self.cfg.grip_noise)])
@@ -354,11 +354,12 @@ class Episode:
         s_prev = 0.0
         self._period_torque = sensors.bottle_torque + self.rng.normal(0.0, cfg.torque_noise)
         self._period_grip = float(sensors.pad_forces.sum())
-        a_prev = (self._measured_action(sensors) if cfg.previous_action == "measured"
+        a_prev = (self._measured_action() if cfg.previous_action == "measured"
                   else np.array([0.0, grip0]))
         t0 = self.plant.time
         wrist_prev = sensors.q[6]
         true_prev = truth0.cap_angle if truth0 is not None else 0.0
+        truth = truth0
         turn = {k: [] for k in ("s", "torque", "grip", "torque_measured", "grip_measured",
                                 "responsibilities")}
         free_ticks = release_ticks = 0
@@ -395,13 +396,12 @@ class Episode:
                 q_ref = self.q_grasp.copy()
                 q_ref[6] = sensors.q[6]
                 self._hold(sensors, q_ref, cap_torque=torque)
-                truth = self._truth()
                 self._log("turning", cycle, s_t, (torque, grip), sensors, responsibilities,
                           true_angle=(truth.cap_angle - truth0.cap_angle) if truth else math.nan)
                 self._advance()
                 s_prev = s_t
                 sensors = self._read()
-                measured = self._measured_action(sensors)
+                measured = self._measured_action()
                 a_prev = measured if cfg.previous_action == "measured" else np.array(
                     [torque, grip])
                 for key, value in (("s", s_t), ("torque", torque), ("grip", grip),
@@ -413,7 +413,7 @@ class Episode:
                                                      float(sensors.pad_forces.sum()))
                 self.result.peak_cap_torque_measured = max(
                     self.result.peak_cap_torque_measured, abs(measured[0]))
-                truth = self._truth()
+                truth = self._truth()  # once per tick: the next tick's log reads it too
                 if truth is not None:  # slip (evaluation only): the wrist turned, the cap did not
                     slip = abs((wrist_prev - sensors.q[6]) - (truth.cap_angle - true_prev))
                     true_prev = truth.cap_angle
@@ -427,7 +427,7 @@ class Episode:
                 if turned >= self.cycle_angle or sensors.q[6] <= lower:
                     return
                 # the thread has run out: the wrist turns and the F/T feels no thread torque
-                speed = -self._axis7 * sensors.qd[6] if self._axis7 < 0 else sensors.qd[6]
+                speed = self._axis7 * sensors.qd[6]  # opening speed about the cap axis
                 if turned > 0.2 and speed > 0.3 and abs(measured[0]) < cfg.free_torque:
                     free_ticks += 1
                     if free_ticks >= 10:
