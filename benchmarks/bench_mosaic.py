@@ -93,6 +93,15 @@ def bench_step() -> list[tuple[str, float]]:
         paper_filter.step(q[0], q[1], (q[2], q[3]))
 
     step_paper = time_per_call(one_step_paper_filter, 5000)
+    progress = mixer.with_options(desired="progress")  # the app's default s*_{t+1}
+    progress.reset()
+
+    def one_step_progress():
+        i = state["i"] = (state["i"] + 1) % 1000
+        q = queries[i]
+        progress.step(q[0], q[1], (q[2], q[3]))
+
+    step_progress = time_per_call(one_step_progress, 5000)
     # the batched torch path for a single time step, for comparison
     s = torch.zeros(1, 1, dtype=torch.float64)
     a = torch.zeros(1, 1, 2, dtype=torch.float64)
@@ -113,6 +122,7 @@ def bench_step() -> list[tuple[str, float]]:
         ("step() floats in (3 modules: 25/40/15 Gaussians)", step),
         ("step() tensor inputs", step_tensor),
         ("step() floats in, filter on the responsibilities", step_paper),
+        ("step() floats in, desired=progress (the app's default)", step_progress),
         ("forward() batched torch path, one step", batched),
         ("peer: gmr GMM.predict, 1 point, K=40, 4 -> 2", gmr_time),
     ]
