@@ -664,3 +664,33 @@ def test_the_kernel_build_says_that_it_is_building(tmp_path, monkeypatch, capsys
     assert "DTW kernel built in" in err
     assert _dtw_ext.load_extension() == "module"      # cached now: nothing to say
     assert capsys.readouterr().err == ""
+
+
+def test_a_build_lock_left_by_a_killed_build_is_cleared(tmp_path):
+    """torch's cpp_extension waits forever on a `lock` file that a killed build left; our
+    flock around the build (released by the kernel when its holder dies) clears it, and
+    leaves it while another live build holds the flock."""
+    import subprocess
+    import sys
+
+    from torchmosaic._dtw_ext import _BuildLock
+
+    stale = tmp_path / "lock"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a'); "
+         "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)",
+         str(tmp_path / ".torchmosaic-build.lock")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        stale.write_text("")
+        import fcntl
+
+        with open(tmp_path / ".torchmosaic-build.lock", "a") as f:  # a live builder holds it
+            with pytest.raises(BlockingIOError):
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert stale.exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    with _BuildLock(tmp_path):  # the holder died: its torch lock is stale
+        assert not stale.exists()

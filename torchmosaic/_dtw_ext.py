@@ -59,6 +59,39 @@ def needs_build(build_dir: Path) -> bool:
     return built.stat().st_mtime < newest
 
 
+class _BuildLock:
+    """Our own lock around a build: ``fcntl.flock`` on ``build_dir/.torchmosaic-build.lock``.
+
+    torch's ``cpp_extension`` guards a build with a plain ``lock`` file that a killed build
+    leaves behind, and every later build then waits for it forever. The kernel releases a
+    flock when its holder dies, so while we hold ours no other torchmosaic build is alive,
+    and a ``lock`` file found then is stale and is removed.
+    """
+
+    def __init__(self, build_dir: Path) -> None:
+        self.build_dir = build_dir
+        self._handle = None
+
+    def __enter__(self) -> _BuildLock:
+        try:
+            import fcntl
+        except ImportError:  # no flock (Windows): leave torch's own lock alone
+            return self
+        self._handle = open(self.build_dir / ".torchmosaic-build.lock", "a")
+        fcntl.flock(self._handle, fcntl.LOCK_EX)
+        stale = self.build_dir / "lock"
+        if stale.exists():
+            print(f"torchmosaic: removing {stale}, left by a build that was killed",
+                  file=sys.stderr, flush=True)
+            stale.unlink(missing_ok=True)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._handle is not None:
+            self._handle.close()  # releases the flock
+            self._handle = None
+
+
 def load_extension():
     """Build (first call) and import the kernel module; raises on any failure.
 
@@ -75,14 +108,15 @@ def load_extension():
               f"cached in {build_dir}; TORCHMOSAIC_NO_EXT=1 skips it) ...", file=sys.stderr,
               flush=True)
     start = time.perf_counter()
-    module = load(
-        name="torchmosaic_dtw",
-        sources=[str(_SOURCE)],
-        extra_cflags=_FLAGS,
-        extra_ldflags=["-fopenmp", "-lmvec"],
-        build_directory=str(build_dir),
-        verbose=False,
-    )
+    with _BuildLock(build_dir):
+        module = load(
+            name="torchmosaic_dtw",
+            sources=[str(_SOURCE)],
+            extra_cflags=_FLAGS,
+            extra_ldflags=["-fopenmp", "-lmvec"],
+            build_directory=str(build_dir),
+            verbose=False,
+        )
     if building:
         print(f"torchmosaic: DTW kernel built in {time.perf_counter() - start:.0f} s",
               file=sys.stderr, flush=True)
