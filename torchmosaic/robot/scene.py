@@ -104,11 +104,10 @@ def build_model(bottle: Bottle, cap: Cap, *, physics_dt: float = 0.002,
     return model
 
 
-_CONTACT_TYPES = (int(mujoco.mjtConstraint.mjCNSTR_CONTACT_FRICTIONLESS),
-                  int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL),
-                  int(mujoco.mjtConstraint.mjCNSTR_CONTACT_ELLIPTIC))
-assert _CONTACT_TYPES == tuple(range(_CONTACT_TYPES[0], _CONTACT_TYPES[0] + 3)) and \
-    _CONTACT_TYPES[-1] == max(int(v) for v in mujoco.mjtConstraint.__members__.values())
+# The contact rows of ``efc_type``, chosen by name: MuJoCo 4.2 added a constraint type after
+# them (mjCNSTR_FRICTION_CAPSTAN), so their place in the enum is not part of its contract.
+_CONTACT_TYPES = np.array([int(getattr(mujoco.mjtConstraint, name)) for name in (
+    "mjCNSTR_CONTACT_FRICTIONLESS", "mjCNSTR_CONTACT_PYRAMIDAL", "mjCNSTR_CONTACT_ELLIPTIC")])
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
 _INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
                 mujoco.mjtWarning.mjWARN_BADQVEL)
@@ -170,7 +169,7 @@ class CapHinge:
         if self.data.eq_active[self.lock_id]:
             rows = (types == _EQUALITY) & (ids == self.lock_id)
             return float(-(jac[rows] * force[rows]).sum())
-        rows = types >= _CONTACT_TYPES[0]  # the contact types close mjtConstraint
+        rows = np.isin(types, _CONTACT_TYPES)
         return float((jac[rows] * force[rows]).sum())
 
     def update(self) -> None:
@@ -344,9 +343,12 @@ class Scene:
         """Joint 7's inertia, damping and friction from the model (see :class:`WristDynamics`)."""
         m = self.model
         dof = int(self.arm_dof[6])
-        full = np.zeros((m.nv, m.nv))
-        mujoco.mj_fullM(m, self.data, full)
-        return WristDynamics(inertia=float(full[dof, dof]), damping=float(m.dof_damping[dof]),
+        # M e_dof with mj_mulM: its signature is the same in every MuJoCo this project admits
+        # (mj_fullM's changed: 3.x takes data.qM, later releases the MjData)
+        unit, column = np.zeros(m.nv), np.zeros(m.nv)
+        unit[dof] = 1.0
+        mujoco.mj_mulM(m, self.data, column, unit)
+        return WristDynamics(inertia=float(column[dof]), damping=float(m.dof_damping[dof]),
                              frictionloss=float(m.dof_frictionloss[dof]))
 
     def instability(self) -> str | None:
