@@ -2,10 +2,15 @@
 the claim on a run folder (:func:`prepare_run_dir`).
 
 The package's own errors (:class:`~torchmosaic.config.ConfigError`,
-:class:`~torchmosaic.data.RecordingError`, :class:`~torchmosaic.checkpoint.CheckpointError`)
-describe a problem with the user's input, not a bug. :func:`user_errors` prints such an error
-as one block (what is wrong, the file, the field, the fix in command-line syntax) and exits
-with status 2; any other exception passes through, so a real bug still shows its traceback.
+:class:`~torchmosaic.data.RecordingError`, :class:`~torchmosaic.checkpoint.CheckpointError`,
+:class:`~torchmosaic.robot.errors.RobotModelError`) describe a problem with the user's input,
+not a bug. :func:`user_errors` prints such an error as one block (what is wrong, the file,
+the field, the fix in command-line syntax) and exits with status 2. The robot stack's errors
+(:class:`~torchmosaic.robot.errors.EpisodeError`: an episode crashed;
+:class:`~torchmosaic.robot.errors.RobotStackError`: MuJoCo or pytorch-kinematics cannot run
+the scene at start-up) are printed the same way and exit with status 3 (:data:`EXIT_ROBOT_ERROR`):
+a crashed episode stops the run, it is never "success 0 %". Any other exception passes
+through, so a real bug still shows its traceback.
 
 Nothing here imports Hydra: the entry points pass in what they got from it.
 """
@@ -26,8 +31,9 @@ from torchmosaic._resources import CONF_DIR
 from torchmosaic.checkpoint import CheckpointError
 from torchmosaic.config import ConfigError, check_override_keys
 from torchmosaic.data import RecordingError
+from torchmosaic.robot.errors import RobotError, RobotModelError
 
-__all__ = ["USER_ERRORS", "EXIT_USER_ERROR", "format_error", "user_errors", "preflight",
+__all__ = ["USER_ERRORS", "EXIT_USER_ERROR", "EXIT_ROBOT_ERROR", "exit_status", "format_error", "user_errors", "preflight",
            "remove_unused_run_dir", "config_groups", "prepare_run_dir", "release_run_dir"]
 
 try:
@@ -37,10 +43,20 @@ except ImportError:                       # Windows: no flock, so no claim on th
 
 log = logging.getLogger("torchmosaic")
 
-#: The errors that describe bad input (printed without a traceback).
-USER_ERRORS = (ConfigError, RecordingError, CheckpointError)
+#: The errors printed as one block without a traceback: bad input, and the robot stack's.
+USER_ERRORS = (ConfigError, RecordingError, CheckpointError, RobotError)
 #: Exit status of a run stopped by bad input (Hydra and Python use 1 for a crash).
 EXIT_USER_ERROR = 2
+#: Exit status of a run stopped by the robot stack: an episode crashed (EpisodeError), or
+#: MuJoCo / pytorch-kinematics cannot run the scene (RobotStackError).
+EXIT_ROBOT_ERROR = 3
+
+
+def exit_status(error: BaseException) -> int:
+    """The exit status for one of :data:`USER_ERRORS`."""
+    if isinstance(error, RobotError) and not isinstance(error, RobotModelError):
+        return EXIT_ROBOT_ERROR
+    return EXIT_USER_ERROR
 
 #: Library arguments as they appear in messages -> the config key a user types.
 _CLI_SPELLING = (
@@ -77,6 +93,10 @@ def _fields(error: BaseException) -> list[tuple[str, str]]:
     elif isinstance(error, CheckpointError):
         if getattr(error, "path", None):
             lines.append(("file", str(error.path)))
+    elif isinstance(error, RobotModelError):
+        if error.path:
+            lines.append(("file", str(error.path)))
+        lines.append(("field", "robot.model_path"))
     fix = getattr(error, "fix", None)
     if fix:
         lines.append(("fix", _cli_spelling(fix)))
@@ -93,10 +113,10 @@ def format_error(error: BaseException, app: str) -> str:
         The command (``"torchmosaic.train"``), for the heading.
     """
     kind = {ConfigError: "config", RecordingError: "recording",
-            CheckpointError: "checkpoint"}
+            CheckpointError: "checkpoint", RobotModelError: "robot model", RobotError: "robot"}
     name = next((v for k, v in kind.items() if isinstance(error, k)), "input")
     message = _cli_spelling(str(error)).rstrip()
-    out = [f"{app}: stopped by a {name} error (exit status {EXIT_USER_ERROR})", ""]
+    out = [f"{app}: stopped by a {name} error (exit status {exit_status(error)})", ""]
     out += ["  " + line for line in message.splitlines()]
     fields = _fields(error)
     if fields:
@@ -137,7 +157,7 @@ def remove_unused_run_dir(run_dir: str | os.PathLike | None) -> bool:
 
 @contextlib.contextmanager
 def user_errors(app: str, run_dir: str | os.PathLike | None = None) -> Iterator[None]:
-    """Turn the package's own errors into one message and exit status 2.
+    """Turn the package's own errors into one message and exit status 2 (3 for the robot's).
 
     Parameters
     ----------
@@ -151,7 +171,7 @@ def user_errors(app: str, run_dir: str | os.PathLike | None = None) -> Iterator[
     except USER_ERRORS as error:
         remove_unused_run_dir(run_dir)
         print(format_error(error, app), file=sys.stderr, flush=True)
-        raise SystemExit(EXIT_USER_ERROR) from None
+        raise SystemExit(exit_status(error)) from None
 
 
 def config_groups(conf: Path = _CONF) -> set[str]:

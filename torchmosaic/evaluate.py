@@ -39,6 +39,7 @@ from torchmosaic.robot.evaluation import (  # noqa: F401  (the library half, re-
     run_robot_evaluation,
     summarize,
 )
+from torchmosaic.robot.preflight import check_robot_stack
 
 __all__ = ["run_robot_evaluation", "summarize", "evaluate", "main"]
 
@@ -51,6 +52,8 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
     if run_dir is None:
         run_dir = hydra_run_dir() or "outputs/evaluate"
     arguments = robot_arguments(cfg)
+    # MuJoCo imports, the scene compiles and steps: a broken robot stack stops here, in seconds
+    check_robot_stack(arguments["robot"], arguments["bottle"])
     source = cfg.get("checkpoint")
     checkpoint = None
     if source is not None:       # a bad checkpoint stops before the run folder gets files

@@ -225,6 +225,13 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
         cfg = OmegaConf.structured(cfg) if not isinstance(cfg, dict) else OmegaConf.create(cfg)
     validate(cfg)
     plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
+    if plain.task.name == "bottle" and cfg.robot.evaluate:
+        # MuJoCo imports, the scene compiles and steps, before any learning: a broken robot
+        # stack stops the run in seconds, not after the learning half
+        from torchmosaic.robot.preflight import check_robot_stack
+
+        arguments = robot_arguments(cfg)
+        check_robot_stack(arguments["robot"], arguments["bottle"])
     run_dir = prepare_run_dir(_run_dir(run_dir))
     writer = None
     if cfg.logger.tensorboard:

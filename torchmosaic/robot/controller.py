@@ -21,8 +21,12 @@ cap-torque controller (:class:`~torchmosaic.robot.wrist.CapTorqueController`, Al
 line 16's compensation) adds joint 7's own inertia and damping so that the cap receives the
 commanded torque. A PI loop on the fingertip forces does the same for the grip.
 
-Any failure (a NaN reading, a MuJoCo instability warning, a timeout, an exception in the
-policy) ends the episode with a recorded reason; it never raises to the caller.
+A measured fault (a NaN reading, a non-finite action from the policy, a MuJoCo instability
+warning, no contact, a timeout, too many cycles) ends the episode with a recorded reason: the
+episode ran, and failed. An exception (in MuJoCo, the kinematics, the controller or the
+policy) is not a measured fault: :meth:`Episode.run` lets it through, and
+:func:`~torchmosaic.robot.episodes.run_episode` turns it into an
+:class:`~torchmosaic.robot.errors.EpisodeError` that stops the evaluation.
 """
 
 from __future__ import annotations
@@ -370,11 +374,9 @@ class Episode:
                 q7_read = sensors.q[6] + self.rng.normal(0.0, cfg.angle_noise)
                 s_t = q7_start - q7_read
                 start = time.perf_counter()
-                try:
-                    action, responsibilities = self.policy.step(s_t, s_prev, a_prev,
-                                                                self.plant.time - t0)
-                except Exception as error:  # a policy failure ends the episode, never the run
-                    raise _Stop(f"policy_error ({type(error).__name__}: {error})") from error
+                # an exception here is a crash, not a failure: it goes to the caller
+                action, responsibilities = self.policy.step(s_t, s_prev, a_prev,
+                                                            self.plant.time - t0)
                 self._timing["policy"] += time.perf_counter() - start
                 if not np.all(np.isfinite(action)):
                     raise _Stop("nan_action")
@@ -542,7 +544,12 @@ class Episode:
     # -- the episode ----------------------------------------------------------------------
 
     def run(self) -> EpisodeResult:
-        """Algorithm 2: ``cfg.cycles`` cycles, then cycles until LIFTCAP succeeds."""
+        """Algorithm 2: ``cfg.cycles`` cycles, then cycles until LIFTCAP succeeds.
+
+        A measured fault ends the episode with its reason in the result. Any exception
+        (MuJoCo, the kinematics, the controller, the policy) propagates: a crashed episode
+        has no result.
+        """
         import time
         wall = time.perf_counter()
         cfg = self.cfg
@@ -565,8 +572,6 @@ class Episode:
         except _Stop as stop:
             result.reason = stop.reason
             self._safe_stop()
-        except Exception as error:  # anything else: record it, never crash the evaluation
-            result.reason = f"error ({type(error).__name__}: {error})"
         result.sim_time = self.plant.time
         truth = self._truth()
         result.cap_angle = truth.cap_angle if truth is not None else math.nan

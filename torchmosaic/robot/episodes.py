@@ -117,15 +117,30 @@ def _grasp_pose(model_path: str | None, cap_name: str, physics_dt: float) -> np.
 
 def run_episode(spec: EpisodeSpec, source: tuple, cfg: RobotConfig, cycle_angle: float, *,
                 record: bool = True, video_path: str | None = None,
-                fault_time: float | None = None, policy=None):
-    """Run one episode; never raises (failures are recorded in the result's ``reason``).
+                fault_time: float | None = None, policy=None, controller: str | None = None):
+    """Run one episode to its end: opened, or failed with a measured reason.
+
+    A measured fault (``nan_reading``, ``nan_action``, ``mujoco_instability``, ``no_contact``,
+    the timeouts, ``max_cycles``) is a failed episode, in the result's ``reason``.
+
+    Raises
+    ------
+    EpisodeError
+        Any exception while the episode is built or runs (MuJoCo, pytorch-kinematics, the
+        controller, the policy, the video): a crash is never recorded as a failure. The
+        message names the controller (``controller``, default the source's kind), the
+        episode, the bottle and a fix (for an API change of a library: the installed
+        versions and how to install the tested ones).
+    RobotError
+        A robot error raised inside (an incomplete MJCF) passes through as it is.
 
     Returns
     -------
     EpisodeResult
         With ``params`` describing the episode, and ``video`` in params when rendered.
     """
-    from torchmosaic.robot.controller import Episode, EpisodeResult
+    from torchmosaic.robot.controller import Episode
+    from torchmosaic.robot.errors import EpisodeError, RobotError
     from torchmosaic.robot.scene import Scene
 
     params = {"index": spec.index, "friction_scale": spec.friction_scale,
@@ -147,8 +162,12 @@ def run_episode(spec: EpisodeSpec, source: tuple, cfg: RobotConfig, cycle_angle:
         result = episode.run()
         if recorder is not None:
             params["video"] = recorder.write(video_path)
-    except Exception as error:  # a broken episode is a failed episode, never a crash
-        result = EpisodeResult(reason=f"error ({type(error).__name__}: {error})")
+    except RobotError:
+        raise
+    except Exception as error:  # a crash stops the run: it is never a failed episode
+        raise EpisodeError.from_exception(
+            error, controller=controller or str(source[0]), episode=spec.index,
+            bottle=spec.bottle.name) from error
     result.params = params
     return result
 
@@ -214,7 +233,7 @@ def _worker_init() -> None:
 def _work(task):
     name, spec, source, cfg, cycle_angle, record, video_path = task
     return name, spec.index, run_episode(spec, source, cfg, cycle_angle, record=record,
-                                         video_path=video_path)
+                                         video_path=video_path, controller=name)
 
 
 def _tasks(specs, sources: dict, cfg: RobotConfig, cycle_angle: float, video_dir) -> list:
@@ -254,6 +273,12 @@ def run_episodes(specs: list[EpisodeSpec], sources: dict[str, tuple], cfg: Robot
     -------
     dict
         Controller name -> list of EpisodeResult in episode order.
+
+    Raises
+    ------
+    EpisodeError
+        The first episode that crashed (see :func:`run_episode`); the pool is terminated,
+        so no further episode runs, and the error is raised here as the same class.
     """
     tasks = _tasks(specs, sources, cfg, cycle_angle, video_dir)
     workers = cfg.workers or os.cpu_count() or 1

@@ -33,12 +33,17 @@ import numpy as np
 
 from torchmosaic._resources import ASSET_DIR  # the shipped MJCF files
 from torchmosaic.bottle import Bottle, Cap, CapFriction
+from torchmosaic.robot.errors import RobotModelError
 
 __all__ = [
     "ASSET_DIR",
     "ARM_FILE",
     "SCENE_FILE",
     "ARM_JOINTS",
+    "ARM_PARTS",
+    "SCENE_PARTS",
+    "missing_parts",
+    "check_arm_file",
     "TORQUE_LIMITS",
     "scene_xml",
     "build_model",
@@ -87,20 +92,89 @@ def scene_xml(bottle: Bottle, cap: Cap, *, arm_path: str | Path | None = None,
     return ET.tostring(root, encoding="unicode")
 
 
+#: What the arm + hand MJCF must name (object type -> names): the scene includes the file and
+#: :class:`Scene` reads each of these (the contact excludes name the hand's bodies too).
+ARM_PARTS = {
+    "joint": ARM_JOINTS + ("finger_left", "finger_right"),
+    "actuator": ARM_JOINTS + ("finger_left", "finger_right"),
+    "body": ("hand", "finger_left", "finger_right"),
+    "site": ("grasp_site", "pad_left", "pad_right"),
+    "geom": ("pad_left", "pad_right"),
+    "sensor": ("pad_left", "pad_right"),
+}
+#: What ``assets/scene_bottle.xml`` must name around the arm (the bottle, cap and thread).
+SCENE_PARTS = {
+    "joint": ("cap_hinge", "cap_rise"),
+    "body": ("bottle", "cap"),
+    "site": ("bottle_ft",),
+    "geom": ("cap_geom",),
+    "sensor": ("bottle_torque", "bottle_force"),
+    "equality": ("thread", "seal_lock"),
+    "camera": ("side",),
+}
+_OBJECTS = {"joint": mujoco.mjtObj.mjOBJ_JOINT, "actuator": mujoco.mjtObj.mjOBJ_ACTUATOR,
+            "body": mujoco.mjtObj.mjOBJ_BODY, "site": mujoco.mjtObj.mjOBJ_SITE,
+            "geom": mujoco.mjtObj.mjOBJ_GEOM, "sensor": mujoco.mjtObj.mjOBJ_SENSOR,
+            "equality": mujoco.mjtObj.mjOBJ_EQUALITY, "camera": mujoco.mjtObj.mjOBJ_CAMERA}
+_ARM_FIX = ("robot.model_path=null for the shipped arm (assets/iiwa14.xml), or give the "
+            "arm file these parts, named as in assets/iiwa14.xml")
+
+
+def missing_parts(model: mujoco.MjModel, parts: dict[str, tuple]) -> list[str]:
+    """``"<type> <name>"`` of each of ``parts`` that ``model`` does not name."""
+    return [f"{kind} {name!r}" for kind, names in parts.items() for name in names
+            if mujoco.mj_name2id(model, _OBJECTS[kind], name) < 0]
+
+
+def check_arm_file(arm_path: str | Path | None = None) -> Path:
+    """Check that the arm MJCF compiles alone and names every part of :data:`ARM_PARTS`.
+
+    Raises
+    ------
+    FileNotFoundError
+        No file at ``arm_path``.
+    RobotModelError
+        It does not compile, or lacks parts (all of them named, with the file and the fix).
+    """
+    arm_path = Path(arm_path) if arm_path is not None else ARM_FILE
+    if not arm_path.is_file():
+        raise FileNotFoundError(f"robot.model_path: no MJCF file at {arm_path}")
+    try:
+        arm = mujoco.MjModel.from_xml_path(str(arm_path))
+    except ValueError as error:  # MuJoCo's compiler errors
+        raise RobotModelError(f"robot.model_path: MuJoCo cannot compile the arm MJCF "
+                              f"{arm_path}: {str(error).strip()}", _ARM_FIX,
+                              str(arm_path)) from None
+    missing = missing_parts(arm, ARM_PARTS)
+    if missing:
+        raise RobotModelError(
+            f"robot.model_path: the arm MJCF {arm_path} lacks {len(missing)} of the parts "
+            f"the cap-opening scene needs: {', '.join(missing)}", _ARM_FIX, str(arm_path),
+            tuple(missing))
+    return arm_path
+
+
 def build_model(bottle: Bottle, cap: Cap, *, physics_dt: float = 0.002,
                 arm_path: str | Path | None = None,
                 bottle_offset: tuple[float, float] = (0.0, 0.0)) -> mujoco.MjModel:
-    """Compile the scene (see :func:`scene_xml`) with timestep ``physics_dt`` (s)."""
+    """Compile the scene (see :func:`scene_xml`) with timestep ``physics_dt`` (s).
+
+    The arm file is checked first (:func:`check_arm_file`), then the compiled scene for
+    :data:`SCENE_PARTS`: an incomplete MJCF is a :class:`RobotModelError` naming the file and
+    every missing part, never a ``KeyError`` deep in :class:`Scene`.
+    """
+    arm_path = check_arm_file(arm_path)
     model = mujoco.MjModel.from_xml_string(
         scene_xml(bottle, cap, arm_path=arm_path, bottle_offset=bottle_offset))
+    missing = missing_parts(model, SCENE_PARTS)
+    if missing:
+        raise RobotModelError(f"the scene MJCF {SCENE_FILE} lacks {', '.join(missing)}",
+                              "reinstall torchmosaic (the shipped assets/ are incomplete)",
+                              str(SCENE_FILE), tuple(missing))
     model.opt.timestep = physics_dt
     # the pads' skin friction equals the cap's finger friction (MuJoCo takes the max)
     for name in ("pad_left", "pad_right"):
         model.geom(name).friction[0] = cap.finger_friction
-    for name in ARM_JOINTS:
-        if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name) < 0:
-            raise ValueError(f"robot.model_path: the arm MJCF has no joint {name!r}; the scene "
-                             f"needs joints joint1..joint7, a 'grasp_site' and the two fingers")
     return model
 
 

@@ -76,7 +76,13 @@ def view_episode(source: tuple, robot: RobotConfig, bottle: Bottle, *, cycle_ang
                           kinematics=_kinematics(robot.model_path),
                           rng=np.random.default_rng(spec.noise_seed), q_grasp=q_grasp,
                           truth=scene.truth, frame_callback=sync)
-        result = episode.run()
+        try:
+            result = episode.run()
+        except Exception as error:  # a crash is an error, as in run_episode
+            from torchmosaic.robot.errors import EpisodeError
+
+            raise EpisodeError.from_exception(error, controller=str(source[0]), episode=0,
+                                              bottle=spec.bottle.name) from error
         print(f"{'opened' if result.success else 'failed: ' + result.reason} after "
               f"{result.cycles} cycles, {result.sim_time:.1f} s")
         while viewer.is_running():
