@@ -195,14 +195,19 @@ class _NaN(_Exploding):
         return np.array([math.nan, 10.0]), np.zeros(0)
 
 
-@pytest.mark.parametrize("policy,reason", [(_Exploding(), "policy_error"), (_NaN(), "nan_action")])
-def test_policy_failures_end_the_episode_not_the_run(policy, reason):
+def test_a_nan_action_ends_the_episode_and_a_crashing_policy_ends_the_run():
+    """A non-finite action is a measured fault (a recorded failure); an exception in the
+    policy is a crash: it raises EpisodeError, never a failed episode."""
     from torchmosaic.robot.episodes import make_episodes, run_episode
+    from torchmosaic.robot.errors import EpisodeError
 
     cfg = _cfg()
     spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
-    result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=policy)
-    assert not result.success and result.reason.startswith(reason)
+    result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=_NaN())
+    assert not result.success and result.reason == "nan_action"
+    with pytest.raises(EpisodeError, match="episode 0 of controller 'ramp' on bottle b1 "
+                                           "crashed: FloatingPointError: boom"):
+        run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=_Exploding())
 
 
 def test_grip_and_cap_torque_clamps_are_counted():
