@@ -29,14 +29,16 @@ def _set(model, data, q):
     mujoco.mj_forward(model, data)
 
 
-def test_joint_type_map_fix_needed_and_works():
+def test_joint_type_map_fix_works_where_it_is_needed():
     import pytorch_kinematics as pk
     import pytorch_kinematics.mjcf as pk_mjcf
 
     xml = ARM_FILE.read_text()
     importlib.reload(pk_mjcf)  # the library as shipped, without the fix
-    with pytest.raises(KeyError):
-        pk_mjcf.build_serial_chain_from_mjcf(xml, "grasp_site")
+    try:  # mujoco 4.x gives np.int32 joint types (KeyError); the oldest admitted 3.3.6 does
+        pk_mjcf.build_serial_chain_from_mjcf(xml, "grasp_site")  # not: any other error fails
+    except KeyError:
+        pass
     kin.fix_joint_type_map()
     chain = pk.mjcf.build_serial_chain_from_mjcf(xml, "grasp_site")
     assert tuple(chain.get_joint_parameter_names()) == ARM_JOINTS

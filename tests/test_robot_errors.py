@@ -151,7 +151,7 @@ def test_an_arm_file_without_the_grasp_site_and_a_pad_sensor_is_named_part_by_pa
 
 
 def test_an_incomplete_arm_file_is_a_clean_error_of_evaluate(tmp_path):
-    arm = _arm_without(tmp_path, r'<motor name="finger_right"[^>]*/>')
+    arm = _arm_without(tmp_path, r'<touch name="pad_right"[^>]*/>')
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.run([sys.executable, "-m", "torchmosaic.evaluate", "+exp=b1",
                            "episodes=1", f"robot.model_path={arm}"], cwd=tmp_path, env=env,
@@ -160,7 +160,7 @@ def test_an_incomplete_arm_file_is_a_clean_error_of_evaluate(tmp_path):
     assert proc.returncode == 2, err
     assert "Traceback" not in err and "stopped by a robot model error" in err, err
     flat = re.sub(r"\s+", " ", err)
-    assert "lacks 1 of the parts the cap-opening scene needs: actuator 'finger_right'" in flat
+    assert "lacks 1 of the parts the cap-opening scene needs: sensor 'pad_right'" in flat
     assert "field: robot.model_path" in flat and f"file: {arm}" in flat
     assert not (tmp_path / "outputs").exists()
 
@@ -189,7 +189,7 @@ def test_metrics_count_only_episodes_that_ran_to_their_end(tmp_path):
     failure_reasons and in the rate's denominator; nothing else is."""
     import torchmosaic.robot.evaluation as evaluation
 
-    robot = RobotConfig(controllers=["ramp"], workers=1, progress=False, max_cycles=2,
+    robot = RobotConfig(controllers=["ramp"], workers=1, progress=False, max_cycles=4,
                         turn_timeout=0.5, ramp_max_torque=2.0)
     metrics = evaluation.run_robot_evaluation(None, robot, "b4", tmp_path, episodes=1)
     ramp = metrics["controllers"]["ramp"]
