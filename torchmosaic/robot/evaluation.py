@@ -373,7 +373,13 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
     -------
     dict
         ``{"bottle", "episodes", "controllers": {name: {...}}, "real_time_factor", ...}``,
-        the value of metrics.json's ``robot`` key.
+        the value of metrics.json's ``robot`` key. ``success_rate`` and
+        ``failure_reasons`` count episodes that ran to their end.
+
+    Raises
+    ------
+    EpisodeError
+        An episode crashed (:func:`torchmosaic.robot.episodes.run_episodes`): no metrics.
     """
     from torchmosaic.robot.episodes import (
         make_episodes,
