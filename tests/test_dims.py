@@ -63,7 +63,7 @@ def random_gmm(k: int, d: int, g: torch.Generator) -> GaussianMixture:
 
 
 def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3)),
-                   differences: bool = True) -> list[InternalModel]:
+                   differences: bool = True, gate: str = "state") -> list[InternalModel]:
     g = torch.Generator().manual_seed(seed)
     modules = []
     nf, ni = 2 * d_s + d_a, 2 * d_s + 2 * d_a
@@ -73,7 +73,7 @@ def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3))
                            scale=torch.rand(nf, generator=g) + 0.5)
         inv = InverseModel(random_gmm(ki, ni, g), differences=differences, d_s=d_s,
                            loc=torch.randn(ni, generator=g) * 0.1,
-                           scale=torch.rand(ni, generator=g) + 0.5)
+                           scale=torch.rand(ni, generator=g) + 0.5, gate=gate)
         reference = torch.randn(12 + 4 * j, d_s + d_a, generator=g).cumsum(0) * 0.1
         modules.append(InternalModel(fwd, inv, reference, name=f"m{j}"))
     return modules
@@ -91,10 +91,24 @@ def scipy_log_density(model, x: np.ndarray, cols=None) -> np.ndarray:
 
 
 def gmr_commands(model: InverseModel, x_in: np.ndarray) -> np.ndarray:
-    """gmr's GMR mean of a_t given (s_t, s*_{t+1}, a_{t-1}) on the physical GMM."""
+    """The GMR mean of a_t given (s_t, s*_{t+1}, a_{t-1}) on the physical GMM: gmr's predict
+    for the paper's gate (``"all"``); for a gate on the states, the weights from scipy's
+    densities of the gate's marginal and each component's conditional mean by numpy."""
     w, mu, cov = physical_gmm(model)
-    ref = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
-    return ref.predict(np.array(model.INPUTS), x_in)
+    ins = list(model.INPUTS)
+    if model.gate == "all":
+        ref = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
+        return ref.predict(np.array(ins), x_in)
+    gate, outs = list(model.GATE), list(model.OUTPUTS)
+    log_beta = np.stack([np.log(w[k]) + np.atleast_1d(multivariate_normal(
+        mu[k, gate], cov[k][np.ix_(gate, gate)]).logpdf(x_in[:, gate]))
+        for k in range(len(w))], -1)                                    # (N, K)
+    beta = np.exp(log_beta - log_beta.max(-1, keepdims=True))
+    beta /= beta.sum(-1, keepdims=True)
+    means = np.stack([mu[k, outs] + (x_in - mu[k, ins]) @ np.linalg.solve(
+        cov[k][np.ix_(ins, ins)], cov[k][np.ix_(ins, outs)])
+        for k in range(len(w))], 1)                                     # (N, K, d_a)
+    return (beta[..., None] * means).sum(1)
 
 
 def queries(d_s: int, d_a: int, b: int, t: int, seed: int):
@@ -207,9 +221,10 @@ def test_quadratic_forms_against_scipy():
 # models and mixer against the references, any dims
 # ---------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("gate", ["state", "all"])
 @pytest.mark.parametrize("d_s, d_a", DIMS)
-def test_models_against_scipy_and_gmr(d_s, d_a):
-    module = random_modules(d_s, d_a, seed=d_s + 7 * d_a)[0]
+def test_models_against_scipy_and_gmr(d_s, d_a, gate):
+    module = random_modules(d_s, d_a, seed=d_s + 7 * d_a, gate=gate)[0]
     s, sp, ap, sn = (v[0] for v in queries(d_s, d_a, 1, 15, seed=1))
     fwd, inv = module.forward_model, module.inverse_model
     x = torch.cat([s, sp, ap], -1).numpy()
@@ -232,12 +247,13 @@ def test_models_against_scipy_and_gmr(d_s, d_a):
 
 
 @pytest.mark.parametrize("d_s, d_a", DIMS)
-@pytest.mark.parametrize("responsibility", ["joint", "conditional"])
-def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility):
+@pytest.mark.parametrize("responsibility, gate", [("joint", "state"), ("conditional", "state"),
+                                                  ("joint", "all")])
+def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, gate):
     """With no filter, the blend is eq. 14: sum_j lambda_j E_gmr[a_t | s_t, s*_{t+1}, a_{t-1}]
     with lambda_j the scipy densities of eq. 13 (joint) or their conditionals; the online
-    step gives the same numbers."""
-    modules = random_modules(d_s, d_a, seed=3 * d_s + d_a)
+    step gives the same numbers (for either inverse gate)."""
+    modules = random_modules(d_s, d_a, seed=3 * d_s + d_a, gate=gate)
     mixer = MosaicMixer(modules, smoothing=0.0, responsibility=responsibility,
                         compensation_torque=0.2)
     s, sp, ap, sn = queries(d_s, d_a, 1, 12, seed=d_s * d_a)

@@ -447,11 +447,16 @@ class GaussianMixture(nn.Module):
 
     # ---- regression -----------------------------------------------------------------------
 
-    def condition(self, in_idx, out_idx, *, covariance: str = "total"
+    def condition(self, in_idx, out_idx, *, covariance: str = "total", gate_idx=None
                   ) -> GaussianMixtureRegression:
-        """Gaussian mixture regression of ``x[out_idx]`` given ``x[in_idx]`` (eqs. 6-12)."""
+        """Gaussian mixture regression of ``x[out_idx]`` given ``x[in_idx]`` (eqs. 6-12).
+
+        ``gate_idx`` (a subset of ``in_idx``) computes eq. 12's weights from those features
+        alone; see :class:`~torchmosaic.gmm.regression.GaussianMixtureRegression`.
+        """
         self._check_fitted("condition")
-        return GaussianMixtureRegression(self, in_idx, out_idx, covariance=covariance)
+        return GaussianMixtureRegression(self, in_idx, out_idx, covariance=covariance,
+                                         gate_idx=gate_idx)
 
     def regress(self, x_in, in_idx, out_idx, *, covariance: str = "total"
                 ) -> tuple[Tensor, Tensor]:

@@ -126,9 +126,18 @@ class GaussianMixtureRegression(nn.Module):
         Disjoint feature indices of the inputs q and the outputs.
     covariance : {"total", "paper"}
         Which mixture covariance `forward` reports (see `ConditionalMixture`).
+    gate_idx : sequence of int, optional
+        Features, a subset of ``in_idx``, that the weights beta (eq. 12) are computed from:
+        ``beta_k ∝ p_k N(q_gate | mu_gate,k, Sigma_gate,k)``, the marginal of the gate
+        features. Each component's conditional mean (eq. 8) still uses every input. None
+        (the default) is eq. 12, the gate being all of ``in_idx``. A gate that leaves out
+        inputs is a mixture of local linear experts chosen by the gate features alone: an
+        input outside the data moves the answer along the chosen experts' linear laws
+        instead of handing it to whichever component lies nearest in that input.
     """
 
-    def __init__(self, gmm: GaussianMixture, in_idx, out_idx, *, covariance: str = "total"):
+    def __init__(self, gmm: GaussianMixture, in_idx, out_idx, *, covariance: str = "total",
+                 gate_idx=None):
         super().__init__()
         if covariance not in ("total", "paper"):
             raise ValueError(f"covariance={covariance!r} is not known: use 'total' (law of total "
@@ -139,6 +148,18 @@ class GaussianMixtureRegression(nn.Module):
         self.in_idx = ins
         self.out_idx = outs
         self.covariance_mode = covariance
+        self.gate_idx = None
+        if gate_idx is not None:
+            gate = [int(i) for i in gate_idx]
+            unknown = sorted(set(gate) - set(ins))
+            if not gate or unknown or len(set(gate)) != len(gate):
+                raise ValueError(f"gate_idx={list(gate_idx)} must be distinct features among "
+                                 f"in_idx={ins}" + (f"; {unknown} are not" if unknown else ""))
+            if sorted(gate) != sorted(ins):
+                self.gate_idx = gate
+        #: positions of the gate features in the query (all of them for eq. 12)
+        self._gate = list(range(len(ins))) if self.gate_idx is None else [
+            ins.index(i) for i in self.gate_idx]
         self._single_shape = (1, len(ins))
         self._sizes = (gmm.n_components, len(ins), len(outs))
         self._cache: dict | None = None
@@ -153,7 +174,9 @@ class GaussianMixtureRegression(nn.Module):
         return len(self.out_idx)
 
     def extra_repr(self) -> str:
-        return f"in_idx={self.in_idx}, out_idx={self.out_idx}, covariance={self.covariance_mode!r}"
+        gate = "" if self.gate_idx is None else f", gate_idx={self.gate_idx}"
+        return (f"in_idx={self.in_idx}, out_idx={self.out_idx}, "
+                f"covariance={self.covariance_mode!r}{gate}")
 
     def _precompute(self) -> dict:
         """Query-independent terms from the parent's current parameters (differentiable).
@@ -174,8 +197,16 @@ class GaussianMixtureRegression(nn.Module):
         mu = gmm.means
         k, din, dout = gmm.n_components, len(self.in_idx), len(self.out_idx)
         cov_qq, (chol_qq, inv_chol, prec), regression, cond_cov = conditional_terms(cov, ins, outs)
-        log_norm = log_normalizer(gmm.log_weights, chol_qq)  # (K,)
         mu_q, mu_s = mu[:, ins], mu[:, outs]
+        gate = torch.as_tensor(self._gate, device=dev)
+        mu_gate = mu_q
+        if self.gate_idx is not None:  # eq. 12 on the gate's marginal: its own factors
+            chol_qq, inv_chol, prec_gate = precision_factors(cov_qq[:, gate][:, :, gate])
+            # the gate's precision inside the query's (zero on the other inputs)
+            embed = torch.eye(din, dtype=prec.dtype, device=dev)[gate]     # (G, Din)
+            prec = embed.T @ prec_gate @ embed                             # (K, Din, Din)
+            mu_gate = mu_q[:, gate]
+        log_norm = log_normalizer(gmm.log_weights, chol_qq)  # (K,)
         center = gmm.weights.detach() @ mu_q.detach()  # (Din,)
         shifted = mu_q - center  # (K, Din)
         rows, cols = torch.triu_indices(din, din, device=dev)
@@ -194,8 +225,8 @@ class GaussianMixtureRegression(nn.Module):
         return {"center": center, "linear": linear, "offset": offset,
                 "beta_coef": beta_coef, "means_coef": means_coef,
                 "quad": quad.T.contiguous(), "rows": rows, "cols": cols, "exact": exact,
-                "quad_full": -0.5 * prec.detach(),
-                "mu_q": mu_q, "inv_chol": inv_chol, "log_norm": log_norm,
+                "quad_full": -0.5 * prec.detach(), "gate": gate,
+                "mu_q": mu_gate, "inv_chol": inv_chol, "log_norm": log_norm,
                 "cond_cov": cond_cov, "cond_cov_flat": cond_cov.reshape(k, dout * dout)}
 
     def _raw(self) -> tuple[Tensor, Tensor, Tensor]:
@@ -302,7 +333,7 @@ class GaussianMixtureRegression(nn.Module):
             means = (feats[:, :1 + din] @ t["means_coef"]).view(n, k, dout)  # eq. 8
         exact = t["exact"]
         if exact.numel():
-            values = whitened_log_prob(x, t["mu_q"][exact], t["inv_chol"][exact],
+            values = whitened_log_prob(x[:, t["gate"]], t["mu_q"][exact], t["inv_chol"][exact],
                                        t["log_norm"][exact])  # (M, R)
             log_beta = (log_beta.index_copy_(1, exact, values) if inplace
                         else log_beta.index_copy(1, exact, values))
@@ -359,7 +390,7 @@ class GaussianMixtureRegression(nn.Module):
         log_beta += np.dot(lin[k + k * dout:].reshape(k, din), xc)  # eq. 12 numerator
         exact = c["exact"]
         if exact.size:
-            z = np.einsum("ri,rji->rj", q - c["mu_q"][exact], c["inv_chol"][exact])
+            z = np.einsum("ri,rji->rj", q[c["gate"]] - c["mu_q"][exact], c["inv_chol"][exact])
             log_beta[exact] = c["log_norm"][exact] - 0.5 * (z * z).sum(-1)
         top = log_beta.max()
         if not math.isfinite(top):

@@ -39,7 +39,11 @@ __all__ = [
     "fit_inverse_model",
     "fit_internal_model",
     "PROGRESS_ONSET",
+    "INVERSE_GATES",
 ]
+
+#: What chooses among an inverse model's Gaussians: the states only, or every input (paper).
+INVERSE_GATES = ("state", "all")
 
 #: ``desired="progress"`` counts a cap as moving past this displacement (rad): under load the
 #: wrist twists a few mrad on its finger contacts before the cap turns, and the
@@ -131,13 +135,17 @@ class _LatentGMM(nn.Module):
             return self.gmm.log_prob(z) + log_jacobian
         return _marginal_log_prob(self.gmm, z, cols) + log_jacobian
 
-    def regress(self, x_in: Tensor, in_idx: Sequence[int], out_idx: Sequence[int]
-                ) -> tuple[Tensor, Tensor]:
+    def regress(self, x_in: Tensor, in_idx: Sequence[int], out_idx: Sequence[int],
+                gate_idx: Sequence[int] | None = None) -> tuple[Tensor, Tensor]:
         """GMR (eqs. 8-12) of the physical outputs given physical inputs.
 
         Parameters
         ----------
         x_in : Tensor, shape (N, len(in_idx))
+        gate_idx : sequence of int, optional
+            The inputs eq. 12's weights are computed from (all of ``in_idx`` if None); see
+            :class:`~torchmosaic.gmm.regression.GaussianMixtureRegression`. The gate must
+            hold every column a gate column is differenced against.
 
         Returns
         -------
@@ -145,7 +153,7 @@ class _LatentGMM(nn.Module):
         covariance : Tensor, shape (N, len(out_idx), len(out_idx))
         """
         z_in = self.latent(x_in, in_idx)
-        result = self.gmm.condition(list(in_idx), list(out_idx))(z_in)
+        result = self.gmm.condition(list(in_idx), list(out_idx), gate_idx=gate_idx)(z_in)
         out = list(out_idx)
         scale = self.scale[out]
         mean = result.mean * scale + self.loc[out]
@@ -309,6 +317,16 @@ class InverseModel(_LatentGMM):
         Standardization of the latent features.
     d_s : int
         Number of state channels; ``d_a`` is half the rest.
+    gate : {"state", "all"}
+        What chooses among the Gaussians (eq. 12's weights beta). ``"all"`` is the paper's
+        GMR: every input, ``(s_t, s*_{t+1}, a_{t-1})``. ``"state"`` (the default) uses the
+        states ``(s_t, s*_{t+1})`` only, and ``a_{t-1}`` enters each Gaussian's own linear
+        law (eq. 8). With ``"all"``, a previous action beyond the demonstrated ones hands the
+        command to the Gaussian nearest in action, the one where the demonstrations ended
+        (the bottle: where the seal broke and the torque fell), so the command stops at the
+        levels shown. With ``"state"`` the state picks the law (the cap held, or turning)
+        and the law carries on past the data: "push harder while it does not move" holds
+        at any level (``docs/results.md``, the inverse-model gate).
 
     Attributes
     ----------
@@ -316,10 +334,13 @@ class InverseModel(_LatentGMM):
         Columns of ``(s_t, s*_{t+1}, a_{t-1})``.
     OUTPUTS : tuple of int
         Columns of ``a_t``.
+    GATE : tuple of int
+        The columns eq. 12's weights see (``INPUTS`` for ``gate="all"``).
     """
 
     def __init__(self, gmm: GaussianMixture, *, differences: bool = True,
-                 loc: Tensor | None = None, scale: Tensor | None = None, d_s: int = 1) -> None:
+                 loc: Tensor | None = None, scale: Tensor | None = None, d_s: int = 1,
+                 gate: str = "state") -> None:
         d, d_s = _n_features(gmm), int(d_s)
         d_a = (d - 2 * d_s) // 2
         if d_s < 1 or d_a < 1 or 2 * d_s + 2 * d_a != d:
@@ -334,6 +355,10 @@ class InverseModel(_LatentGMM):
         self.d_s, self.d_a = d_s, d_a
         self.INPUTS = tuple(range(2 * d_s + d_a))
         self.OUTPUTS = tuple(range(2 * d_s + d_a, d))
+        if gate not in INVERSE_GATES:
+            raise ValueError(f"gate must be one of {INVERSE_GATES}, got {gate!r}")
+        self.gate = gate
+        self.GATE = self.INPUTS if gate == "all" else tuple(range(2 * d_s))
 
     def command(self, s_t: Tensor, s_next_desired: Tensor, a_prev: Tensor) -> Tensor:
         """The command ``E[a_t | s_t, s*_{t+1}, a_{t-1}]`` (eq. 14's expectation, by GMR).
@@ -352,7 +377,8 @@ class InverseModel(_LatentGMM):
         s_t = as_states(s_t, self.d_s, batch, "s_t")[0]
         s_next_desired = as_states(s_next_desired, self.d_s, batch, "s_next_desired")[0]
         x_in = torch.cat([s_t, s_next_desired, a_prev], dim=-1)
-        return self.regress(x_in, self.INPUTS, self.OUTPUTS)[0]
+        gate = None if self.gate == "all" else self.GATE
+        return self.regress(x_in, self.INPUTS, self.OUTPUTS, gate)[0]
 
 
 class InternalModel(nn.Module):
@@ -439,6 +465,7 @@ class InternalModel(nn.Module):
             "forward_components": self.forward_model.n_components,
             "inverse_components": self.inverse_model.n_components,
             "differences": bool((self.forward_model.base >= 0).any()),
+            "inverse_gate": self.inverse_model.gate,
             "reference_length": int(self.reference.shape[0]),
             "d_s": self.d_s,
             "d_a": self.d_a,
@@ -448,7 +475,9 @@ class InternalModel(nn.Module):
     def from_spec(cls, spec: dict, dtype: torch.dtype = torch.float64) -> InternalModel:
         """An unfitted module with the shapes of ``spec`` (fill with ``load_state_dict``).
 
-        A spec without ``d_s``/``d_a`` (written before they existed) is the bottle's 1 and 2.
+        A spec without ``d_s``/``d_a`` (written before they existed) is the bottle's 1 and 2;
+        one without ``inverse_gate`` was trained and evaluated with the paper's GMR
+        (``"all"``).
         """
         d_s, d_a = int(spec.get("d_s", 1)), int(spec.get("d_a", 2))
 
@@ -458,7 +487,8 @@ class InternalModel(nn.Module):
         forward_model = ForwardModel(empty(spec["forward_components"], 2 * d_s + d_a),
                                      differences=spec["differences"], d_s=d_s)
         inverse_model = InverseModel(empty(spec["inverse_components"], 2 * d_s + 2 * d_a),
-                                     differences=spec["differences"], d_s=d_s)
+                                     differences=spec["differences"], d_s=d_s,
+                                     gate=spec.get("inverse_gate", "all"))
         reference = torch.zeros(int(spec["reference_length"]), d_s + d_a, dtype=dtype)
         return cls(forward_model, inverse_model, reference, spec.get("name", ""))
 
@@ -476,7 +506,8 @@ def _standardization(z_raw: Tensor) -> tuple[Tensor, Tensor]:
 
 def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bool,
                 reg_covar: float, max_iter: int, tol: float, n_init: int, seed: int,
-                progress: bool, selection: str = "bic", groups=None, folds=None, d_s: int = 1):
+                progress: bool, selection: str = "bic", groups=None, folds=None, d_s: int = 1,
+                **options):
     if data.dim() != 2:
         raise ValueError(f"{cls.__name__} data must be rows of shape (M, D), got "
                          f"{tuple(data.shape)}")
@@ -491,7 +522,7 @@ def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bo
     best, scores = select_n_components(z, candidates, criterion=selection, groups=groups,
                                        folds=folds, reg_covar=reg_covar, max_iter=max_iter,
                                        tol=tol, n_init=n_init, seed=seed, progress=progress)
-    model = cls(best, differences=differences, loc=loc, scale=scale, d_s=d_s)
+    model = cls(best, differences=differences, loc=loc, scale=scale, d_s=d_s, **options)
     return model, {int(k): float(v) for k, v in scores.items()}
 
 
@@ -535,14 +566,15 @@ def fit_forward_model(data: Tensor, candidates: Sequence[int], *, differences: b
 def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: bool = True,
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
                       n_init: int = 1, seed: int = 0, progress: bool = False,
-                      selection: str = "bic", groups=None, folds=None, d_s: int = 1
-                      ) -> tuple[InverseModel, dict[int, float]]:
+                      selection: str = "bic", groups=None, folds=None, d_s: int = 1,
+                      gate: str = "state") -> tuple[InverseModel, dict[int, float]]:
     """As :func:`fit_forward_model` for rows ``[s_t, s_{t+1}, a_{t-1}, a_t]``
-    (:meth:`torchmosaic.task.Task.inverse_rows`), data : Tensor, shape (M, 2 d_s + 2 d_a)."""
+    (:meth:`torchmosaic.task.Task.inverse_rows`), data : Tensor, shape (M, 2 d_s + 2 d_a);
+    ``gate`` is :class:`InverseModel`'s (what chooses among the Gaussians)."""
     return _fit_latent(InverseModel, torch.as_tensor(data, dtype=torch.float64), candidates,
                        differences=differences, reg_covar=reg_covar, max_iter=max_iter,
                        tol=tol, n_init=n_init, seed=seed, progress=progress,
-                       selection=selection, groups=groups, folds=folds, d_s=d_s)
+                       selection=selection, groups=groups, folds=folds, d_s=d_s, gate=gate)
 
 
 def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
@@ -551,8 +583,8 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        inverse_reg_covar: float | None = None,
                        forward_reg_covar: float | None = None,
                        forward_groups=None, inverse_groups=None, forward_folds=None,
-                       inverse_folds=None, d_s: int = 1, **fit_kwargs
-                       ) -> tuple[InternalModel, dict[str, dict[int, float]]]:
+                       inverse_folds=None, d_s: int = 1, inverse_gate: str = "state",
+                       **fit_kwargs) -> tuple[InternalModel, dict[str, dict[int, float]]]:
     """Fit one module's forward and inverse models by EM and a selection criterion.
 
     Parameters
@@ -569,6 +601,8 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
         Segment and held-out fold of each row (see :func:`fit_forward_model`).
     d_s : int
         Number of state channels.
+    inverse_gate : {"state", "all"}
+        What chooses among the inverse model's Gaussians (:class:`InverseModel`).
     **fit_kwargs
         ``selection``, ``reg_covar``, ``max_iter``, ... of :func:`fit_forward_model`.
 
@@ -585,6 +619,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                                              d_s=d_s, **with_reg(forward_reg_covar))
     inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates,
                                              groups=inverse_groups, folds=inverse_folds,
-                                             d_s=d_s, **with_reg(inverse_reg_covar))
+                                             d_s=d_s, gate=inverse_gate,
+                                             **with_reg(inverse_reg_covar))
     return InternalModel(forward_model, inverse_model, reference, name), \
         {"forward": bic_f, "inverse": bic_i}

@@ -131,10 +131,11 @@ class _FastPath:
         ins, outs = list(model.INPUTS), list(model.OUTPUTS)
         # eq. 8 in latent coordinates: z_out = mu_o + R (z_in - mu_i), R = S_oi S_ii^{-1},
         # from the same function as the torch GMR
-        cov_ii, _, gain, _ = conditional_terms(torch.from_numpy(cov), ins, outs)
-        cov_ii, gain = cov_ii.numpy(), gain.numpy()                            # (K,o,i)
+        gain = conditional_terms(torch.from_numpy(cov), ins, outs)[2].numpy()  # (K,o,i)
         a_in, b_in = a[np.ix_(ins, ins)], b[ins]         # latent inputs from physical inputs
-        beta = gaussian_log_density_columns(log_w, means[:, ins], cov_ii, a_in, b_in)  # eq. 12
+        gate = list(model.GATE)                         # eq. 12 on the gate's marginal
+        beta = gaussian_log_density_columns(log_w, means[:, gate], cov[:, gate][:, :, gate],
+                                            a[np.ix_(gate, ins)], b[gate])
         scale = model.scale.detach().double().cpu().numpy()[outs]
         loc = model.loc.detach().double().cpu().numpy()[outs]
         # physical a_t = z_out * scale + loc + x[base]: affine in the physical inputs
