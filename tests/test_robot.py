@@ -135,13 +135,24 @@ def test_episodes_are_randomized_reproducibly_and_shared():
     a = make_episodes(bottle, _cfg(), 20, seed=3)
     b = make_episodes(bottle, _cfg(), 5, seed=3)
     assert a[:5] == b
-    scales = np.array([s.friction_scale for s in a])
-    assert scales.min() >= 0.85 and scales.max() <= 1.15 and scales.std() > 0.03
+    # by default the demonstrator's spread: b4's seal 3 +- 0.35 N·m, its thread +- 8 %
+    seals = np.array([s.bottle.seal_torque for s in a])
+    threads = np.array([s.thread_scale for s in a])
+    assert seals.min() >= 2.65 and seals.max() <= 3.35 and seals.std() > 0.1
+    assert threads.min() >= 0.92 and threads.max() <= 1.08 and threads.std() > 0.02
     for spec in a:
         assert math.isclose(spec.bottle.seal_torque, 3.0 * spec.friction_scale)
-        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.friction_scale)
+        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.thread_scale)
+        assert math.isclose(spec.bottle.restiction_torque, 1.3 * spec.thread_scale)
     assert len({s.grasp_offset for s in a}) == 20
     assert make_episodes(bottle, _cfg(), 3, seed=4)[0] != a[0]
+    # the same draws as the demonstrator's re-tightening of a demonstration
+    rng = np.random.default_rng([3, 0])
+    assert bottle.retightened(rng)[0] == a[0].bottle
+    # a number scales every friction torque by one factor, as earlier versions did
+    for spec in make_episodes(bottle, _cfg(friction_randomization=0.15), 20, seed=3):
+        assert 0.85 <= spec.friction_scale <= 1.15
+        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.friction_scale)
 
 
 def test_ramp_episode_opens_b1():

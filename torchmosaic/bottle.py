@@ -42,6 +42,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from torchmosaic._resources import CONF_DIR
 
 __all__ = [
@@ -94,6 +96,18 @@ class Bottle:
         Thread travel (rad) over which that drag is released, as ``1 - (angle / release)**3``
         (the liner decompresses and the bridges snap as the cap rises; ~110 deg, i.e. about
         0.8 mm of rise on a 2.7 mm pitch). Unsourced: calibrated to reproduce Table 2.
+    seal_spread : float
+        Half-width (N·m) of the seal's spread from one trial to the next: the bottle is
+        re-tightened by hand before each demonstration "with the same scale of tightness"
+        (paper sec. 4.1.2), without a torque meter, so the seal varies uniformly by up to
+        ``+-min(seal_spread, seal_spread_share * seal_torque)`` [E]. The demonstrator and the
+        robot evaluation both draw from it (:meth:`retightened`).
+    seal_spread_share : float
+        The largest relative half-width of that spread (0.35 = +-35 %).
+    thread_spread : float
+        Relative half-width of the uniform trial-to-trial factor on the thread friction
+        (kinetic and restiction torques): lubricant or adhesive film, storage and
+        temperature, +-8 % (Dulal et al. 2018).
     """
 
     name: str
@@ -106,6 +120,9 @@ class Bottle:
     description: str = ""
     seal_drag: float = 0.85
     seal_release_angle: float = 1.9
+    seal_spread: float = 0.35
+    seal_spread_share: float = 0.35
+    thread_spread: float = 0.08
 
     def __post_init__(self) -> None:
         for key in ("seal_torque", "kinetic_torque", "restiction_torque", "open_angle",
@@ -123,6 +140,14 @@ class Bottle:
                 and math.isfinite(self.seal_release_angle) and self.seal_release_angle > 0):
             raise ValueError(f"bottle {self.name!r}: field 'seal_release_angle' must be a "
                              f"positive number, got {self.seal_release_angle!r}")
+        for key in ("seal_spread", "seal_spread_share", "thread_spread"):
+            value = getattr(self, key)
+            if not (isinstance(value, (int, float)) and 0.0 <= value < (
+                    math.inf if key == "seal_spread" else 1.0)):
+                raise ValueError(f"bottle {self.name!r}: field {key!r} must be >= 0"
+                                 + ("" if key == "seal_spread" else " and < 1")
+                                 + f", got {value!r}; fix it in conf/bottle/{self.name}.yaml "
+                                 "or the override")
         if not self.kinetic_torque <= self.restiction_torque <= self.seal_torque:
             raise ValueError(
                 f"bottle {self.name!r}: need kinetic_torque <= restiction_torque <= seal_torque, "
@@ -156,6 +181,25 @@ class Bottle:
     def replace(self, **changes) -> Bottle:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    def retightened(self, rng: np.random.Generator) -> tuple[Bottle, float, float]:
+        """The bottle as re-tightened by hand for one trial (two draws from ``rng``).
+
+        Returns
+        -------
+        bottle : Bottle
+            The seal moved uniformly within ``seal_spread``/``seal_spread_share``, the
+            thread friction scaled uniformly within ``1 +- thread_spread``.
+        seal_scale, thread_scale : float
+            The two factors.
+        """
+        half = min(self.seal_spread_share * self.seal_torque, self.seal_spread)
+        tight = 1.0 + rng.uniform(-half, half) / self.seal_torque
+        slick = rng.uniform(1.0 - self.thread_spread, 1.0 + self.thread_spread)
+        bottle = self.replace(seal_torque=self.seal_torque * tight,
+                              kinetic_torque=self.kinetic_torque * slick,
+                              restiction_torque=self.restiction_torque * slick)
+        return bottle, float(tight), float(slick)
 
 
 @dataclass(frozen=True)

@@ -318,6 +318,9 @@ class BottleConfig:
     thread_pitch: float = 0.0027
     seal_drag: float = 0.85
     seal_release_angle: float = 1.9
+    seal_spread: float = 0.35
+    seal_spread_share: float = 0.35
+    thread_spread: float = 0.08
     description: str = ""
 
 

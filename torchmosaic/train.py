@@ -262,12 +262,16 @@ def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict
     try:
         result = learn(plain, progress=progress, on_stage=lambda name, s: overall.update(1))
         start = time.perf_counter()
+        from torchmosaic.robot.evaluation import robot_reference
+
         metrics = metrics_from_result(result)
         config = OmegaConf.to_container(cfg, resolve=True)
         checkpoint_path = save_checkpoint(
             run_dir / "checkpoint.pt", mosaic=result.mosaic, single=result.single,
             config=config, cycle_angle=result.cycle_angle,
             cluster_labels=result.clustering.labels.clone(),
+            robot_reference=robot_reference(result.demos, result.clustering.labels,
+                                            result.train_indices, result.single, plain.cluster),
             segment_labels=[f"{s.label}_r{s.repetition}" for s in result.demos.segments],
             metrics={k: v for k, v in metrics.items() if k in ("n_modules", "heldout_rmse",
                                                                  "n_components")})

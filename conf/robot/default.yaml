@@ -9,7 +9,7 @@ max_cycles: 15
 cycle_angle: null         # null: the demonstrated mean from the checkpoint
 angle_noise: 0.0005       # rad, filtered 100 Hz wrist-joint reading (x 0.5-1.5 per episode)
 torque_noise: 0.0005      # N·m
-friction_randomization: 0.15
+friction_randomization: null  # null: each episode's bottle re-tightened as the demonstrator's (bottle.seal_spread, thread_spread); r: all friction x U(1-r, 1+r)
 grasp_offset_std: 0.001   # m
 max_grip: 300.0           # N, total squeeze
 max_cap_torque: 5.0       # N·m

@@ -427,16 +427,9 @@ def synthesize_one(setup: str, repetition: int, rng: np.random.Generator,
     if cap_name not in CAPS:
         raise ValueError(f"setup {setup!r}: unknown cap {cap_name!r}; caps are {sorted(CAPS)}")
     cap = CAPS[cap_name]
-    # the bottle is re-tightened before each demonstration "with the same scale of
-    # tightness" (paper sec. 4.1.2), by hand, without a torque meter: the seal varies by
-    # up to +/-30 %, at most +/-0.3 N·m [E], and the thread friction by +/-8 % (lubricant
-    # or adhesive film, storage and temperature; Dulal et al. 2018)
-    spread = min(0.35 * bottle.seal_torque, 0.35)
-    tight = 1.0 + rng.uniform(-spread, spread) / bottle.seal_torque
-    slick = rng.uniform(0.92, 1.08)
-    bottle = bottle.replace(seal_torque=bottle.seal_torque * tight,
-                            kinetic_torque=bottle.kinetic_torque * slick,
-                            restiction_torque=bottle.restiction_torque * slick)
+    # the bottle is re-tightened before each demonstration (Bottle.seal_spread, the one
+    # source of the spread; the robot evaluation draws its episodes from it too)
+    bottle = bottle.retightened(rng)[0]
     style = _draw_style(rng, cap)
     friction = CapFriction(bottle)
     dt = 1.0 / _SIM_RATE

@@ -47,9 +47,12 @@ class RobotConfig:
         seal (see the robot section of the report).
     torque_noise : float
         Standard deviation (N·m) of the torque reading.
-    friction_randomization : float
-        Relative half-width of the uniform randomization of the bottle's friction torques
-        per episode (0.15 = +-15 %).
+    friction_randomization : float or None
+        None (the default): each episode's bottle is re-tightened as the demonstrator's was
+        (:meth:`torchmosaic.bottle.Bottle.retightened`, the bottle's ``seal_spread`` and
+        ``thread_spread``), so a trained bottle is evaluated on its demonstrated
+        distribution. A number r scales every friction torque by one factor uniform in
+        ``1 +- r`` instead (0.15 = +-15 %, the default of earlier versions).
     grasp_offset_std : float
         Standard deviation (m) of the grasp position offset from the cap axis per episode.
     max_grip : float
@@ -136,7 +139,7 @@ class RobotConfig:
     cycle_angle: float | None = None
     angle_noise: float = 0.0005
     torque_noise: float = 0.0005
-    friction_randomization: float = 0.15
+    friction_randomization: float | None = None
     grasp_offset_std: float = 0.001
     max_grip: float = 300.0
     max_cap_torque: float = 5.0
@@ -186,7 +189,7 @@ class RobotConfig:
                     "ramp_grip_ratio", "ramp_max_torque", "rendered_inertia", "free_torque"):
             positive(key)
         for key in ("angle_noise", "torque_noise", "grasp_offset_std", "min_grip",
-                    "joint_damping", "jacobian_tolerance", "wrist_margin", "friction_randomization",
+                    "joint_damping", "jacobian_tolerance", "wrist_margin",
                     "velocity_noise", "grip_noise", "grip_integral_gain"):
             non_negative(key)
         if self.physics_dt > 0.005:
@@ -197,7 +200,9 @@ class RobotConfig:
             raise ValueError(
                 f"robot.control_rate_hz ({self.control_rate_hz}) must divide the physics rate "
                 f"1/physics_dt ({1.0 / self.physics_dt:g} Hz) into a whole number of steps")
-        if self.friction_randomization >= 1.0:
+        if self.friction_randomization is not None:
+            non_negative("friction_randomization")
+        if self.friction_randomization is not None and self.friction_randomization >= 1.0:
             raise ValueError(f"robot.friction_randomization must be < 1 (a relative half-width),"
                              f" got {self.friction_randomization}")
         for key in ("cycles", "max_cycles", "render_fps"):

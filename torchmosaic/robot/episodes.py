@@ -1,9 +1,12 @@
 """Randomized robot episodes, run in parallel across cores.
 
-Episode ``i`` of a bottle is the same for every controller: its bottle friction (scaled by a
-factor uniform in ``1 +- friction_randomization``), wrist-angle noise level and grasp offset
-come from ``numpy.random.default_rng([seed, i])``, so the baselines run on exactly the
-episodes MOSAIC runs on.
+Episode ``i`` of a bottle is the same for every controller: its bottle friction, wrist-angle
+noise level and grasp offset come from ``numpy.random.default_rng([seed, i])``, so the
+baselines run on exactly the episodes MOSAIC runs on. The friction is drawn as the
+demonstrator's was, by :meth:`torchmosaic.bottle.Bottle.retightened` (the bottle's
+``seal_spread`` and ``thread_spread``): a trained bottle is evaluated on the distribution it
+was demonstrated on. ``robot.friction_randomization`` (a number) scales every friction torque
+by one factor uniform in ``1 +- r`` instead, as earlier versions did.
 """
 
 from __future__ import annotations
@@ -35,8 +38,11 @@ class EpisodeSpec:
     ----------
     index : int
     bottle : Bottle
-        The bottle with its friction torques scaled by ``friction_scale``.
+        The bottle of this episode (re-tightened, see the module docstring).
     friction_scale : float
+        Its seal torque over the nominal one.
+    thread_scale : float
+        Its kinetic (and restiction) torque over the nominal one.
     grasp_offset : (float, float)
         Bottle shift (m) from where the robot expects it.
     angle_noise : float
@@ -50,6 +56,7 @@ class EpisodeSpec:
     grasp_offset: tuple[float, float]
     angle_noise: float
     noise_seed: int
+    thread_scale: float = 1.0
 
 
 def make_episodes(bottle: Bottle, cfg: RobotConfig, n: int, seed: int) -> list[EpisodeSpec]:
@@ -58,14 +65,17 @@ def make_episodes(bottle: Bottle, cfg: RobotConfig, n: int, seed: int) -> list[E
     for i in range(n):
         rng = np.random.default_rng([int(seed), i])
         r = cfg.friction_randomization
-        scale = float(rng.uniform(1.0 - r, 1.0 + r))
+        if r is None:               # the demonstrator's own spread (Bottle.retightened)
+            randomized, scale, thread = bottle.retightened(rng)
+        else:
+            scale = thread = float(rng.uniform(1.0 - r, 1.0 + r))
+            randomized = bottle.replace(seal_torque=bottle.seal_torque * scale,
+                                        kinetic_torque=bottle.kinetic_torque * scale,
+                                        restiction_torque=bottle.restiction_torque * scale)
         offset = rng.normal(0.0, cfg.grasp_offset_std, size=2)
         noise = float(cfg.angle_noise * rng.uniform(0.5, 1.5))
-        randomized = bottle.replace(seal_torque=bottle.seal_torque * scale,
-                                    kinetic_torque=bottle.kinetic_torque * scale,
-                                    restiction_torque=bottle.restiction_torque * scale)
         specs.append(EpisodeSpec(i, randomized, scale, (float(offset[0]), float(offset[1])),
-                                 noise, int(rng.integers(2**31 - 1))))
+                                 noise, int(rng.integers(2**31 - 1)), thread))
     return specs
 
 
@@ -129,6 +139,7 @@ def run_episode(spec: EpisodeSpec, source: tuple, cfg: RobotConfig, cycle_angle:
     from torchmosaic.robot.scene import Scene
 
     params = {"index": spec.index, "friction_scale": spec.friction_scale,
+              "thread_scale": spec.thread_scale,
               "grasp_offset": list(spec.grasp_offset), "angle_noise": spec.angle_noise,
               "seal_torque": spec.bottle.seal_torque}
     try:

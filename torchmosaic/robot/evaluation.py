@@ -135,57 +135,106 @@ def run_human(specs, robot: RobotConfig) -> dict:
     return {"summary": summary, "profiles": profiles}
 
 
-def _training_reference(checkpoint: dict, bottle: str, cap: str) -> dict:
-    """What the metrics compare with, rebuilt from the checkpoint's data config.
+def robot_reference(demos, labels, train_indices, single, cluster) -> dict:
+    """What the robot metrics compare with, from the training run (stored in its checkpoint).
 
-    ``expected``: cycle -> module index (0-based) of the human's segments of this bottle (the
-    clustering's labels for a trained setup, else the nearest cluster by the clustering's
-    distance); ``threshold``: the single forward model's 0.1 % log-likelihood quantile on its
-    training rows; ``feature_scale``: the clustering's feature scale.
+    Parameters
+    ----------
+    demos : DemoSet
+        The demonstrations the run learned from.
+    labels : sequence of int
+        The clustering's module (0-based) of every segment of ``demos``.
+    train_indices : sequence of int
+        The segments the models were trained on.
+    single : MosaicMixer
+        The one-module baseline (its forward model saw every training segment).
+    cluster : mapping or ClusterConfig
+        The clustering's settings (``method``, ``gamma``, ``normalize``).
+
+    Returns
+    -------
+    dict
+        ``threshold``: the single forward model's 0.1 % log-likelihood quantile on its
+        training rows (:func:`~torchmosaic.robot.metrics.out_of_data_share`);
+        ``feature_scale``: the clustering's feature scale; ``distance``: its soft-DTW
+        settings; ``expected``: setup -> cycle -> module of the human's segments (the
+        clustering's labels, the majority over repetitions); ``series`` and ``labels``: the
+        scaled segment series and their modules, to place an untrained bottle's human
+        cycles in the nearest cluster.
     """
-    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.robot.metrics import log_likelihood_threshold
+
+    def get(key):
+        return cluster[key] if isinstance(cluster, dict) else getattr(cluster, key)
+
+    labels = [int(v) for v in labels]
+    if len(labels) != len(demos):
+        raise ValueError(f"{len(labels)} cluster labels for {len(demos)} segments")
+    by_setup: dict[str, dict[int, list[int]]] = {}
+    for segment, label in zip(demos.segments, labels):
+        by_setup.setdefault(segment.setup, {}).setdefault(int(segment.cycle), []).append(label)
+    expected = {setup: {str(c): max(set(v), key=v.count) for c, v in cycles.items()}
+                for setup, cycles in by_setup.items()}
+    return {"threshold": log_likelihood_threshold(single, demos.forward_data(train_indices)),
+            "feature_scale": [float(v) for v in demos.feature_scale],
+            "distance": {"method": get("method"), "gamma": float(get("gamma")),
+                         "normalize": get("normalize")},
+            "expected": expected, "n_cycles": int(max(s.cycle for s in demos.segments)),
+            "series": [s.clone() for s in demos.series()], "labels": labels}
+
+
+def _legacy_reference(checkpoint: dict) -> dict:
+    """:func:`robot_reference` rebuilt from the data config of a checkpoint written before
+    checkpoints stored it (synthesizes the training data again)."""
     from torchmosaic.checkpoint import load_controllers
-    from torchmosaic.config import DataConfig
-    from torchmosaic.data.synthesize import demonstrate
-    from torchmosaic.dtw import pairwise
+    from torchmosaic.config import ClusterConfig, DataConfig
     from torchmosaic.pipeline import load_demonstrations, split_repetitions
-    from torchmosaic.robot.metrics import human_profile, log_likelihood_threshold
 
     data = DataConfig(**checkpoint["config"]["data"])
     demos, _ = load_demonstrations(data)
-    labels = [int(v) for v in checkpoint["cluster_labels"]]
-    if len(labels) != len(demos):
-        raise ValueError("the checkpoint's clustering does not match its data config")
     train, _ = split_repetitions(demos, data.heldout_repetitions)
-    single = load_controllers(checkpoint)["single"]
-    threshold = log_likelihood_threshold(single, demos.forward_data(train))
-    scale = [float(v) for v in demos.feature_scale]
+    cluster = checkpoint["config"].get("cluster") or dataclasses.asdict(ClusterConfig())
+    return robot_reference(demos, checkpoint["cluster_labels"], train,
+                           load_controllers(checkpoint)["single"], cluster)
+
+
+def _training_reference(checkpoint: dict, bottle: str, cap: str) -> dict:
+    """The checkpoint's :func:`robot_reference`, with ``expected`` for this bottle and cap.
+
+    ``expected``: cycle -> module index (0-based) of the human's segments of this bottle (the
+    clustering's labels for a trained setup, else the nearest cluster by the clustering's
+    distance to the human's cycles on the nominal bottle).
+    """
+    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.data.synthesize import demonstrate
+    from torchmosaic.dtw import pairwise
+    from torchmosaic.robot.metrics import human_profile
+
+    stored = checkpoint.get("robot_reference")
+    reference = dict(stored) if stored is not None else _legacy_reference(checkpoint)
     setup = f"{bottle}{cap}"
-    expected: dict[int, int] = {}
-    by_cycle: dict[int, list[int]] = {}
-    for segment, label in zip(demos.segments, labels):
-        if segment.setup == setup:
-            by_cycle.setdefault(int(segment.cycle), []).append(label)
     source = "clustering"
-    if by_cycle:
-        expected = {c: max(set(v), key=v.count) for c, v in by_cycle.items()}
-    else:  # an unseen bottle: the human's synthesized segments go to the nearest cluster
+    expected = {int(c): int(m) for c, m in reference["expected"].get(setup, {}).items()}
+    if not expected:  # an unseen bottle: the human's cycles go to the nearest cluster
         source = "nearest cluster"
         try:
             nominal = load_bottle(bottle)
         except FileNotFoundError:
             nominal = None
         if nominal is not None:
-            human = []
-            for rep in range(3):
-                runs, _ = demonstrate(nominal, CAPS[cap], np.random.default_rng([7, rep]))
-                human.extend((c + 1, human_profile(r)) for c, r in enumerate(runs[:data.n_cycles]))
             import torch
 
-            train_series = demos.series()
-            series = train_series + [torch.as_tensor(p / np.asarray(scale), dtype=torch.float64)
+            scale = np.asarray(reference["feature_scale"])
+            labels = [int(v) for v in reference["labels"]]
+            human = []
+            for rep in range(3):  # the human baseline's demonstrator, not the models' data
+                runs, _ = demonstrate(nominal, CAPS[cap], np.random.default_rng([7, rep]))
+                human.extend((c + 1, human_profile(r))
+                             for c, r in enumerate(runs[:reference["n_cycles"]]))
+            train_series = list(reference["series"])
+            series = train_series + [torch.as_tensor(p / scale, dtype=torch.float64)
                                      for _, p in human]
-            matrix = pairwise(series).numpy()
+            matrix = pairwise(series, **reference["distance"]).numpy()
             n = len(train_series)
             k = max(labels) + 1
             votes: dict[int, list[int]] = {}
@@ -194,8 +243,9 @@ def _training_reference(checkpoint: dict, bottle: str, cap: str) -> dict:
                 mean = [row[[j for j in range(n) if labels[j] == m]].mean() for m in range(k)]
                 votes.setdefault(c, []).append(int(np.argmin(mean)))
             expected = {c: max(set(v), key=v.count) for c, v in votes.items()}
-    return {"expected": expected, "threshold": threshold, "feature_scale": scale,
-            "expected_source": source}
+    return {"expected": expected, "threshold": float(reference["threshold"]),
+            "feature_scale": [float(v) for v in reference["feature_scale"]],
+            "distance": dict(reference["distance"]), "expected_source": source}
 
 
 def _rtf(results) -> float | None:
@@ -433,6 +483,7 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
     if human is not None:
         summary["human"] = human["summary"]
     scale = reference["feature_scale"] if reference else DEFAULT_FEATURE_SCALE
+    distance = reference["distance"] if reference else {}
     from torchmosaic.robot.metrics import (
         module_agreement,
         out_of_data_share,
@@ -445,7 +496,7 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
         entry = summary[name]
         if human_profiles:
             robot_profiles = [[turn_profile(t) for t in r.turns if len(t["s"])] for r in rs]
-            distances = profile_distance(robot_profiles, human_profiles, scale)
+            distances = profile_distance(robot_profiles, human_profiles, scale, **distance)
             entry["distance_to_human"] = _nanmean(distances)
         if reference:
             entry["out_of_data_share"] = out_of_data_share(
@@ -457,7 +508,8 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
                                                          expected.items()}
     if human is not None and human_profiles:
         summary["human"]["distance_to_human"] = _nanmean(
-            profile_distance(human_profiles, human_profiles, scale, exclude_self=True))
+            profile_distance(human_profiles, human_profiles, scale, exclude_self=True,
+                             **distance))
         if reference:  # the metric's own floor: the demonstrator's states, as the robot logs them
             summary["human"]["out_of_data_share"] = out_of_data_share(
                 controllers["single"],

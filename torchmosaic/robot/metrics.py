@@ -90,6 +90,7 @@ def grip_statistics(profiles: Sequence[np.ndarray], dt: float) -> dict:
 
 def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequence[np.ndarray]],
                      feature_scale: Sequence[float], *, n_cycles: int = 4, gamma: float = 0.1,
+                     method: str = "divergence", normalize: str | None = "path",
                      exclude_self: bool = False) -> list[float]:
     """Distance of each robot episode's cycles to the human's same cycles.
 
@@ -101,8 +102,10 @@ def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequ
         What ``[angle, torque, grip]`` are divided by (the data config's, as the clustering).
     n_cycles : int
         Cycles compared (the training data's first ``n_cycles``).
-    gamma : float
-        Soft-DTW smoothing of the divergence (the clustering's).
+    gamma, method, normalize : float, str, str or None
+        The distance of :func:`torchmosaic.dtw.pairwise`: pass the clustering's
+        (``cluster.gamma``, ``cluster.method``, ``cluster.normalize`` of the checkpoint's
+        config; the defaults are those of ``conf/cluster/default.yaml``).
     exclude_self : bool
         ``robot`` is ``human``: compare each run with the other runs only.
 
@@ -110,8 +113,7 @@ def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequ
     -------
     list of float
         Per robot episode: the mean over its first ``n_cycles`` cycles and over the human
-        runs of the path-normalized soft-DTW divergence (the clustering's distance). NaN for
-        an episode without cycles.
+        runs of the clustering's distance. NaN for an episode without cycles.
     """
     from torchmosaic.dtw import pairwise
 
@@ -125,7 +127,7 @@ def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequ
                     owner.append((side, r, c))
     if not series:
         return [math.nan] * len(robot)
-    matrix = pairwise(series, gamma=gamma).numpy()
+    matrix = pairwise(series, method=method, gamma=gamma, normalize=normalize).numpy()
     out = []
     for r in range(len(robot)):
         values = []
@@ -150,14 +152,21 @@ def log_likelihood_threshold(single, forward_rows: torch.Tensor, quantile: float
         Training rows ``(s_t, s_{t-1}, torque_{t-1}, grip_{t-1})``.
     """
     rows = torch.as_tensor(forward_rows, dtype=torch.float64)
+    return float(torch.quantile(_joint_log_likelihood(single, rows), quantile))
+
+
+def _joint_log_likelihood(single, rows: torch.Tensor) -> torch.Tensor:
+    """``log p(s_t, s_{t-1}, a_{t-1})`` of the single forward model (eq. 13's joint density,
+    whatever the mixer's ``responsibility`` option), rows ``(s_t, s_{t-1}, torque, grip)``."""
+    forward_model = single.internal_models[0].forward_model
     with torch.no_grad():
-        ll = single.log_likelihoods(rows[:, 0], rows[:, 1], rows[:, 2:4])[..., 0]
-    return float(torch.quantile(ll, quantile))
+        return forward_model.log_likelihood(rows[:, 0], rows[:, 1], rows[:, 2:4])
 
 
 def out_of_data_share(single, turns: Sequence[dict], threshold: float) -> float | None:
     """Share of control steps whose forward inputs ``(s_t, s_{t-1}, a_{t-1})`` fall below
-    ``threshold`` (:func:`log_likelihood_threshold`) under the single GMM."""
+    ``threshold`` (:func:`log_likelihood_threshold`) under the single GMM's joint density
+    (one definition, whatever the mixer's ``responsibility`` option)."""
     rows = []
     for turn in turns:
         s = np.asarray(turn["s"], float)
@@ -168,9 +177,7 @@ def out_of_data_share(single, turns: Sequence[dict], threshold: float) -> float 
     if not rows:
         return None
     x = torch.as_tensor(np.concatenate(rows), dtype=torch.float64)
-    with torch.no_grad():
-        ll = single.log_likelihoods(x[:, 0], x[:, 1], x[:, 2:4])[..., 0]
-    return float((ll < threshold).double().mean())
+    return float((_joint_log_likelihood(single, x) < threshold).double().mean())
 
 
 def module_agreement(turns: Sequence[dict], expected: dict[int, int], dt: float,
