@@ -63,7 +63,7 @@ def random_gmm(k: int, d: int, g: torch.Generator) -> GaussianMixture:
 
 
 def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3)),
-                   differences: bool = True, gate: str = "state") -> list[InternalModel]:
+                   differences: bool = True, inputs: str | None = None) -> list[InternalModel]:
     g = torch.Generator().manual_seed(seed)
     modules = []
     nf, ni = 2 * d_s + d_a, 2 * d_s + 2 * d_a
@@ -73,7 +73,7 @@ def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3))
                            scale=torch.rand(nf, generator=g) + 0.5)
         inv = InverseModel(random_gmm(ki, ni, g), differences=differences, d_s=d_s,
                            loc=torch.randn(ni, generator=g) * 0.1,
-                           scale=torch.rand(ni, generator=g) + 0.5, gate=gate)
+                           scale=torch.rand(ni, generator=g) + 0.5, inputs=inputs)
         reference = torch.randn(12 + 4 * j, d_s + d_a, generator=g).cumsum(0) * 0.1
         modules.append(InternalModel(fwd, inv, reference, name=f"m{j}"))
     return modules
@@ -91,15 +91,29 @@ def scipy_log_density(model, x: np.ndarray, cols=None) -> np.ndarray:
 
 
 def gmr_commands(model: InverseModel, x_in: np.ndarray) -> np.ndarray:
-    """The GMR mean of a_t given (s_t, s*_{t+1}, a_{t-1}) on the physical GMM: gmr's predict
-    for the paper's gate (``"all"``); for a gate on the states, the weights from scipy's
-    densities of the gate's marginal and each component's conditional mean by numpy."""
+    """The GMR mean of a_t given (s_t, s*_{t+1}, a_{t-1}) on the physical GMM.
+
+    ``inputs="all"``: gmr's predict (the paper's GMR). ``"state"``: a_{t-1} plus gmr's
+    predict of the increment a_t - a_{t-1} given the states, on the physical GMM of
+    (s_t, s*_{t+1}, a_{t-1}, a_t - a_{t-1}). ``"state_gate"``: the weights from scipy's
+    densities of the states' marginal, each component's mean on every input by numpy.
+    """
     w, mu, cov = physical_gmm(model)
-    ins = list(model.INPUTS)
-    if model.gate == "all":
+    ins, outs = list(model.INPUTS), list(model.OUTPUTS)
+    if model.inputs == "all":
         ref = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
         return ref.predict(np.array(ins), x_in)
-    gate, outs = list(model.GATE), list(model.OUTPUTS)
+    if model.inputs == "state":
+        prev = [model.base.tolist()[c] for c in outs]        # a_{t-1} columns
+        t = np.eye(mu.shape[1])
+        t[outs, prev] = -1.0                                  # a_t -> a_t - a_{t-1}
+        ref = RefGMM(n_components=len(w), priors=w, means=mu @ t.T,
+                     covariances=t @ cov @ t.T)
+        states = list(model.GATE)
+        # gmr predicts every other feature, (a_{t-1}, a_t - a_{t-1}): keep the increment
+        increment = ref.predict(np.array(states), x_in[:, states])[:, -len(outs):]
+        return x_in[:, prev] + increment
+    gate = list(model.GATE)
     log_beta = np.stack([np.log(w[k]) + np.atleast_1d(multivariate_normal(
         mu[k, gate], cov[k][np.ix_(gate, gate)]).logpdf(x_in[:, gate]))
         for k in range(len(w))], -1)                                    # (N, K)
@@ -221,10 +235,10 @@ def test_quadratic_forms_against_scipy():
 # models and mixer against the references, any dims
 # ---------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("gate", ["state", "all"])
+@pytest.mark.parametrize("inputs", ["state", "state_gate", "all"])
 @pytest.mark.parametrize("d_s, d_a", DIMS)
-def test_models_against_scipy_and_gmr(d_s, d_a, gate):
-    module = random_modules(d_s, d_a, seed=d_s + 7 * d_a, gate=gate)[0]
+def test_models_against_scipy_and_gmr(d_s, d_a, inputs):
+    module = random_modules(d_s, d_a, seed=d_s + 7 * d_a, inputs=inputs)[0]
     s, sp, ap, sn = (v[0] for v in queries(d_s, d_a, 1, 15, seed=1))
     fwd, inv = module.forward_model, module.inverse_model
     x = torch.cat([s, sp, ap], -1).numpy()
@@ -247,13 +261,13 @@ def test_models_against_scipy_and_gmr(d_s, d_a, gate):
 
 
 @pytest.mark.parametrize("d_s, d_a", DIMS)
-@pytest.mark.parametrize("responsibility, gate", [("joint", "state"), ("conditional", "state"),
-                                                  ("joint", "all")])
-def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, gate):
+@pytest.mark.parametrize("responsibility, inputs", [
+    ("joint", "state"), ("conditional", "state"), ("joint", "state_gate"), ("joint", "all")])
+def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inputs):
     """With no filter, the blend is eq. 14: sum_j lambda_j E_gmr[a_t | s_t, s*_{t+1}, a_{t-1}]
     with lambda_j the scipy densities of eq. 13 (joint) or their conditionals; the online
-    step gives the same numbers (for either inverse gate)."""
-    modules = random_modules(d_s, d_a, seed=3 * d_s + d_a, gate=gate)
+    step gives the same numbers (for each inverse conditioning)."""
+    modules = random_modules(d_s, d_a, seed=3 * d_s + d_a, inputs=inputs)
     mixer = MosaicMixer(modules, smoothing=0.0, responsibility=responsibility,
                         compensation_torque=0.2)
     s, sp, ap, sn = queries(d_s, d_a, 1, 12, seed=d_s * d_a)

@@ -64,7 +64,7 @@ def physical_gmm(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def random_models(seed: int, sizes=((3, 4), (5, 2), (2, 3)), differences: bool = True,
-                  reference: bool = True, gate: str = "state"):
+                  reference: bool = True, inputs: str | None = None):
     g = torch.Generator().manual_seed(seed + 100)
     modules = []
     for j, (kf, ki) in enumerate(sizes):
@@ -74,7 +74,7 @@ def random_models(seed: int, sizes=((3, 4), (5, 2), (2, 3)), differences: bool =
                            scale=torch.rand(4, generator=g, dtype=f64) + 0.5)
         inv = InverseModel(random_gmm(ki, 6, seed + 10 * j + 5), differences=differences,
                            loc=torch.randn(6, generator=g, dtype=f64) * 0.1,
-                           scale=torch.rand(6, generator=g, dtype=f64) + 0.5, gate=gate)
+                           scale=torch.rand(6, generator=g, dtype=f64) + 0.5, inputs=inputs)
         ref = (torch.randn(15 + 5 * j, 3, generator=g, dtype=f64).cumsum(0) * 0.1
                if reference else None)
         modules.append(InternalModel(fwd, inv, ref, name=f"m{j}"))
@@ -232,7 +232,7 @@ def test_log_likelihood_floor_bounds_one_outlier():
 
 
 def test_blended_command_is_eq14_with_gmr_and_compensation():
-    modules = random_models(2, differences=True, gate="all")    # the paper's GMR, as gmr's
+    modules = random_models(2, differences=True, inputs="all")    # the paper's GMR, as gmr's
     mixer = MosaicMixer(modules, smoothing=0.0, compensation_torque=0.25)
     rng = np.random.default_rng(2)
     q = rng.normal(size=(7, 4))                       # s_t, s*_{t+1}, tau_prev, grip_prev

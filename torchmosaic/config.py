@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchmosaic.mosaic.models import INVERSE_GATES
+from torchmosaic.mosaic.models import INVERSE_INPUTS
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
 __all__ = [
@@ -226,12 +226,13 @@ class ModelConfig:
     differences : bool
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
-    inverse_gate : str
-        What chooses among each inverse model's Gaussians (eq. 12's weights):
-        ``"state"`` (the states ``s_t, s*_{t+1}``; the previous action enters each
-        Gaussian's linear law) or ``"all"`` (every input, the paper's GMR).
-        :class:`torchmosaic.mosaic.InverseModel` says why; docs/results.md, "The inverse
-        model's gate", gives the measurements behind the default.
+    inverse_inputs : str
+        What each inverse model's command is conditioned on: ``"state"`` (the action
+        increment on the states ``s_t, s*_{t+1}``, added to ``a_{t-1}``), ``"state_gate"``
+        (eq. 12's weights on the states, each Gaussian's law on every input) or ``"all"``
+        (every input, the paper's GMR). :class:`torchmosaic.mosaic.InverseModel` says why;
+        docs/results.md, "What the inverse model is conditioned on", gives the measurements
+        behind the default.
     training : str
         ``"em"`` (EM per module, the default) or ``"gradient"`` (EM, then joint gradient
         fine-tuning of every GMM through the mixer on the action-prediction loss).
@@ -254,7 +255,7 @@ class ModelConfig:
     inverse_reg_per_demo: float = 0.02
     forward_reg_per_demo: float = 0.02
     differences: bool = True
-    inverse_gate: str = "state"
+    inverse_inputs: str = "state"
     training: str = "em"
     gradient_steps: int = 100
     gradient_lr: float = 3e-3
@@ -526,7 +527,7 @@ def validate(cfg: Any) -> Any:
     for key in ("model.inverse_reg_per_demo", "model.forward_reg_per_demo"):
         if number(key) < 0:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
-    choice("model.inverse_gate", INVERSE_GATES)
+    choice("model.inverse_inputs", INVERSE_INPUTS)
     choice("model.training", ("em", "gradient"))
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")

@@ -303,7 +303,7 @@ def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
     return {"selection": model.selection,
             "differences": model.differences, "reg_covar": model.reg_covar,
             "max_iter": model.max_iter, "tol": model.tol, "n_init": model.n_init,
-            "seed": seed, "progress": progress, "inverse_gate": model.inverse_gate}
+            "seed": seed, "progress": progress, "inverse_inputs": model.inverse_inputs}
 
 
 def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: ModelConfig,

@@ -39,11 +39,11 @@ __all__ = [
     "fit_inverse_model",
     "fit_internal_model",
     "PROGRESS_ONSET",
-    "INVERSE_GATES",
+    "INVERSE_INPUTS",
 ]
 
-#: What chooses among an inverse model's Gaussians: the states only, or every input (paper).
-INVERSE_GATES = ("state", "all")
+#: What an inverse model's command is conditioned on (:class:`InverseModel`).
+INVERSE_INPUTS = ("state", "state_gate", "all")
 
 #: ``desired="progress"`` counts a cap as moving past this displacement (rad): under load the
 #: wrist twists a few mrad on its finger contacts before the cap turns, and the
@@ -317,16 +317,22 @@ class InverseModel(_LatentGMM):
         Standardization of the latent features.
     d_s : int
         Number of state channels; ``d_a`` is half the rest.
-    gate : {"state", "all"}
-        What chooses among the Gaussians (eq. 12's weights beta). ``"all"`` is the paper's
-        GMR: every input, ``(s_t, s*_{t+1}, a_{t-1})``. ``"state"`` (the default) uses the
-        states ``(s_t, s*_{t+1})`` only, and ``a_{t-1}`` enters each Gaussian's own linear
-        law (eq. 8). With ``"all"``, a previous action beyond the demonstrated ones hands the
-        command to the Gaussian nearest in action, the one where the demonstrations ended
-        (the bottle: where the seal broke and the torque fell), so the command stops at the
-        levels shown. With ``"state"`` the state picks the law (the cap held, or turning)
-        and the law carries on past the data: "push harder while it does not move" holds
-        at any level (``docs/results.md``, the inverse-model gate).
+    inputs : {"state", "state_gate", "all"}
+        What the command is conditioned on (None: ``"state"`` with ``differences``, else
+        ``"all"``). ``"all"`` is the paper's GMR: eq. 12's weights
+        and eq. 8's means on every input ``(s_t, s*_{t+1}, a_{t-1})``. ``"state_gate"``
+        computes the weights from the states ``(s_t, s*_{t+1})`` only, each Gaussian's mean
+        still on every input. ``"state"`` (the default; needs ``differences``) conditions
+        the action increment on the states alone, ``a_t = a_{t-1} + E[a_t - a_{t-1} | s_t,
+        s*_{t+1}]`` (the GMR of the increment on the state columns of the same GMM): the
+        previous action is the base of the increment, as in the paper's degeneracy argument,
+        but not evidence of where the demonstrations ended. With ``"all"``, a previous
+        action beyond the demonstrated ones hands the command to the Gaussian nearest in
+        action, the one where the demonstrations stopped (the bottle: where the seal broke
+        and the torque fell), so the command stalls at the levels shown; with ``"state"``
+        "push harder while it does not move" holds at any level. ``"state_gate"`` keeps each
+        Gaussian's gain on ``a_{t-1}``, which far from the Gaussian's data can exceed 1
+        (docs/results.md, "What the inverse model is conditioned on").
 
     Attributes
     ----------
@@ -335,12 +341,14 @@ class InverseModel(_LatentGMM):
     OUTPUTS : tuple of int
         Columns of ``a_t``.
     GATE : tuple of int
-        The columns eq. 12's weights see (``INPUTS`` for ``gate="all"``).
+        The columns eq. 12's weights see (``INPUTS`` for ``inputs="all"``).
+    LAW : tuple of int
+        The columns eq. 8's conditional means see.
     """
 
     def __init__(self, gmm: GaussianMixture, *, differences: bool = True,
                  loc: Tensor | None = None, scale: Tensor | None = None, d_s: int = 1,
-                 gate: str = "state") -> None:
+                 inputs: str | None = None) -> None:
         d, d_s = _n_features(gmm), int(d_s)
         d_a = (d - 2 * d_s) // 2
         if d_s < 1 or d_a < 1 or 2 * d_s + 2 * d_a != d:
@@ -355,10 +363,17 @@ class InverseModel(_LatentGMM):
         self.d_s, self.d_a = d_s, d_a
         self.INPUTS = tuple(range(2 * d_s + d_a))
         self.OUTPUTS = tuple(range(2 * d_s + d_a, d))
-        if gate not in INVERSE_GATES:
-            raise ValueError(f"gate must be one of {INVERSE_GATES}, got {gate!r}")
-        self.gate = gate
-        self.GATE = self.INPUTS if gate == "all" else tuple(range(2 * d_s))
+        if inputs is None:
+            inputs = "state" if differences else "all"
+        if inputs not in INVERSE_INPUTS:
+            raise ValueError(f"inputs must be one of {INVERSE_INPUTS}, got {inputs!r}")
+        if inputs == "state" and not differences:
+            raise ValueError("inputs='state' conditions the action increment on the states; it "
+                             "needs differences=True (or use inputs='state_gate' or 'all')")
+        self.inputs = inputs
+        states = tuple(range(2 * d_s))
+        self.GATE = self.INPUTS if inputs == "all" else states
+        self.LAW = states if inputs == "state" else self.INPUTS
 
     def command(self, s_t: Tensor, s_next_desired: Tensor, a_prev: Tensor) -> Tensor:
         """The command ``E[a_t | s_t, s*_{t+1}, a_{t-1}]`` (eq. 14's expectation, by GMR).
@@ -377,7 +392,13 @@ class InverseModel(_LatentGMM):
         s_t = as_states(s_t, self.d_s, batch, "s_t")[0]
         s_next_desired = as_states(s_next_desired, self.d_s, batch, "s_next_desired")[0]
         x_in = torch.cat([s_t, s_next_desired, a_prev], dim=-1)
-        gate = None if self.gate == "all" else self.GATE
+        if self.inputs == "state":   # a_{t-1} + E[increment | states]
+            law = list(self.LAW)
+            z_in = self.latent(x_in[..., law], law)
+            result = self.gmm.condition(law, list(self.OUTPUTS))(z_in)
+            out = list(self.OUTPUTS)
+            return result.mean * self.scale[out] + self.loc[out] + a_prev
+        gate = None if self.inputs == "all" else self.GATE
         return self.regress(x_in, self.INPUTS, self.OUTPUTS, gate)[0]
 
 
@@ -465,7 +486,7 @@ class InternalModel(nn.Module):
             "forward_components": self.forward_model.n_components,
             "inverse_components": self.inverse_model.n_components,
             "differences": bool((self.forward_model.base >= 0).any()),
-            "inverse_gate": self.inverse_model.gate,
+            "inverse_inputs": self.inverse_model.inputs,
             "reference_length": int(self.reference.shape[0]),
             "d_s": self.d_s,
             "d_a": self.d_a,
@@ -476,7 +497,7 @@ class InternalModel(nn.Module):
         """An unfitted module with the shapes of ``spec`` (fill with ``load_state_dict``).
 
         A spec without ``d_s``/``d_a`` (written before they existed) is the bottle's 1 and 2;
-        one without ``inverse_gate`` was trained and evaluated with the paper's GMR
+        one without ``inverse_inputs`` was trained and evaluated with the paper's GMR
         (``"all"``).
         """
         d_s, d_a = int(spec.get("d_s", 1)), int(spec.get("d_a", 2))
@@ -488,7 +509,7 @@ class InternalModel(nn.Module):
                                      differences=spec["differences"], d_s=d_s)
         inverse_model = InverseModel(empty(spec["inverse_components"], 2 * d_s + 2 * d_a),
                                      differences=spec["differences"], d_s=d_s,
-                                     gate=spec.get("inverse_gate", "all"))
+                                     inputs=spec.get("inverse_inputs", "all"))
         reference = torch.zeros(int(spec["reference_length"]), d_s + d_a, dtype=dtype)
         return cls(forward_model, inverse_model, reference, spec.get("name", ""))
 
@@ -567,14 +588,15 @@ def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: b
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
                       n_init: int = 1, seed: int = 0, progress: bool = False,
                       selection: str = "bic", groups=None, folds=None, d_s: int = 1,
-                      gate: str = "state") -> tuple[InverseModel, dict[int, float]]:
+                      inputs: str = "state") -> tuple[InverseModel, dict[int, float]]:
     """As :func:`fit_forward_model` for rows ``[s_t, s_{t+1}, a_{t-1}, a_t]``
     (:meth:`torchmosaic.task.Task.inverse_rows`), data : Tensor, shape (M, 2 d_s + 2 d_a);
-    ``gate`` is :class:`InverseModel`'s (what chooses among the Gaussians)."""
+    ``inputs`` is :class:`InverseModel`'s (what the command is conditioned on)."""
     return _fit_latent(InverseModel, torch.as_tensor(data, dtype=torch.float64), candidates,
                        differences=differences, reg_covar=reg_covar, max_iter=max_iter,
                        tol=tol, n_init=n_init, seed=seed, progress=progress,
-                       selection=selection, groups=groups, folds=folds, d_s=d_s, gate=gate)
+                       selection=selection, groups=groups, folds=folds, d_s=d_s,
+                       inputs=inputs)
 
 
 def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
@@ -583,7 +605,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        inverse_reg_covar: float | None = None,
                        forward_reg_covar: float | None = None,
                        forward_groups=None, inverse_groups=None, forward_folds=None,
-                       inverse_folds=None, d_s: int = 1, inverse_gate: str = "state",
+                       inverse_folds=None, d_s: int = 1, inverse_inputs: str = "state",
                        **fit_kwargs) -> tuple[InternalModel, dict[str, dict[int, float]]]:
     """Fit one module's forward and inverse models by EM and a selection criterion.
 
@@ -601,8 +623,8 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
         Segment and held-out fold of each row (see :func:`fit_forward_model`).
     d_s : int
         Number of state channels.
-    inverse_gate : {"state", "all"}
-        What chooses among the inverse model's Gaussians (:class:`InverseModel`).
+    inverse_inputs : {"state", "state_gate", "all"}
+        What the inverse model's command is conditioned on (:class:`InverseModel`).
     **fit_kwargs
         ``selection``, ``reg_covar``, ``max_iter``, ... of :func:`fit_forward_model`.
 
@@ -619,7 +641,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                                              d_s=d_s, **with_reg(forward_reg_covar))
     inverse_model, bic_i = fit_inverse_model(inverse_data, inverse_candidates,
                                              groups=inverse_groups, folds=inverse_folds,
-                                             d_s=d_s, gate=inverse_gate,
+                                             d_s=d_s, inputs=inverse_inputs,
                                              **with_reg(inverse_reg_covar))
     return InternalModel(forward_model, inverse_model, reference, name), \
         {"forward": bic_f, "inverse": bic_i}

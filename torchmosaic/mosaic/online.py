@@ -128,11 +128,11 @@ class _FastPath:
 
     def _inverse_columns(self, model) -> tuple[np.ndarray, np.ndarray]:
         log_w, means, cov, a, b = self._params(model)
-        ins, outs = list(model.INPUTS), list(model.OUTPUTS)
-        # eq. 8 in latent coordinates: z_out = mu_o + R (z_in - mu_i), R = S_oi S_ii^{-1},
-        # from the same function as the torch GMR
-        gain = conditional_terms(torch.from_numpy(cov), ins, outs)[2].numpy()  # (K,o,i)
-        a_in, b_in = a[np.ix_(ins, ins)], b[ins]         # latent inputs from physical inputs
+        ins, outs, law = list(model.INPUTS), list(model.OUTPUTS), list(model.LAW)
+        # eq. 8 in latent coordinates: z_out = mu_o + R (z_law - mu_law), R = S_ol S_ll^{-1},
+        # from the same function as the torch GMR (law: the inputs the means see)
+        gain = conditional_terms(torch.from_numpy(cov), law, outs)[2].numpy()  # (K,o,l)
+        a_in, b_in = a[np.ix_(law, ins)], b[law]         # latent law inputs from physical x
         gate = list(model.GATE)                         # eq. 12 on the gate's marginal
         beta = gaussian_log_density_columns(log_w, means[:, gate], cov[:, gate][:, :, gate],
                                             a[np.ix_(gate, ins)], b[gate])
@@ -144,7 +144,7 @@ class _FastPath:
         for o, c in enumerate(outs):
             if base[c] >= 0:
                 matrix[:, ins.index(base[c]), o] += 1.0
-        bias = (np.einsum("kmj,kj->km", gain, b_in - means[:, ins]) + means[:, outs]) * scale + loc
+        bias = (np.einsum("kmj,kj->km", gain, b_in - means[:, law]) + means[:, outs]) * scale + loc
         return beta, affine_columns(matrix, bias)
 
     # -- per step ---------------------------------------------------------------------------
