@@ -320,3 +320,17 @@ def test_offscreen_video_is_written_atomically(tmp_path):
     assert written.exists() and written.stat().st_size > 1000
     assert written.suffix in (".mp4", ".gif")
     assert [p.name for p in tmp_path.iterdir()] == [written.name]
+
+
+def test_success_versus_seal_on_two_points():
+    """The curve's points: the seal set exactly to each factor of the nominal one, every
+    controller on the same episodes; a ramp whose plateau lies between the two seals opens
+    the weaker one and not the stronger one."""
+    from torchmosaic.robot.evaluation import success_versus_seal
+
+    robot = _cfg(controllers=["ramp"], ramp_max_torque=0.42, ramp_grip_ratio=110.0,
+                 max_cycles=6)
+    curve = success_versus_seal(None, robot, "b1", factors=(0.8, 1.6), episodes=2)
+    assert curve["bottle"] == "b1" and curve["episodes"] == 2
+    assert curve["seals"] == pytest.approx([0.24, 0.48])
+    assert curve["success"] == {"ramp": [1.0, 0.0]}

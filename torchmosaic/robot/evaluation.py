@@ -34,12 +34,15 @@ from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig  # noqa: E402
 
 __all__ = ["run_robot_evaluation", "summarize", "run_human", "bottle_record",
-           "DEFAULT_CYCLE_ANGLE"]
+           "success_versus_seal", "robot_reference", "DEFAULT_CYCLE_ANGLE",
+           "SEAL_FACTORS"]
 
 log = logging.getLogger("torchmosaic")
 
 #: Turning angle per cycle (rad) when neither the config nor the checkpoint gives one.
 DEFAULT_CYCLE_ANGLE = 1.6
+#: Seal torques of the success-versus-seal curve, as factors of the bottle's nominal seal.
+SEAL_FACTORS = (0.7, 0.8, 0.9, 1.0, 1.1, 1.2, 1.3, 1.4)
 
 
 def summarize(results: list) -> dict:
@@ -583,3 +586,61 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
     return metrics
 
 
+
+
+def success_versus_seal(checkpoint, robot: RobotConfig, bottle: Bottle | str, *,
+                        factors=SEAL_FACTORS, episodes: int = 10, seed: int = 0,
+                        progress: bool = False) -> dict:
+    """Success rate of every controller against the seal torque: how far each generalizes.
+
+    Each point sets the bottle's seal to ``factor`` times its nominal one, exactly (no
+    re-tightening spread: ``friction_randomization=0``), and runs ``episodes`` randomized
+    episodes (sensor noise, grasp offset) of every controller of ``robot.controllers``, the
+    human included, on the same episodes. The demonstrations of a trained bottle span about
+    +-12 % around its nominal seal (:attr:`~torchmosaic.bottle.Bottle.seal_spread`), so the
+    points outside that measure generalization beyond what was shown.
+
+    Parameters
+    ----------
+    checkpoint : path or dict
+        A trained checkpoint (see :func:`run_robot_evaluation`).
+    robot : RobotConfig
+    bottle : Bottle or str
+    factors : sequence of float
+        Seal torques as factors of the nominal one (default :data:`SEAL_FACTORS`).
+    episodes : int
+        Episodes per point and controller.
+
+    Returns
+    -------
+    dict
+        ``{"bottle", "nominal_seal", "factors", "seals", "episodes",
+        "success": {controller: [rate per factor]}}``.
+    """
+    import tempfile
+
+    if isinstance(bottle, str):
+        bottle = load_bottle(bottle)
+    robot = dataclasses.replace(robot, friction_randomization=0.0, trace_episodes=0,
+                                render=False, progress=False)
+    if checkpoint is not None and not isinstance(checkpoint, dict):
+        from torchmosaic.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(checkpoint)
+    success: dict[str, list[float]] = {}
+    seals = []
+    for factor in factors:
+        seal = float(bottle.seal_torque * factor)
+        seals.append(seal)
+        point = bottle.replace(seal_torque=seal)
+        with tempfile.TemporaryDirectory() as tmp:
+            metrics = run_robot_evaluation(checkpoint, robot, point, tmp, episodes=episodes,
+                                           seed=seed)
+        for name, entry in metrics["controllers"].items():
+            success.setdefault(name, []).append(float(entry["success_rate"]))
+        if progress:
+            print(f"seal {seal:.3f} N·m ({factor:g} x): " + ", ".join(
+                f"{k} {v[-1]:.0%}" for k, v in success.items()), flush=True)
+    return {"bottle": bottle.name, "nominal_seal": float(bottle.seal_torque),
+            "factors": [float(f) for f in factors], "seals": seals, "episodes": int(episodes),
+            "success": success}
