@@ -286,6 +286,45 @@ def test_training_app_runs_the_robot_evaluation_at_its_end(tmp_path):
         assert sum(entry["failure_reasons"].values()) + entry["successes"] == 1
     # the mixers' traces carry their responsibilities
     assert (run_dir / "robot/trace_mosaic_0.png").is_file()
+    assert robot["controllers"]["mosaic"]["out_of_data_share"] is not None
+    assert robot["controllers"]["mosaic"]["module_agreement"]["share"] is not None
+
+    # the checkpoint alone: its training data cannot be rebuilt (the config points at a
+    # folder that does not exist), and the evaluation still has every metric
+    import copy
+
+    import torchmosaic.robot.evaluation as evaluation
+    from torchmosaic.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
+    assert checkpoint["robot_reference"]["expected"]["b1c3"]
+    checkpoint["config"]["data"].update(source="folder", folder=str(tmp_path / "gone"))
+    cfg = RobotConfig(controllers=["mosaic", "single"], workers=1, cycles=2, max_cycles=2,
+                      progress=False)
+    for responsibility in ("joint", "conditional"):
+        variant = copy.deepcopy(checkpoint)
+        variant["controllers"]["mosaic"]["spec"]["responsibility"] = responsibility
+        variant["controllers"]["single"]["spec"]["responsibility"] = responsibility
+        out = evaluation.run_robot_evaluation(variant, cfg, "b1", tmp_path / responsibility,
+                                              episodes=1, seed=5)
+        entry = out["controllers"]["mosaic"]
+        assert entry["module_agreement"]["share"] is not None
+        assert out["expected_modules"]["source"] == "clustering"
+        assert entry["out_of_data_share"] is not None and not out["notes"]
+    # one definition of "outside the data" (the single GMM's joint density), whatever the
+    # mixer's responsibility option: the same turns score the same
+    turns = json.loads((tmp_path / "joint/robot/episodes.json").read_text())["single"][0]["turns"]
+    from torchmosaic.checkpoint import load_controllers
+    from torchmosaic.robot.metrics import out_of_data_share
+
+    threshold = checkpoint["robot_reference"]["threshold"]
+    values = []
+    for responsibility in ("joint", "conditional"):
+        variant = copy.deepcopy(checkpoint)
+        variant["controllers"]["single"]["spec"]["responsibility"] = responsibility
+        single = load_controllers(variant)["single"]
+        values.append(out_of_data_share(single, turns, threshold))
+    assert values[0] == values[1] and values[0] is not None
 
 
 def test_model_path_loads_another_arm_file_and_names_a_missing_one(tmp_path):
