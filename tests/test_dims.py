@@ -63,7 +63,7 @@ def random_gmm(k: int, d: int, g: torch.Generator) -> GaussianMixture:
 
 
 def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3)),
-                   differences: bool = True, inputs: str | None = None) -> list[InternalModel]:
+                   differences: bool = True, inputs: str = "state_gate") -> list[InternalModel]:
     g = torch.Generator().manual_seed(seed)
     modules = []
     nf, ni = 2 * d_s + d_a, 2 * d_s + 2 * d_a

@@ -64,7 +64,7 @@ def physical_gmm(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def random_models(seed: int, sizes=((3, 4), (5, 2), (2, 3)), differences: bool = True,
-                  reference: bool = True, inputs: str | None = None):
+                  reference: bool = True, inputs: str = "state_gate"):
     g = torch.Generator().manual_seed(seed + 100)
     modules = []
     for j, (kf, ki) in enumerate(sizes):

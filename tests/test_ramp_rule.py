@@ -5,8 +5,9 @@ friction. The demonstrator ramps the push at a steady rate until the plant moves
 the push near the friction. Each demonstration's plant breaks at another level (1.0-1.6), so
 the ramps in the data stop at different heights. On a plant that never yields, a module
 that learned the rule keeps ramping past every level it was shown; one that learned the
-levels stops near where its demonstrations did (here at a plateau 1.4 times the highest). ``model.inverse_inputs="state"`` (the default) is
-the first, the paper's GMR (``"all"``) the second.
+levels stops near where its demonstrations did (here at a plateau 1.4 times the highest).
+A gate on the states (``model.inverse_inputs="state_gate"``, the default, or ``"state"``)
+is the first, the paper's GMR (``"all"``) the second.
 """
 
 from __future__ import annotations
@@ -65,11 +66,11 @@ def _held_plant(mixer, steps: int = 200) -> np.ndarray:
     return np.array(out)
 
 
-@pytest.mark.parametrize("inputs", ["state", "all"])
+@pytest.mark.parametrize("inputs", ["state", "state_gate", "all"])
 def test_a_module_trained_on_ramps_keeps_ramping_on_a_plant_that_holds(inputs):
     pushes = _held_plant(_mixer(inputs))
     shown = max(LEVELS) + RATE
-    if inputs == "state":   # the rule: past every level shown, still at the demonstrated rate
+    if inputs != "all":     # the rule: past every level shown, still at the demonstrated rate
         assert pushes[-1] > 2.0 * shown, pushes[::20]
         late = np.diff(pushes[-50:]).mean()
         assert 0.5 * RATE < late < 1.5 * RATE, late

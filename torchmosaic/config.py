@@ -227,9 +227,9 @@ class ModelConfig:
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
     inverse_inputs : str
-        What each inverse model's command is conditioned on: ``"state"`` (the action
-        increment on the states ``s_t, s*_{t+1}``, added to ``a_{t-1}``), ``"state_gate"``
-        (eq. 12's weights on the states, each Gaussian's law on every input) or ``"all"``
+        What each inverse model's command is conditioned on: ``"state_gate"`` (eq. 12's
+        weights on the states ``s_t, s*_{t+1}``, each Gaussian's law on every input),
+        ``"state"`` (the action increment on the states, added to ``a_{t-1}``) or ``"all"``
         (every input, the paper's GMR). :class:`torchmosaic.mosaic.InverseModel` says why;
         docs/results.md, "What the inverse model is conditioned on", gives the measurements
         behind the default.
@@ -255,7 +255,7 @@ class ModelConfig:
     inverse_reg_per_demo: float = 0.02
     forward_reg_per_demo: float = 0.02
     differences: bool = True
-    inverse_inputs: str = "state"
+    inverse_inputs: str = "state_gate"
     training: str = "em"
     gradient_steps: int = 100
     gradient_lr: float = 3e-3

@@ -43,7 +43,7 @@ __all__ = [
 ]
 
 #: What an inverse model's command is conditioned on (:class:`InverseModel`).
-INVERSE_INPUTS = ("state", "state_gate", "all")
+INVERSE_INPUTS = ("state_gate", "state", "all")
 
 #: ``desired="progress"`` counts a cap as moving past this displacement (rad): under load the
 #: wrist twists a few mrad on its finger contacts before the cap turns, and the
@@ -317,22 +317,22 @@ class InverseModel(_LatentGMM):
         Standardization of the latent features.
     d_s : int
         Number of state channels; ``d_a`` is half the rest.
-    inputs : {"state", "state_gate", "all"}
-        What the command is conditioned on (None: ``"state"`` with ``differences``, else
-        ``"all"``). ``"all"`` is the paper's GMR: eq. 12's weights
-        and eq. 8's means on every input ``(s_t, s*_{t+1}, a_{t-1})``. ``"state_gate"``
-        computes the weights from the states ``(s_t, s*_{t+1})`` only, each Gaussian's mean
-        still on every input. ``"state"`` (the default; needs ``differences``) conditions
-        the action increment on the states alone, ``a_t = a_{t-1} + E[a_t - a_{t-1} | s_t,
-        s*_{t+1}]`` (the GMR of the increment on the state columns of the same GMM): the
-        previous action is the base of the increment, as in the paper's degeneracy argument,
-        but not evidence of where the demonstrations ended. With ``"all"``, a previous
-        action beyond the demonstrated ones hands the command to the Gaussian nearest in
-        action, the one where the demonstrations stopped (the bottle: where the seal broke
-        and the torque fell), so the command stalls at the levels shown; with ``"state"``
-        "push harder while it does not move" holds at any level. ``"state_gate"`` keeps each
-        Gaussian's gain on ``a_{t-1}``, which far from the Gaussian's data can exceed 1
-        (docs/results.md, "What the inverse model is conditioned on").
+    inputs : {"state_gate", "state", "all"}
+        What the command is conditioned on. ``"all"`` is the paper's GMR: eq. 12's weights
+        and eq. 8's means on every input ``(s_t, s*_{t+1}, a_{t-1})``. ``"state_gate"`` (the
+        default) computes the weights from the states ``(s_t, s*_{t+1})`` only; each
+        Gaussian's mean (its local linear law) still sees every input. ``"state"`` (needs
+        ``differences``) conditions the action increment on the states alone, ``a_t =
+        a_{t-1} + E[a_t - a_{t-1} | s_t, s*_{t+1}]`` (the GMR of the increment on the state
+        columns of the same GMM). With ``"all"``, a previous action beyond the demonstrated
+        ones hands the command to the Gaussian nearest in action, the one where the
+        demonstrations stopped (the bottle: where the seal broke and the torque fell), so
+        the command stalls at the levels shown. With a gate on the states, the state picks
+        the law (the cap held, or turning) and the law carries on past the data: "push
+        harder while it does not move" holds at any level. ``"state_gate"`` keeps each
+        Gaussian's gain on ``a_{t-1}`` (how the grip follows the torque, how a velocity
+        follows the last one), which ``"state"`` drops (docs/results.md, "What the inverse
+        model is conditioned on", measures all three on the bottle and LASA).
 
     Attributes
     ----------
@@ -348,7 +348,7 @@ class InverseModel(_LatentGMM):
 
     def __init__(self, gmm: GaussianMixture, *, differences: bool = True,
                  loc: Tensor | None = None, scale: Tensor | None = None, d_s: int = 1,
-                 inputs: str | None = None) -> None:
+                 inputs: str = "state_gate") -> None:
         d, d_s = _n_features(gmm), int(d_s)
         d_a = (d - 2 * d_s) // 2
         if d_s < 1 or d_a < 1 or 2 * d_s + 2 * d_a != d:
@@ -363,8 +363,6 @@ class InverseModel(_LatentGMM):
         self.d_s, self.d_a = d_s, d_a
         self.INPUTS = tuple(range(2 * d_s + d_a))
         self.OUTPUTS = tuple(range(2 * d_s + d_a, d))
-        if inputs is None:
-            inputs = "state" if differences else "all"
         if inputs not in INVERSE_INPUTS:
             raise ValueError(f"inputs must be one of {INVERSE_INPUTS}, got {inputs!r}")
         if inputs == "state" and not differences:
@@ -588,7 +586,7 @@ def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: b
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
                       n_init: int = 1, seed: int = 0, progress: bool = False,
                       selection: str = "bic", groups=None, folds=None, d_s: int = 1,
-                      inputs: str = "state") -> tuple[InverseModel, dict[int, float]]:
+                      inputs: str = "state_gate") -> tuple[InverseModel, dict[int, float]]:
     """As :func:`fit_forward_model` for rows ``[s_t, s_{t+1}, a_{t-1}, a_t]``
     (:meth:`torchmosaic.task.Task.inverse_rows`), data : Tensor, shape (M, 2 d_s + 2 d_a);
     ``inputs`` is :class:`InverseModel`'s (what the command is conditioned on)."""
@@ -605,7 +603,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        inverse_reg_covar: float | None = None,
                        forward_reg_covar: float | None = None,
                        forward_groups=None, inverse_groups=None, forward_folds=None,
-                       inverse_folds=None, d_s: int = 1, inverse_inputs: str = "state",
+                       inverse_folds=None, d_s: int = 1, inverse_inputs: str = "state_gate",
                        **fit_kwargs) -> tuple[InternalModel, dict[str, dict[int, float]]]:
     """Fit one module's forward and inverse models by EM and a selection criterion.
 
@@ -623,7 +621,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
         Segment and held-out fold of each row (see :func:`fit_forward_model`).
     d_s : int
         Number of state channels.
-    inverse_inputs : {"state", "state_gate", "all"}
+    inverse_inputs : {"state_gate", "state", "all"}
         What the inverse model's command is conditioned on (:class:`InverseModel`).
     **fit_kwargs
         ``selection``, ``reg_covar``, ``max_iter``, ... of :func:`fit_forward_model`.
