@@ -135,13 +135,24 @@ def test_episodes_are_randomized_reproducibly_and_shared():
     a = make_episodes(bottle, _cfg(), 20, seed=3)
     b = make_episodes(bottle, _cfg(), 5, seed=3)
     assert a[:5] == b
-    scales = np.array([s.friction_scale for s in a])
-    assert scales.min() >= 0.85 and scales.max() <= 1.15 and scales.std() > 0.03
+    # by default the demonstrator's spread: b4's seal 3 +- 0.35 N·m, its thread +- 8 %
+    seals = np.array([s.bottle.seal_torque for s in a])
+    threads = np.array([s.thread_scale for s in a])
+    assert seals.min() >= 2.65 and seals.max() <= 3.35 and seals.std() > 0.1
+    assert threads.min() >= 0.92 and threads.max() <= 1.08 and threads.std() > 0.02
     for spec in a:
         assert math.isclose(spec.bottle.seal_torque, 3.0 * spec.friction_scale)
-        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.friction_scale)
+        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.thread_scale)
+        assert math.isclose(spec.bottle.restiction_torque, 1.3 * spec.thread_scale)
     assert len({s.grasp_offset for s in a}) == 20
     assert make_episodes(bottle, _cfg(), 3, seed=4)[0] != a[0]
+    # the same draws as the demonstrator's re-tightening of a demonstration
+    rng = np.random.default_rng([3, 0])
+    assert bottle.retightened(rng)[0] == a[0].bottle
+    # a number scales every friction torque by one factor, as earlier versions did
+    for spec in make_episodes(bottle, _cfg(friction_randomization=0.15), 20, seed=3):
+        assert 0.85 <= spec.friction_scale <= 1.15
+        assert math.isclose(spec.bottle.kinetic_torque, 1.0 * spec.friction_scale)
 
 
 def test_ramp_episode_opens_b1():
@@ -280,6 +291,45 @@ def test_training_app_runs_the_robot_evaluation_at_its_end(tmp_path):
         assert sum(entry["failure_reasons"].values()) + entry["successes"] == 1
     # the mixers' traces carry their responsibilities
     assert (run_dir / "robot/trace_mosaic_0.png").is_file()
+    assert robot["controllers"]["mosaic"]["out_of_data_share"] is not None
+    assert robot["controllers"]["mosaic"]["module_agreement"]["share"] is not None
+
+    # the checkpoint alone: its training data cannot be rebuilt (the config points at a
+    # folder that does not exist), and the evaluation still has every metric
+    import copy
+
+    import torchmosaic.robot.evaluation as evaluation
+    from torchmosaic.checkpoint import load_checkpoint
+
+    checkpoint = load_checkpoint(run_dir / "checkpoint.pt")
+    assert checkpoint["robot_reference"]["expected"]["b1c3"]
+    checkpoint["config"]["data"].update(source="folder", folder=str(tmp_path / "gone"))
+    cfg = RobotConfig(controllers=["mosaic", "single"], workers=1, cycles=2, max_cycles=2,
+                      progress=False)
+    for responsibility in ("joint", "conditional"):
+        variant = copy.deepcopy(checkpoint)
+        variant["controllers"]["mosaic"]["spec"]["responsibility"] = responsibility
+        variant["controllers"]["single"]["spec"]["responsibility"] = responsibility
+        out = evaluation.run_robot_evaluation(variant, cfg, "b1", tmp_path / responsibility,
+                                              episodes=1, seed=5)
+        entry = out["controllers"]["mosaic"]
+        assert entry["module_agreement"]["share"] is not None
+        assert out["expected_modules"]["source"] == "clustering"
+        assert entry["out_of_data_share"] is not None and not out["notes"]
+    # one definition of "outside the data" (the single GMM's joint density), whatever the
+    # mixer's responsibility option: the same turns score the same
+    turns = json.loads((tmp_path / "joint/robot/episodes.json").read_text())["single"][0]["turns"]
+    from torchmosaic.checkpoint import load_controllers
+    from torchmosaic.robot.metrics import out_of_data_share
+
+    threshold = checkpoint["robot_reference"]["threshold"]
+    values = []
+    for responsibility in ("joint", "conditional"):
+        variant = copy.deepcopy(checkpoint)
+        variant["controllers"]["single"]["spec"]["responsibility"] = responsibility
+        single = load_controllers(variant)["single"]
+        values.append(out_of_data_share(single, turns, threshold))
+    assert values[0] == values[1] and values[0] is not None
 
 
 def test_model_path_loads_another_arm_file_and_names_a_missing_one(tmp_path):
@@ -314,3 +364,17 @@ def test_offscreen_video_is_written_atomically(tmp_path):
     assert written.exists() and written.stat().st_size > 1000
     assert written.suffix in (".mp4", ".gif")
     assert [p.name for p in tmp_path.iterdir()] == [written.name]
+
+
+def test_success_versus_seal_on_two_points():
+    """The curve's points: the seal set exactly to each factor of the nominal one, every
+    controller on the same episodes; a ramp whose plateau lies between the two seals opens
+    the weaker one and not the stronger one."""
+    from torchmosaic.robot.evaluation import success_versus_seal
+
+    robot = _cfg(controllers=["ramp"], ramp_max_torque=0.42, ramp_grip_ratio=110.0,
+                 max_cycles=6)
+    curve = success_versus_seal(None, robot, "b1", factors=(0.8, 1.6), episodes=2)
+    assert curve["bottle"] == "b1" and curve["episodes"] == 2
+    assert curve["seals"] == pytest.approx([0.24, 0.48])
+    assert curve["success"] == {"ramp": [1.0, 0.0]}

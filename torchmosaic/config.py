@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchmosaic.mosaic.models import INVERSE_INPUTS
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
 __all__ = [
@@ -225,6 +226,13 @@ class ModelConfig:
     differences : bool
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
+    inverse_inputs : str
+        What each inverse model's command is conditioned on: ``"state_gate"`` (eq. 12's
+        weights on the states ``s_t, s*_{t+1}``, each Gaussian's law on every input),
+        ``"state"`` (the action increment on the states, added to ``a_{t-1}``) or ``"all"``
+        (every input, the paper's GMR). :class:`torchmosaic.mosaic.InverseModel` says why;
+        docs/results.md, "What the inverse model is conditioned on", gives the measurements
+        behind the default.
     training : str
         ``"em"`` (EM per module, the default) or ``"gradient"`` (EM, then joint gradient
         fine-tuning of every GMM through the mixer on the action-prediction loss).
@@ -247,6 +255,7 @@ class ModelConfig:
     inverse_reg_per_demo: float = 0.02
     forward_reg_per_demo: float = 0.02
     differences: bool = True
+    inverse_inputs: str = "state_gate"
     training: str = "em"
     gradient_steps: int = 100
     gradient_lr: float = 3e-3
@@ -310,6 +319,9 @@ class BottleConfig:
     thread_pitch: float = 0.0027
     seal_drag: float = 0.85
     seal_release_angle: float = 1.9
+    seal_spread: float = 0.35
+    seal_spread_share: float = 0.35
+    thread_spread: float = 0.08
     description: str = ""
 
 
@@ -515,6 +527,7 @@ def validate(cfg: Any) -> Any:
     for key in ("model.inverse_reg_per_demo", "model.forward_reg_per_demo"):
         if number(key) < 0:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
+    choice("model.inverse_inputs", INVERSE_INPUTS)
     choice("model.training", ("em", "gradient"))
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")

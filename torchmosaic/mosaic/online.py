@@ -128,13 +128,14 @@ class _FastPath:
 
     def _inverse_columns(self, model) -> tuple[np.ndarray, np.ndarray]:
         log_w, means, cov, a, b = self._params(model)
-        ins, outs = list(model.INPUTS), list(model.OUTPUTS)
-        # eq. 8 in latent coordinates: z_out = mu_o + R (z_in - mu_i), R = S_oi S_ii^{-1},
-        # from the same function as the torch GMR
-        cov_ii, _, gain, _ = conditional_terms(torch.from_numpy(cov), ins, outs)
-        cov_ii, gain = cov_ii.numpy(), gain.numpy()                            # (K,o,i)
-        a_in, b_in = a[np.ix_(ins, ins)], b[ins]         # latent inputs from physical inputs
-        beta = gaussian_log_density_columns(log_w, means[:, ins], cov_ii, a_in, b_in)  # eq. 12
+        ins, outs, law = list(model.INPUTS), list(model.OUTPUTS), list(model.LAW)
+        # eq. 8 in latent coordinates: z_out = mu_o + R (z_law - mu_law), R = S_ol S_ll^{-1},
+        # from the same function as the torch GMR (law: the inputs the means see)
+        gain = conditional_terms(torch.from_numpy(cov), law, outs)[2].numpy()  # (K,o,l)
+        a_in, b_in = a[np.ix_(law, ins)], b[law]         # latent law inputs from physical x
+        gate = list(model.GATE)                         # eq. 12 on the gate's marginal
+        beta = gaussian_log_density_columns(log_w, means[:, gate], cov[:, gate][:, :, gate],
+                                            a[np.ix_(gate, ins)], b[gate])
         scale = model.scale.detach().double().cpu().numpy()[outs]
         loc = model.loc.detach().double().cpu().numpy()[outs]
         # physical a_t = z_out * scale + loc + x[base]: affine in the physical inputs
@@ -143,7 +144,7 @@ class _FastPath:
         for o, c in enumerate(outs):
             if base[c] >= 0:
                 matrix[:, ins.index(base[c]), o] += 1.0
-        bias = (np.einsum("kmj,kj->km", gain, b_in - means[:, ins]) + means[:, outs]) * scale + loc
+        bias = (np.einsum("kmj,kj->km", gain, b_in - means[:, law]) + means[:, outs]) * scale + loc
         return beta, affine_columns(matrix, bias)
 
     # -- per step ---------------------------------------------------------------------------
