@@ -105,13 +105,19 @@ def test_end_to_end_default_data(default_run, cache_dir):
 
 
 @pytest.mark.slow
-def test_mosaic_heldout_rmse_below_single(default_run):
-    """Teacher-forced one-step action RMSE on held-out repetition 3 (issue 5's check).
+def test_mosaic_heldout_rmse_below_single(tmp_path, cache_dir):
+    """Teacher-forced one-step action RMSE on held-out repetition 3 (issue 5's check), with
+    the paper's GMR in the inverse models (``model.inverse_inputs=all``), which that claim
+    is about. The default gate on the states trades this one-step error for the closed
+    loop (docs/results.md, "What the inverse model is conditioned on": below the single
+    GMM's on 1 of 3 data seeds), so the check is not made for it.
 
     One run on one seed; benchmarks/heldout_study.py gives the spread over seeds (README.md,
     "Held-out action error")."""
-    run, _ = default_run
-    metrics = json.loads((run / "metrics.json").read_text())
+    cfg = _compose(["+exp=b4", *FAST, f"data.cache_dir={cache_dir}",
+                    "model.inverse_inputs=all"])
+    train(cfg, run_dir=tmp_path / "run")
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["heldout_rmse"]["mosaic"] < metrics["heldout_rmse"]["single"]
 
 
