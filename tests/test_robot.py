@@ -191,22 +191,17 @@ def test_nan_sensor_reading_stops_the_episode_safely():
     assert 0.8 <= result.sim_time < 0.9
 
 
-class _Exploding:
+class _NaN:
     n_modules = 0
 
     def reset(self):
         pass
 
     def step(self, *args):
-        raise FloatingPointError("boom")
-
-
-class _NaN(_Exploding):
-    def step(self, *args):
         return np.array([math.nan, 10.0]), np.zeros(0)
 
 
-def test_a_nan_action_ends_the_episode_and_a_crashing_policy_ends_the_run():
+def test_a_nan_action_ends_the_episode_and_a_crashing_policy_ends_the_run(exploding_policy):
     """A non-finite action is a measured fault (a recorded failure); an exception in the
     policy is a crash: it raises EpisodeError, never a failed episode."""
     from torchmosaic.robot.episodes import make_episodes, run_episode
@@ -218,7 +213,7 @@ def test_a_nan_action_ends_the_episode_and_a_crashing_policy_ends_the_run():
     assert not result.success and result.reason == "nan_action"
     with pytest.raises(EpisodeError, match="episode 0 of controller 'ramp' on bottle b1 "
                                            "crashed: FloatingPointError: boom"):
-        run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=_Exploding())
+        run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=exploding_policy)
 
 
 def test_grip_and_cap_torque_clamps_are_counted():

@@ -86,23 +86,13 @@ def test_a_broken_simulator_stops_train_before_any_learning(tmp_path):
     assert not (tmp_path / "outputs").exists()
 
 
-class _Exploding:
-    n_modules = 0
-
-    def reset(self):
-        pass
-
-    def step(self, *args):
-        raise FloatingPointError("boom")
-
-
-def test_a_crashing_policy_is_an_episode_error_that_crosses_processes():
+def test_a_crashing_policy_is_an_episode_error_that_crosses_processes(exploding_policy):
     from torchmosaic.robot.episodes import make_episodes, run_episode
 
     cfg = RobotConfig(progress=False, workers=1)
     spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
     with pytest.raises(EpisodeError) as caught:
-        run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=_Exploding(),
+        run_episode(spec, ("ramp", {}), cfg, cycle_angle=1.6, policy=exploding_policy,
                     controller="mosaic")
     error = caught.value
     assert (error.controller, error.episode, error.bottle) == ("mosaic", 0, "b1")
