@@ -529,6 +529,9 @@ def validate(cfg: Any) -> Any:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
     choice("model.inverse_inputs", INVERSE_INPUTS)
     choice("model.training", ("em", "gradient"))
+    if _get(cfg, "model.training") == "gradient" and _get(cfg, "task.name") == "lasa":
+        fail("model.training", "the LASA task has no fine-tuning stage (only the bottle's "
+             "learning half fine-tunes), so it would be ignored", "set model.training=em")
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")
     integer("model.gradient_batch", 1)

@@ -268,18 +268,18 @@ def bottle_record(bottle) -> dict:
     Returns
     -------
     dict
-        ``{"parameters": {field: value}, "overrides": {field: value} or None}``; the
-        overrides are the fields that differ from ``conf/bottle/<name>.yaml`` (None when
-        no such file exists).
+        ``{"parameters": {field: value}, "overrides": {field: value} or None,
+        "description": str}``; the overrides are the fields that differ from
+        ``conf/bottle/<name>.yaml`` (None when no such file exists).
     """
     parameters = {f.name: getattr(bottle, f.name) for f in dataclasses.fields(bottle)
                   if f.name != "description"}
     try:
         stock = load_bottle(bottle.name)
     except (FileNotFoundError, ValueError):
-        return {"parameters": parameters, "overrides": None}
+        return {"parameters": parameters, "overrides": None, "description": bottle.description}
     overrides = {k: v for k, v in parameters.items() if getattr(stock, k) != v}
-    return {"parameters": parameters, "overrides": overrides}
+    return {"parameters": parameters, "overrides": overrides, "description": bottle.description}
 
 
 def _save_png(fig, path) -> None:
@@ -529,6 +529,7 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
         "bottle": bottle.name,
         "bottle_parameters": record["parameters"],
         "bottle_overrides": record["overrides"],
+        "bottle_description": record["description"],
         "previous_action": robot.previous_action,
         "compensation": robot.compensation,
         "expected_modules": None if reference is None else {
