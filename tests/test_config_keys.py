@@ -170,7 +170,7 @@ CYCLE_CASES = {  # Episode.run's cycle logic
 }
 EVALUATION_CASES = {  # run_robot_evaluation / run_episodes
     "robot.cycle_angle": 0.5,
-    "robot.controllers": ["ramp"],
+    "robot.controllers": ["human"],
     "robot.workers": 2,
     "robot.render": True,
     "robot.render_fps": 5,
@@ -438,7 +438,7 @@ def test_gradient_training_options_change_the_fine_tuning(modules, demos):
     """What learn hands to fine_tune (steps, lr, batch_size) changes its result."""
     from torchmosaic.mosaic import Sequences, fine_tune
 
-    train = Sequences.from_segments(demos.segments)
+    train = Sequences.from_episodes([(s[:40], a[:40]) for s, a in demos.episodes()])
 
     def losses(**kwargs):
         mixer = pipeline.make_mixer(modules, MixerConfig(), action_scale=pipeline.action_scale(
@@ -453,8 +453,21 @@ def test_gradient_training_options_change_the_fine_tuning(modules, demos):
     assert losses(batch_size=1) != base
 
 
+@pytest.fixture(scope="module")
+def fine_tune_calls(folders):
+    """What learn passes to fine_tune with the gradient defaults, and with every gradient
+    option changed (the learning half runs up to the fine-tuning, twice)."""
+    base = _learn_config(folders, **{"model.training": "gradient"})
+    changed = base
+    for key, value in GRADIENT_CASES.items():
+        changed = _set(changed, key, value)
+    with pytest.MonkeyPatch.context() as patch:
+        return [_reach(patch, lambda cfg=cfg: pipeline.learn(cfg, progress=False), pipeline,
+                       "fine_tune").kwargs for cfg in (base, changed)]
+
+
 @pytest.mark.parametrize("key", GRADIENT_CASES)
-def test_gradient_key(key, folders, monkeypatch):
+def test_gradient_key(key, folders, monkeypatch, request):
     base = _learn_config(folders, **{"model.training": "gradient"})
     changed = _set(base, key, GRADIENT_CASES[key])
     validate(_set(Config(), key, GRADIENT_CASES[key]))
@@ -475,10 +488,10 @@ def test_gradient_key(key, folders, monkeypatch):
             validate(lasa)
         assert error.value.key == "model.training"
         return
+    fine_tune_calls = request.getfixturevalue("fine_tune_calls")
     argument = {"model.gradient_steps": "steps", "model.gradient_lr": "lr",
                 "model.gradient_batch": "batch_size"}[key]
-    seen = [_reach(monkeypatch, lambda cfg=cfg: pipeline.learn(cfg, progress=False), pipeline,
-                   "fine_tune").kwargs[argument] for cfg in (base, changed)]
+    seen = [calls[argument] for calls in fine_tune_calls]
     assert seen == [getattr(base.model, _field(key)), GRADIENT_CASES[key]]
     # test_gradient_training_options_change_the_fine_tuning: the argument changes the losses
 
@@ -498,9 +511,10 @@ def test_learn_key(key, folders, demos, monkeypatch):
     seen = [_reach(monkeypatch, lambda cfg=cfg: pipeline.learn(cfg, progress=False), pipeline,
                    "fit_modules").kwargs["seed"] for cfg in (base, changed)]
     assert seen == [0, 1]
-    model = dataclasses.replace(_BASE_MODEL, forward_candidates=[3], inverse_candidates=[3])
+    model = dataclasses.replace(_BASE_MODEL, single_candidates=[2], max_iter=2)
     fits = [_model_fingerprint(pipeline.fit_task_modules(
-        demos.episodes(), [0, 1, 0, 1], demos.task, model, seed=seed)) for seed in (0, 1)]
+        demos.episodes(), None, demos.task, model, single=True, seed=seed))
+        for seed in (0, 1)]
     assert _differs(*fits)
 
 
@@ -768,7 +782,7 @@ def _evaluation_fingerprint(cfg: RobotConfig, monkeypatch, tmp_path) -> dict:
 
 @pytest.mark.parametrize("key", EVALUATION_CASES)
 def test_evaluation_key(key, monkeypatch, tmp_path):
-    base = _robot(controllers=["ramp", "human"], progress=True)
+    base = _robot(controllers=["ramp"], progress=True)
     changed = dataclasses.replace(base, **{_field(key): EVALUATION_CASES[key]})
     validate(_set(Config(), key, EVALUATION_CASES[key]))
     before = _evaluation_fingerprint(base, monkeypatch, tmp_path / "a")
