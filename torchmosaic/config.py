@@ -235,7 +235,8 @@ class ModelConfig:
         behind the default.
     training : str
         ``"em"`` (EM per module, the default) or ``"gradient"`` (EM, then joint gradient
-        fine-tuning of every GMM through the mixer on the action-prediction loss).
+        fine-tuning of every GMM through the mixer on the action-prediction loss; the bottle
+        task only: ``task=lasa`` has no fine-tuning stage and rejects ``gradient``).
     gradient_steps : int
         Optimizer steps of the fine-tuning.
     gradient_lr : float
