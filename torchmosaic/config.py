@@ -235,7 +235,8 @@ class ModelConfig:
         behind the default.
     training : str
         ``"em"`` (EM per module, the default) or ``"gradient"`` (EM, then joint gradient
-        fine-tuning of every GMM through the mixer on the action-prediction loss).
+        fine-tuning of every GMM through the mixer on the action-prediction loss; the bottle
+        task only: ``task=lasa`` has no fine-tuning stage and rejects ``gradient``).
     gradient_steps : int
         Optimizer steps of the fine-tuning.
     gradient_lr : float
@@ -529,6 +530,9 @@ def validate(cfg: Any) -> Any:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
     choice("model.inverse_inputs", INVERSE_INPUTS)
     choice("model.training", ("em", "gradient"))
+    if _get(cfg, "model.training") == "gradient" and _get(cfg, "task.name") == "lasa":
+        fail("model.training", "the LASA task has no fine-tuning stage (only the bottle's "
+             "learning half fine-tunes), so it would be ignored", "set model.training=em")
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")
     integer("model.gradient_batch", 1)
