@@ -27,8 +27,11 @@ __all__ = [
     "responsibility_figure",
     "table2_markdown",
     "save_figure",
-    "segment_group",
+    "series_groups",
     "group_runs",
+    "dendrogram_tree",
+    "CLUSTER_COLORS",
+    "ABOVE_THRESHOLD_COLOR",
 ]
 
 
@@ -74,17 +77,39 @@ def write_figures(makers: dict, run_dir, writer=None) -> list[str]:
     return written
 
 
-def segment_group(name: str) -> str:
-    """The setup-and-phase group of a segment name ``"b4c3_2 r1"``: ``"b4c3 cycles 2+"``.
+def series_groups(series: Sequence) -> list[str]:
+    """The group of each series, by which the heatmap and the dendrogram label their axes.
 
-    Phase 1 is a demonstration's first turning cycle (it breaks the seal), phase 2 the later
-    ones. A name in another form is its own group.
+    Derived from what each series carries, so that any task gets readable labels:
+
+    - a bottle segment (``setup`` and ``phase``): the setup and the paper's phase,
+      ``"b4c3 I"`` (the first turning cycle, which breaks the seal) or ``"b4c3 II"`` (the
+      later cycles), as in Table 2;
+    - a LASA demonstration (a ``label``, its motion pattern): ``"Angle"``, ``"JShape_2"``,
+      ``"Multi_Models_1#2"``;
+    - a string (an episode's name): the name itself;
+    - anything else (a plain ``(states, actions)`` episode of a generic task):
+      ``"episode <i>"``, its index in ``series``.
+
+    Parameters
+    ----------
+    series : sequence of segments, demonstrations, names or episodes, length N
+
+    Returns
+    -------
+    list of str, length N
     """
-    label = name.split(" ")[0]
-    setup, _, cycle = label.rpartition("_")
-    if not setup or not cycle.isdigit():
-        return name
-    return f"{setup} cycle 1" if int(cycle) == 1 else f"{setup} cycles 2+"
+    groups = []
+    for i, item in enumerate(series):
+        if isinstance(item, str):
+            groups.append(item)
+        elif hasattr(item, "setup") and hasattr(item, "phase"):
+            groups.append(f"{item.setup} {'I' if int(item.phase) == 1 else 'II'}")
+        elif isinstance(getattr(item, "label", None), str):
+            groups.append(item.label)
+        else:
+            groups.append(f"episode {i}")
+    return groups
 
 
 def group_runs(groups: Sequence[str]) -> list[tuple[int, int, str]]:
@@ -98,21 +123,31 @@ def group_runs(groups: Sequence[str]) -> list[tuple[int, int, str]]:
     return runs
 
 
-def _label_groups(ax, groups: Sequence[str], axis: str, positions=None, fontsize: float = 7
-                  ) -> None:
-    """One tick label per run of equal groups (at its centre) instead of one per item."""
+def _label_groups(ax, groups: Sequence[str], axis: str, positions=None, fontsize: float = 7,
+                  clusters: Sequence[int] | None = None) -> None:
+    """One tick label per run of equal groups (at its centre) instead of one per item.
+
+    A run of several series is labelled ``"<group> (<count>)"``. A group that several
+    clusters share (its series sit in several runs) also names the run's cluster, so that
+    no two ticks read the same.
+    """
     positions = np.arange(len(groups)) if positions is None else np.asarray(positions)
     runs = group_runs(groups)
+    repeated = {g for g, n in Counter(g for _, _, g in runs).items() if n > 1}
     ticks = [(positions[a] + positions[b - 1]) / 2 for a, b, _ in runs]
-    names = [f"{g} ({b - a})" for a, b, g in runs]
+    names = []
+    for a, b, g in runs:
+        parts = ([f"cluster {int(clusters[a]) + 1}"] if g in repeated and clusters is not None
+                 else []) + ([str(b - a)] if b - a > 1 else [])
+        names.append(f"{g} ({', '.join(parts)})" if parts else g)
     if axis == "x":
         ax.set_xticks(ticks, names, rotation=90, fontsize=fontsize)
     else:
         ax.set_yticks(ticks, names, fontsize=fontsize)
 
 
-def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: float | None = None
-                       ) -> Figure:
+def dtw_heatmap_figure(distances, labels, groups: Sequence[str], *,
+                       threshold: float | None = None) -> Figure:
     """Pairwise distances ordered by cluster (paper Fig. 8).
 
     Parameters
@@ -120,15 +155,19 @@ def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: fl
     distances : Tensor or array, shape (N, N)
     labels : Tensor or array, shape (N,)
         Cluster of each series.
-    names : sequence of str, length N
-        Series labels (e.g. ``"b4c3_1 r2"``); the axes are labelled by their setup-and-phase
-        groups (:func:`segment_group`), once per run of a group.
+    groups : sequence of str, length N
+        The group of each series (:func:`series_groups`: ``"b4c3 I"``, ``"Angle"``...).
+        Within a cluster the series are ordered by group, and the axes carry one label per
+        group (with the cluster, where a group is split between clusters).
     """
     d = _np(distances)
     lab = _np(labels).astype(int)
-    groups = [segment_group(n) for n in names]
+    groups = list(groups)
+    if len(groups) != len(lab):
+        raise ValueError(f"groups has {len(groups)} entries for {len(lab)} series; pass one "
+                         "group per series (figures.series_groups)")
     group_rank = {g: k for k, g in enumerate(dict.fromkeys(groups))}
-    # by cluster, then by setup-and-phase group, so each group is labelled once
+    # by cluster, then by group, so each group is labelled once per cluster
     order = np.lexsort((np.arange(len(lab)), [group_rank[g] for g in groups], lab))
     fig = Figure(figsize=(9, 8))
     ax = fig.subplots()
@@ -139,8 +178,8 @@ def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: fl
         ax.axhline(b, color="white", lw=1.2)
         ax.axvline(b, color="white", lw=1.2)
     ordered = [groups[i] for i in order]
-    _label_groups(ax, ordered, "x")
-    _label_groups(ax, ordered, "y")
+    _label_groups(ax, ordered, "x", clusters=lab[order])
+    _label_groups(ax, ordered, "y", clusters=lab[order])
     title = "Pairwise soft-DTW distances, ordered by cluster"
     if threshold is not None:
         title += f" (threshold {threshold:.3g})"
@@ -148,36 +187,102 @@ def dtw_heatmap_figure(distances, labels, names: Sequence[str], *, threshold: fl
     return fig
 
 
-def dendrogram_figure(linkage, names: Sequence[str], *, threshold: float | None = None,
+#: Link colours of the clusters below the threshold: matplotlib's tab10 without its grey
+#: (scipy's default palette includes it, so a sixth cluster looked unclustered).
+CLUSTER_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
+                  "#e377c2", "#bcbd22", "#17becf")
+#: Colour of the links at or above the threshold (a grey no cluster has).
+ABOVE_THRESHOLD_COLOR = "#737373"
+
+
+def _link_colors(z: np.ndarray, threshold: float) -> dict[int, str]:
+    """The colour of every link (scipy id ``N + row``) of the linkage ``z``, shape (N-1, 4).
+
+    A link below ``threshold`` takes the colour of its cluster, the topmost link below the
+    threshold above it; clusters take :data:`CLUSTER_COLORS` in turn from left to right
+    (scipy's leaf order: the first child of each row on the left), so neighbours differ.
+    Links at or above the threshold are :data:`ABOVE_THRESHOLD_COLOR`.
+    """
+    n = len(z) + 1
+    colors: dict[int, str] = {}
+    next_color = 0
+    stack: list[tuple[int, str | None]] = [(2 * n - 2, None)]  # (node, its cluster's colour)
+    while stack:
+        node, inherited = stack.pop()
+        if node < n:
+            continue
+        row = z[node - n]
+        if row[2] >= threshold:
+            color, inherited = ABOVE_THRESHOLD_COLOR, None
+        elif inherited is None:
+            color = inherited = CLUSTER_COLORS[next_color % len(CLUSTER_COLORS)]
+            next_color += 1
+        else:
+            color = inherited
+        colors[node] = color
+        stack.append((int(row[1]), inherited))
+        stack.append((int(row[0]), inherited))  # popped first: the left subtree
+    return colors
+
+
+def dendrogram_tree(linkage, threshold: float | None = None, ax=None) -> dict:
+    """scipy's ``dendrogram`` of ``linkage`` with cluster colours that are never the grey of
+    the links above the threshold.
+
+    Parameters
+    ----------
+    linkage : array, shape (N-1, 4)
+        scipy's linkage format (e.g. :meth:`torchmosaic.cluster.Clustering.to_linkage`).
+    threshold : float, optional
+        Links below it are coloured by cluster (default: scipy's, 0.7 times the largest
+        merge height).
+    ax : matplotlib Axes, optional
+        Where to draw; without it nothing is drawn.
+
+    Returns
+    -------
+    dict
+        scipy's output (``leaves``, ``color_list``, ``leaves_color_list``, ...).
+    """
+    from scipy.cluster.hierarchy import dendrogram
+
+    z = _np(linkage).astype(float)
+    cut = float(threshold) if threshold is not None else 0.7 * float(z[:, 2].max())
+    colors = _link_colors(z, cut)
+    # Algorithm 1 merges need not be monotonic; dendrogram draws them as given
+    return dendrogram(z, no_labels=True, ax=ax, no_plot=ax is None, color_threshold=cut,
+                      link_color_func=colors.__getitem__,
+                      above_threshold_color=ABOVE_THRESHOLD_COLOR)
+
+
+def dendrogram_figure(linkage, groups: Sequence[str], *, threshold: float | None = None,
                       log_scale: bool = True) -> Figure:
     """The merge tree of the clustering (scipy linkage format, shape (N-1, 4)).
 
     The merge heights span orders of magnitude (same-setup merges near 1e-3, the last
     merge across strategies near 1), so the height axis is logarithmic by default, and the
-    clustering threshold is drawn across it. The leaves are labelled by setup-and-phase
-    group, once per run of a group.
+    clustering threshold is drawn across it. The leaves are labelled by group, once per run
+    of a group; the links below the threshold are coloured by cluster
+    (:func:`dendrogram_tree`).
 
     Parameters
     ----------
     linkage : array, shape (N-1, 4)
-    names : sequence of str, length N
+    groups : sequence of str, length N
+        The group of each series (:func:`series_groups`).
     threshold : float, optional
         Drawn as a dashed line; merges below it are coloured by cluster.
     log_scale : bool
         Logarithmic height axis (default) or linear.
     """
-    from scipy.cluster.hierarchy import dendrogram
-
     z = _np(linkage).astype(float)
     fig = Figure(figsize=(12, 5.5))
     ax = fig.subplots()
     if len(z):
-        # Algorithm 1 merges need not be monotonic; dendrogram draws them as given
-        tree = dendrogram(z, no_labels=True, ax=ax, color_threshold=threshold,
-                          above_threshold_color="0.45")
+        tree = dendrogram_tree(z, threshold, ax=ax)
         leaves = tree["leaves"]
         # scipy puts leaf k at x = 5 + 10 k
-        _label_groups(ax, [segment_group(names[i]) for i in leaves], "x",
+        _label_groups(ax, [groups[i] for i in leaves], "x",
                       positions=5 + 10 * np.arange(len(leaves)))
         if log_scale:
             heights = z[:, 2][z[:, 2] > 0]

@@ -404,7 +404,7 @@ def lasa_figures(run: LasaRun, run_dir, writer=None) -> list[str]:
     from torchmosaic import figures
 
     run_dir = Path(run_dir)
-    names = [_demo_name(d) for d in run.demos]
+    groups = figures.series_groups(run.demos)
     labels = run.clustering.labels
     module_names = [f"module {k + 1}" for k in range(run.clustering.n_clusters)]
     held_names = [f"{_demo_name(run.demos[i])} (module {int(labels[i]) + 1})"
@@ -415,9 +415,9 @@ def lasa_figures(run: LasaRun, run_dir, writer=None) -> list[str]:
         "responsibilities": lambda: figures.responsibility_figure(
             run.responsibilities["mosaic"], held_names, module_names, rate=rate),
         "modules": lambda: pool_figure(run),
-        "dtw_heatmap": lambda: figures.dtw_heatmap_figure(run.distances, labels, names,
+        "dtw_heatmap": lambda: figures.dtw_heatmap_figure(run.distances, labels, groups,
                                                           threshold=run.threshold),
-        "dendrogram": lambda: figures.dendrogram_figure(run.clustering.to_linkage(), names,
+        "dendrogram": lambda: figures.dendrogram_figure(run.clustering.to_linkage(), groups,
                                                         threshold=run.threshold),
     }
     return figures.write_figures(makers, run_dir, writer)

@@ -127,7 +127,7 @@ def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
     """PNG figures and table2.md; the same figures go to TensorBoard."""
     demos = result.demos
     labels = result.clustering.labels
-    names = [f"{s.label} r{s.repetition}" for s in demos.segments]
+    groups = figures.series_groups(demos.segments)
     held = [demos[i] for i in result.heldout_indices]
     with torch.no_grad():
         seq = result.heldout_sequences
@@ -140,9 +140,9 @@ def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
     order = sorted(range(len(traces)), key=lambda b: (b % 4, b))
     module_names = [m.name for m in result.mosaic.internal_models]
     makers = {
-        "dtw_heatmap": lambda: figures.dtw_heatmap_figure(result.distances, labels, names,
+        "dtw_heatmap": lambda: figures.dtw_heatmap_figure(result.distances, labels, groups,
                                                           threshold=result.threshold),
-        "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), names,
+        "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), groups,
                                                         threshold=result.threshold),
         "bic": lambda: figures.bic_figure(
             [f["bic"] for f in result.module_fits],
