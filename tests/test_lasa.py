@@ -230,6 +230,25 @@ def test_threshold_auto_clusters_lasa_shapes_by_shape():
     assert agglomerative(d1, threshold_auto(d1).threshold).n_clusters == 1
 
 
+def test_threshold_auto_on_a_development_pool_of_six_shapes():
+    """A pool drawn like benchmarks/label_free.py's, from a development seed (its evaluation
+    seeds are never used in tests): auto, through the pipeline, finds the 6 shapes."""
+    lasa = _lasa()
+    sklearn_metrics = pytest.importorskip("sklearn.metrics")
+    from torchmosaic.config import ClusterConfig
+    from torchmosaic.pipeline import discover_task_modules
+
+    files = [n for n in lasa.shape_names() if n not in lasa.MULTI_MODELS_PATTERNS]
+    pool = sorted(np.random.default_rng(1).choice(files, 6, replace=False).tolist())
+    assert pool == ["Angle", "DoubleBendedLine", "Leaf_1", "Line", "Sine", "WShape"]
+    demos = lasa.load_shapes(pool)
+    _, _, clustering = discover_task_modules([(d.states, d.actions) for d in demos],
+                                             lasa.LASA, ClusterConfig(threshold="auto"))
+    truth = [pool.index(d.shape) for d in demos]
+    assert clustering.n_clusters == 6
+    assert sklearn_metrics.adjusted_rand_score(truth, clustering.labels.tolist()) == 1.0
+
+
 def test_config_accepts_auto_and_rejects_other_strings():
     from torchmosaic.config import Config, ConfigError, validate
 
