@@ -375,6 +375,9 @@ def threshold_auto(distances, *, max_clusters: int | None = None,
     on the default bottle data its largest ratio (5.4) is the last merge, so it finds 2
     modules, while Table 2 (and the paper's rule) has 3 (ratio 4.8 at that cut); the
     silhouette finds 3 (0.915 against 0.847 for 2). docs/lasa.md gives the measurements.
+    On random pools of 6 LASA shapes it was not tuned on (``benchmarks/label_free.py``) it
+    merges two close shapes (JShape with JShape_2, CShape with Sharpc) in about one pool in
+    eight: a whole pool's mean silhouette favours merging such twins.
 
     Parameters
     ----------
