@@ -22,6 +22,7 @@ from torchmosaic.mosaic import (
     fit_inverse_model,
     rollout,
 )
+from torchmosaic.task import Task
 
 
 @pytest.fixture(autouse=True)
@@ -312,6 +313,63 @@ def test_step_equals_batched_forward(responsibility, hard_switch, desired_given,
                                        atol=1e-11)
     if hard_switch:
         assert set(out.responsibilities.unique().tolist()) <= {0.0, 1.0}
+
+
+@pytest.mark.parametrize("argument,channel", [("s_t", 0), ("s_prev", 0), ("a_prev", 1),
+                                              ("s_next_desired", 0)])
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+@pytest.mark.parametrize("filter_domain", ["responsibility", "log_likelihood"])
+def test_step_rejects_non_finite_input_and_keeps_its_state(argument, channel, bad,
+                                                           filter_domain):
+    """A NaN or inf in any argument raises a ValueError naming it and the channel, before
+    the state changes: skipping the sample, the steps after it equal the batched torch path
+    (and a mixer that never saw it) on the finite samples alone."""
+    task = Task("rig", ("cap_angle",), ("torque", "grip"))
+    mixer = MosaicMixer(random_models(6), smoothing=0.7, filter_domain=filter_domain,
+                        desired="reference", task=task)
+    clean = mixer.with_options()
+    g = torch.Generator().manual_seed(6)
+    t = 12
+    s = torch.randn(1, t, generator=g)
+    sp = s - 0.05 * torch.rand(1, t, generator=g)
+    ap = torch.randn(1, t, 2, generator=g)
+    sn = s + 0.05 if argument == "s_next_desired" else None
+    with torch.no_grad():
+        reference = mixer(s, sp, ap, sn)
+    mixer.reset()
+    clean.reset()
+    name = task.state_names[channel] if argument != "a_prev" else task.action_names[channel]
+    for n in range(t):
+        args = {"s_t": float(s[0, n]), "s_prev": float(sp[0, n]), "a_prev": ap[0, n].clone(),
+                "s_next_desired": None if sn is None else float(sn[0, n])}
+        if n in (0, 5):                                  # the first step, and one mid-way
+            poisoned = dict(args)
+            if argument == "a_prev":
+                poisoned["a_prev"] = args["a_prev"].clone()
+                poisoned["a_prev"][channel] = bad
+            else:
+                poisoned[argument] = bad
+            with pytest.raises(ValueError, match=rf"step: {argument} channel {channel} "
+                                                 rf"\('{name}'\) is -?(nan|inf).*unchanged"):
+                mixer.step(**poisoned)
+        action, resp = mixer.step(**args)
+        action_clean, resp_clean = clean.step(**args)
+        assert torch.equal(action, action_clean) and torch.equal(resp, resp_clean)
+        np.testing.assert_allclose(action.numpy(), reference.actions[0, n].numpy(),
+                                   rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(resp.numpy(), reference.responsibilities[0, n].numpy(),
+                                   atol=1e-11)
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+def test_step_rejects_input_whose_square_overflows():
+    """Finite, but too large for the quadratic features: rejected too, by channel."""
+    mixer = MosaicMixer(random_models(6), smoothing=0.7, desired="constant")
+    mixer.reset()
+    with pytest.raises(ValueError, match=r"a_prev channel 0 \('a0'\) is 1e\+200, too large"):
+        mixer.step(0.1, 0.0, (1e200, 0.0))
+    action, _ = mixer.step(0.1, 0.0, (1.0, 0.0))
+    assert torch.isfinite(action).all()
 
 
 def test_rollout_feeds_back_its_own_actions():

@@ -478,6 +478,13 @@ class MosaicMixer(nn.Module):
             The command to execute.
         responsibilities : Tensor, shape (K,), float64
             The filtered responsibilities used (one-hot in hard-switch mode).
+
+        Raises
+        ------
+        ValueError
+            An argument holds a NaN or inf; the message names the argument and the channel.
+            It is raised before the filter or the step counter changes, so the caller can
+            skip the sample: the next step gives what it would have without it.
         """
         fast = self._current_fast_path()
         d_s = fast.d_s
@@ -486,6 +493,15 @@ class MosaicMixer(nn.Module):
         _put(f_s, s_t, "s_t")
         _put(f_sp, s_prev, "s_prev")
         _put(f_a, a_prev, "a_prev")
+        given = s_next_desired is not None
+        if given:
+            _put(i_sn, s_next_desired, "s_next_desired")
+        # one dot product per query, before anything the next step depends on changes: it
+        # is finite exactly when every quadratic feature x_i x_j is (no NaN, no inf, none
+        # whose square overflows)
+        x = fast.forward_features.x
+        if not math.isfinite(x @ x) or (given and not math.isfinite(i_sn @ i_sn)):
+            self._reject_non_finite(fast, given)
         phi = fast.forward_features()
         alpha = self.smoothing
         memory = self._memory
@@ -511,8 +527,8 @@ class MosaicMixer(nn.Module):
             used = fast.one_hot[int(used.argmax())]
         np.copyto(i_s, f_s)
         np.copyto(i_a, f_a)
-        if s_next_desired is not None:
-            _put(i_sn, s_next_desired, "s_next_desired")
+        if given:
+            pass                       # s_next_desired was written into i_sn above
         elif self.desired == "constant":
             np.add(f_s, self.desired_velocity * self.dt, out=i_sn)
         else:
@@ -529,6 +545,29 @@ class MosaicMixer(nn.Module):
         action[0] += self.compensation_torque
         memory.n += 1
         return torch.from_numpy(action), torch.from_numpy(used.copy())
+
+    def _reject_non_finite(self, fast: _FastPath, given: bool) -> None:
+        """Raise the ValueError of :meth:`step` for the first NaN or inf among its
+        arguments (already in the snapshot's query views), else for the largest value."""
+        f_s, f_sp, f_a, _, i_sn, _ = fast.views
+        names = self.task.state_names, self.task.action_names
+        arguments = [("s_t", f_s, names[0]), ("s_prev", f_sp, names[0]),
+                     ("a_prev", f_a, names[1])]
+        if given:
+            arguments.append(("s_next_desired", i_sn, names[0]))
+        bad = [(argument, j, channels[j], values[j]) for argument, values, channels in arguments
+               for j in np.flatnonzero(~np.isfinite(values))]
+        detail = ""
+        if not bad:   # finite, but too large for the quadratic features
+            bad = [max(((argument, j, channels[j], values[j])
+                        for argument, values, channels in arguments for j in range(len(values))),
+                       key=lambda item: abs(item[3]))]
+            detail = ", too large: its square overflows float64"
+        argument, j, channel, value = bad[0]
+        raise ValueError(f"step: {argument} channel {j} ({channel!r}) is {value}{detail}; it "
+                         f"would make every later action NaN. The mixer's state is unchanged: "
+                         f"skip this sample (or stop safely) and call step() again with finite "
+                         f"values")
 
     @staticmethod
     def _progress_column(fast: _FastPath, s_t: np.ndarray) -> np.ndarray:
