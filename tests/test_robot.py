@@ -187,8 +187,35 @@ def test_nan_sensor_reading_stops_the_episode_safely():
     cfg = _cfg()
     spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
     result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.6, fault_time=0.8)
-    assert not result.success and result.reason == "nan_reading"
+    assert not result.success and result.reason == "nan_reading (joint 7 encoder read nan)"
     assert 0.8 <= result.sim_time < 0.9
+
+
+def test_nan_in_the_wrist_loop_releases_the_grip_and_names_the_sensor(monkeypatch):
+    """A NaN F/T torque in the physics-rate wrist loop (what the policy's a_prev is made of)
+    is a measured fault: a failed episode naming the sensor, the hand opened, no crash."""
+    from torchmosaic.robot.episodes import make_episodes, ramp_policy_source, run_episode
+    from torchmosaic.robot.scene import Scene
+
+    read_wrist, safe_stop = Scene.read_wrist, Scene.safe_stop
+    released = []
+
+    def faulty_read_wrist(self):
+        q7, qd7, torque = read_wrist(self)
+        return q7, qd7, (math.nan if self.time >= 0.8 else torque)
+
+    def recorded_safe_stop(self):
+        safe_stop(self)
+        released.append(self.data.ctrl[self.finger_act].copy())
+
+    monkeypatch.setattr(Scene, "read_wrist", faulty_read_wrist)
+    monkeypatch.setattr(Scene, "safe_stop", recorded_safe_stop)
+    cfg = _cfg()
+    spec = make_episodes(load_bottle("b1"), cfg, 1, seed=0)[0]
+    result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.6, record=False)
+    assert not result.success and result.reason == "nan_reading (F/T torque read nan)"
+    assert 0.8 <= result.sim_time < 0.82           # within the control period of the fault
+    assert len(released) == 1 and np.all(released[0] <= 0.0)   # no finger squeezes
 
 
 class _Exploding:

@@ -23,7 +23,9 @@ commanded torque. A PI loop on the fingertip forces does the same for the grip.
 
 A measured fault (a NaN reading, a non-finite action from the policy, a MuJoCo instability
 warning, no contact, a timeout, too many cycles) ends the episode with a recorded reason: the
-episode ran, and failed. An exception (in MuJoCo, the kinematics, the controller or the
+episode ran, and failed. A NaN or inf from any sensor, at the control rate or in the wrist's
+physics-rate loop, is such a fault: the hand lets go (:meth:`Episode._safe_stop`) and the
+reason, ``nan_reading (<sensor> read nan)``, names the sensor. An exception (in MuJoCo, the kinematics, the controller or the
 policy) is not a measured fault: :meth:`Episode.run` lets it through, and
 :func:`~torchmosaic.robot.episodes.run_episode` turns it into an
 :class:`~torchmosaic.robot.errors.EpisodeError` that stops the evaluation.
@@ -129,6 +131,22 @@ class _Stop(Exception):
         self.reason = reason
 
 
+def _nan_reading(sensor: str, value: float) -> str:
+    """The failure reason of a non-finite sensor reading, naming the sensor."""
+    return f"nan_reading ({sensor} read {value})"
+
+
+def _first_non_finite(sensors) -> tuple[str, float]:
+    """The first sensor of a :class:`~torchmosaic.robot.scene.Sensors` whose reading is NaN
+    or inf, and that reading (joints and fingers numbered from 1)."""
+    channels = [(f"joint {j + 1} encoder", v) for j, v in enumerate(sensors.q)]
+    channels += [(f"joint {j + 1} velocity", v) for j, v in enumerate(sensors.qd)]
+    channels += [(f"fingertip sensor {j + 1}", v) for j, v in enumerate(sensors.pad_forces)]
+    channels += [("F/T torque", sensors.bottle_torque), ("F/T force", sensors.bottle_force_z)]
+    channels += [(f"finger {j + 1} encoder", v) for j, v in enumerate(sensors.finger_q)]
+    return next((name, float(v)) for name, v in channels if not math.isfinite(v))
+
+
 class Episode:
     """One run of Algorithm 2 on a plant (a :class:`~torchmosaic.robot.scene.Scene`).
 
@@ -231,6 +249,10 @@ class Episode:
         pads = self._period_grip
         for i in range(n):
             _, qd7, ft = plant.read_wrist()
+            if not math.isfinite(qd7):
+                raise _Stop(_nan_reading("joint 7 velocity", qd7))
+            if not math.isfinite(ft):
+                raise _Stop(_nan_reading("F/T torque", ft))
             ft_read = ft + cfg.torque_noise * noise[i, 0]
             if self._turning_now:
                 command = self._cap_previous + (self._cap_command - self._cap_previous) * (
@@ -251,6 +273,8 @@ class Episode:
             finger += min(max(force - finger, -max_change), max_change)
             plant.step(tau, (finger, finger))
             pads = plant.pad_total()
+            if not math.isfinite(pads):
+                raise _Stop(_nan_reading("fingertip sensors (their sum)", pads))
             torque_sum += ft_read
             grip_sum += pads
         self._finger_force[:] = finger
@@ -269,9 +293,10 @@ class Episode:
             sensors.q = sensors.q.copy()
             sensors.q[6] = math.nan
         values = np.concatenate([sensors.q, sensors.qd, sensors.pad_forces,
-                                 [sensors.bottle_torque, sensors.bottle_force_z]])
+                                 [sensors.bottle_torque, sensors.bottle_force_z],
+                                 sensors.finger_q])
         if not np.all(np.isfinite(values)):
-            raise _Stop("nan_reading")
+            raise _Stop(_nan_reading(*_first_non_finite(sensors)))
         return sensors
 
     def _hold(self, sensors, q_ref: np.ndarray, k7: float = 0.0, d7: float = 0.0,

@@ -130,8 +130,9 @@ def run_episode(spec: EpisodeSpec, source: tuple, cfg: RobotConfig, cycle_angle:
                 fault_time: float | None = None, policy=None, controller: str | None = None):
     """Run one episode to its end: opened, or failed with a measured reason.
 
-    A measured fault (``nan_reading``, ``nan_action``, ``mujoco_instability``, ``no_contact``,
-    the timeouts, ``max_cycles``) is a failed episode, in the result's ``reason``.
+    A measured fault (``nan_reading`` with the sensor, as in ``nan_reading (F/T torque read
+    nan)``, ``nan_action``, ``mujoco_instability``, ``no_contact``, the timeouts,
+    ``max_cycles``) is a failed episode, in the result's ``reason``.
 
     Raises
     ------
