@@ -26,6 +26,7 @@ from torchmosaic.gmm._validation import (
     _check_data,
     _check_indices,
     _cholesky,
+    _convergence_warning,
 )
 from torchmosaic.gmm.density import (
     _BLOCK_BYTES,
@@ -78,9 +79,18 @@ __all__ = [
     "ConditionalMixture",
     "conditional_terms",
     "NotFittedError",
+    "ConvergenceWarning",
     "select_n_components",
     "autocorrelation_time",
     "effective_sample_size",
     "component_log_prob",
     "mixture_log_prob",
 ]
+
+
+def __getattr__(name: str):
+    # made on first use: a subclass of scikit-learn's ConvergenceWarning needs scikit-learn,
+    # which importing torchmosaic.gmm should not import
+    if name == "ConvergenceWarning":
+        return _convergence_warning()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

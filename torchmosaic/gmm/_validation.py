@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import functools
 
 import numpy as np
 import torch
@@ -110,3 +111,21 @@ def _naming_reg_covar(reg_covar: float):
 class NotFittedError(ValueError, AttributeError):
     """A `GaussianMixture` was used before it had parameters (scikit-learn's NotFittedError is
     also a ValueError and an AttributeError subclass)."""
+
+
+@functools.cache
+def _convergence_warning() -> type[UserWarning]:
+    """``torchmosaic.gmm.ConvergenceWarning``, made on first use.
+
+    A subclass of scikit-learn's ``ConvergenceWarning`` where scikit-learn is installed (a
+    filter or ``pytest.warns`` written for scikit-learn's EM catches ours too), else of
+    ``UserWarning`` (as scikit-learn's is). Made on first use so that importing the package
+    does not import scikit-learn, which is not a dependency."""
+    try:
+        from sklearn.exceptions import ConvergenceWarning as base
+    except ImportError:
+        base = UserWarning
+    return type("ConvergenceWarning", (base,), {
+        "__module__": "torchmosaic.gmm",
+        "__doc__": "EM stopped at ``max_iter`` before the mean log-likelihood changed by less "
+                   "than ``tol`` (scikit-learn's ConvergenceWarning, when it is installed)."})

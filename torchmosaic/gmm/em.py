@@ -15,11 +15,13 @@ would round badly.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
+from torchmosaic.gmm._validation import _convergence_warning
 from torchmosaic.gmm.density import (
     _BLOCK_BYTES,
     _chunk_rows,
@@ -315,6 +317,68 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     return {"log_weights": out_lw, "means": out_mu, "covariances": out_cov,
             "lower_bound": lower_bound, "n_iter": n_iter, "converged": converged,
             "history": history}
+
+
+def _start_generators(seed: int, device) -> tuple[torch.Generator, torch.Generator]:
+    """The generators of `_run_starts` for ``seed``: the first starts' (seeded with ``seed``,
+    as a single start always was) and the other starts' (seeded from a draw of a separate
+    generator of ``seed``, so that it never takes from the first one's stream)."""
+    first = torch.Generator(device=device).manual_seed(int(seed))
+    draw = torch.Generator().manual_seed(int(seed))
+    restarts = torch.Generator(device=device).manual_seed(
+        int(torch.randint(2**62, (1,), generator=draw)))
+    return first, restarts
+
+
+def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
+                generators: tuple[torch.Generator, torch.Generator], *, reg_covar: float,
+                max_iter: int, tol: float, sample_weight: Tensor | None,
+                progress: bool = False, desc: str = "EM") -> dict:
+    """``n_init`` initialisations and EM runs for each entry of ``n_components``.
+
+    Returns `_run_em`'s result with the rows grouped by entry (the starts of entry ``i`` are
+    rows ``i * n_init`` to ``(i + 1) * n_init - 1``), plus ``valid`` (B, K), the unpadded
+    components. The first start of every entry is the ``n_init=1`` one: it takes the same
+    draws from ``generators[0]`` and runs in the same batch as with ``n_init=1``, so its
+    result is the same to the last bit and the best of ``n_init`` starts is never worse than
+    one start (scikit-learn runs its starts one after another and has the same property).
+    The other starts draw from ``generators[1]`` and run as a second batch.
+    """
+    first, restarts = generators
+    options = {"reg_covar": reg_covar, "max_iter": max_iter, "tol": tol,
+               "sample_weight": sample_weight, "progress": progress}
+    state = _init_state(x, n_components, init, first, reg_covar, sample_weight)
+    result = _run_em(x, state, desc=desc, **options)
+    result["valid"] = state.valid
+    if int(n_init) == 1:
+        return result
+    m, more = len(n_components), int(n_init) - 1
+    state = _init_state(x, [k for k in n_components for _ in range(more)], init, restarts,
+                        reg_covar, sample_weight)
+    extra = _run_em(x, state, desc=f"{desc} (restarts)", **options)
+    extra["valid"] = state.valid
+    order = [row for i in range(m) for row in [i] + [m + i * more + j for j in range(more)]]
+    merged = {"history": [(result["history"] + extra["history"])[row] for row in order]}
+    for key, value in result.items():
+        if key != "history":
+            both = torch.cat([value, extra[key]])
+            merged[key] = both[torch.as_tensor(order, device=both.device)]
+    return merged
+
+
+def _warn_not_converged(what: str, fits: Sequence[tuple[str, Sequence[float]]], max_iter: int,
+                        tol: float, stacklevel: int, note: str = "") -> None:
+    """One :class:`ConvergenceWarning` for the fits (a label and a log-likelihood history
+    each) that EM stopped at ``max_iter`` (scikit-learn warns for the best start it keeps)."""
+    def change(history):
+        return (f"last change {history[-1] - history[-2]:.3g}" if len(history) > 1
+                else "after one iteration")
+
+    listed = "; ".join(f"{label}: {change(history)}" for label, history in fits)
+    warnings.warn(f"{what} did not converge: EM stopped at max_iter={max_iter} with the mean "
+                  f"log-likelihood still changing by tol={tol:g} or more ({listed}){note}. "
+                  f"Increase max_iter (or tol), try another init or more n_init, or check for "
+                  f"degenerate data.", _convergence_warning(), stacklevel=stacklevel)
 
 
 # --------------------------------------------------------------------------------------------

@@ -22,7 +22,14 @@ from torchmosaic.gmm._validation import (
     _naming_reg_covar,
 )
 from torchmosaic.gmm.density import component_log_prob, mixture_log_prob
-from torchmosaic.gmm.em import _EMState, _init_state, _run_em
+from torchmosaic.gmm.em import (
+    _EMState,
+    _init_state,
+    _run_em,
+    _run_starts,
+    _start_generators,
+    _warn_not_converged,
+)
 from torchmosaic.gmm.regression import GaussianMixtureRegression
 from torchmosaic.progress import bar
 
@@ -319,7 +326,9 @@ class GaussianMixture(nn.Module):
             `from_parameters` or `load_state_dict`), so repeated ``max_iter=1`` warm fits
             converge once the log-likelihood stops moving.
         n_init : int
-            Independent initialisations, run as one batch; the best final likelihood wins.
+            Independent initialisations; the best final likelihood wins. The first is the
+            ``n_init=1`` start of the same ``seed``, so more starts are never worse than one;
+            the others run together as one batch.
         seed : int
         sample_weight : Tensor, shape (N,), optional
             Non-negative weights of the samples.
@@ -329,6 +338,12 @@ class GaussianMixture(nn.Module):
         Returns
         -------
         self
+
+        Warns
+        -----
+        ConvergenceWarning
+            When ``max_iter > 0`` and the start kept stopped at ``max_iter`` without
+            meeting ``tol`` (scikit-learn's warning; ``converged_`` is then False).
         """
         xc, center, sw = self._prepare_fit(x, sample_weight)
         if int(max_iter) < 0 or int(n_init) < 1:
@@ -350,10 +365,11 @@ class GaussianMixture(nn.Module):
                                  torch.ones(1, self.n_components, dtype=torch.bool,
                                             device=xc.device))
         else:
-            gen = torch.Generator(device=xc.device).manual_seed(int(seed))
-            with torch.no_grad(), _naming_reg_covar(self.reg_covar):
-                state = _init_state(xc, [self.n_components] * int(n_init), init, gen,
-                                    self.reg_covar, sw)
+            generators = _start_generators(seed, xc.device)
+            if int(max_iter) == 0:   # the first start's initialisation, as with n_init=1
+                with torch.no_grad(), _naming_reg_covar(self.reg_covar):
+                    state = _init_state(xc, [self.n_components], init, generators[0],
+                                        self.reg_covar, sw)
         with torch.no_grad():
             if int(max_iter) == 0:
                 self._set_from_state(state.log_weights[0], state.means[0] + center,
@@ -361,10 +377,14 @@ class GaussianMixture(nn.Module):
                 self.n_iter_, self.converged_ = 0, False
                 self.lower_bound_, self.lower_bounds_ = previous_bound, []
                 return self
+            options = {"reg_covar": self.reg_covar, "max_iter": int(max_iter),
+                       "tol": float(tol), "sample_weight": sw, "progress": progress}
             with _naming_reg_covar(self.reg_covar):
-                result = _run_em(xc, state, reg_covar=self.reg_covar, max_iter=int(max_iter),
-                                 tol=float(tol), sample_weight=sw, progress=progress,
-                                 previous_bound=previous_bound)
+                if init == "params":
+                    result = _run_em(xc, state, previous_bound=previous_bound, **options)
+                else:
+                    result = _run_starts(xc, [self.n_components], int(n_init), init,
+                                         generators, **options)
             best = int(torch.argmax(result["lower_bound"]))
             self._set_from_state(result["log_weights"][best], result["means"][best] + center,
                                  result["covariances"][best])
@@ -372,6 +392,14 @@ class GaussianMixture(nn.Module):
         self.converged_ = bool(result["converged"][best])
         self.lower_bound_ = float(result["lower_bound"][best])
         self.lower_bounds_ = result["history"][best]
+        if not self.converged_:
+            failed = (~result["converged"]).nonzero()[:, 0].tolist()
+            several = int(n_init) > 1
+            _warn_not_converged(
+                f"GaussianMixture(n_components={self.n_components}).fit",
+                [(f"start {best}, the best of n_init={n_init}" if several else "its start",
+                  self.lower_bounds_)], int(max_iter), float(tol), stacklevel=3,
+                note=f"; starts {failed} stopped at max_iter" if several else "")
         return self
 
     def _set_from_state(self, log_weights: Tensor, means: Tensor, covariances: Tensor) -> None:

@@ -17,7 +17,14 @@ import torch
 from torch import Tensor
 
 from torchmosaic.gmm._validation import _naming_reg_covar
-from torchmosaic.gmm.em import _EMState, _Features, _init_state, _log_likelihood, _run_em
+from torchmosaic.gmm.em import (
+    _EMState,
+    _Features,
+    _log_likelihood,
+    _run_starts,
+    _start_generators,
+    _warn_not_converged,
+)
 from torchmosaic.gmm.mixture import GaussianMixture
 
 
@@ -124,28 +131,26 @@ def _group_labels(values, n: int, name: str) -> Tensor:
     return labels
 
 
-def _sweep(xc: Tensor, cands: list[int], *, init: str, gen: torch.Generator, reg_covar: float,
+def _sweep(xc: Tensor, cands: list[int], *, init: str, generators: tuple, reg_covar: float,
            max_iter: int, tol: float, n_init: int, sw: Tensor | None, progress: bool,
            batched: bool, evaluate: Tensor | None = None) -> dict[int, dict]:
     """EM for every candidate size on the centred rows ``xc`` (N, D), in padded batches.
 
-    Returns, per K, the best of its ``n_init`` restarts: parameters (centred coordinates),
-    ``n_iter``, ``converged``, ``lower_bound``, ``history``, ``total`` (the weighted
-    log-likelihood of ``xc``) and, when ``evaluate`` (M, D) is given, ``evaluate_total``
-    (the log-likelihood of those rows).
+    Returns, per K, the best of its ``n_init`` restarts (`_run_starts`: the first is the
+    ``n_init=1`` one): parameters (centred coordinates), ``n_iter``, ``converged``,
+    ``lower_bound``, ``history``, ``total`` (the weighted log-likelihood of ``xc``) and, when
+    ``evaluate`` (M, D) is given, ``evaluate_total`` (the log-likelihood of those rows).
     """
     groups = _buckets(cands, 512) if batched else [[k] for k in cands]
     fits: dict[int, dict] = {}
     for group in groups:
-        sizes = [k for k in group for _ in range(int(n_init))]
         with torch.no_grad(), _naming_reg_covar(reg_covar):
-            state = _init_state(xc, sizes, init, gen, reg_covar, sw)
-            result = _run_em(xc, state, reg_covar=reg_covar, max_iter=int(max_iter),
-                             tol=float(tol), sample_weight=sw, progress=progress,
-                             desc=f"EM K={group[-1]}..{group[0]}")
+            result = _run_starts(xc, group, int(n_init), init, generators, reg_covar=reg_covar,
+                                 max_iter=int(max_iter), tol=float(tol), sample_weight=sw,
+                                 progress=progress, desc=f"EM K={group[-1]}..{group[0]}")
             # log-likelihood of the final parameters (one more batched E-step)
             final = _EMState(result["log_weights"], result["means"], result["covariances"],
-                             state.valid)
+                             result["valid"])
             log_norm = _log_likelihood(_Features(xc, None), final)
             total = (log_norm.sum(0) if sw is None else sw @ log_norm).cpu()  # (B,)
             held = (None if evaluate is None
@@ -235,9 +240,19 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         groups = _group_labels(groups, n, "groups")
     if folds is not None:
         folds = _group_labels(folds, n, "folds")
-    gen = torch.Generator(device=xc.device).manual_seed(int(seed))
-    options = {"init": init, "gen": gen, "reg_covar": reg_covar, "max_iter": max_iter,
-               "tol": tol, "n_init": n_init, "progress": progress, "batched": batched}
+    options = {"init": init, "generators": _start_generators(seed, xc.device),
+               "reg_covar": reg_covar, "max_iter": max_iter, "tol": tol, "n_init": n_init,
+               "progress": progress, "batched": batched}
+    unconverged: list[tuple[str, list[float]]] = []   # (which fit, its history)
+
+    def warn_unconverged() -> None:
+        if unconverged and int(max_iter) > 0:
+            _warn_not_converged(f"select_n_components({criterion!r})", unconverged,
+                                int(max_iter), float(tol), stacklevel=4)
+
+    def note(fits: dict[int, dict], where: str = "") -> None:
+        unconverged.extend((f"the best start of K={k}{where}", fit["history"])
+                           for k, fit in fits.items() if not fit["converged"])
 
     def model_from(k: int, fit: dict) -> GaussianMixture:
         model = GaussianMixture(k, d, reg_covar=reg_covar, dtype=dtype, device=device)
@@ -268,13 +283,18 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
             train = fold_of != v
             fits = _sweep(xc[train], kept, sw=None if sw is None else sw[train],
                           evaluate=xc[~train], **options)
+            note(fits, f" without fold {v}")
             for k in kept:
                 scores[k] += -2.0 * fits[k]["evaluate_total"]
         best_k = min(scores, key=scores.get)
-        refit = _sweep(xc, [best_k], sw=sw, **options)[best_k]
-        return model_from(best_k, refit), scores
+        refit = _sweep(xc, [best_k], sw=sw, **options)
+        note(refit, " on all rows")
+        warn_unconverged()
+        return model_from(best_k, refit[best_k]), scores
 
     fits = _sweep(xc, cands, sw=sw, **options)
+    note(fits)
+    warn_unconverged()
     total_weight = float(n if sw is None else sw.sum())
     if criterion == "bic_effective":
         n_eff = effective_sample_size(xc, None if groups is None else groups.cpu())
