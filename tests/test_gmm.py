@@ -162,7 +162,8 @@ def test_em_equals_sklearn_from_identical_parameters(blobs, n_iter):
         warnings.simplefilter("ignore", ConvergenceWarning)
         sk = sklearn_from(w0, m0, c0, max_iter=n_iter, tol=0.0).fit(x)
     g = GaussianMixture.from_parameters(t64(w0), t64(m0), t64(c0))
-    g.fit(t64(x), init="params", max_iter=n_iter, tol=0.0)
+    with pytest.warns(ConvergenceWarning, match=f"stopped at max_iter={n_iter}"):
+        g.fit(t64(x), init="params", max_iter=n_iter, tol=0.0)   # as scikit-learn's warns
     assert rel_err(g.weights.detach(), sk.weights_) < 1e-8
     assert rel_err(g.means.detach(), sk.means_) < 1e-8
     assert rel_err(g.covariances.detach(), sk.covariances_) < 1e-8
@@ -185,6 +186,7 @@ def test_em_convergence_semantics_match_sklearn(blobs):
     assert rel_err(g.covariances.detach(), sk.covariances_) < 1e-8
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # tol=0
 def test_em_reg_covar_and_float32(blobs):
     x, _, (w0, m0, c0) = blobs
     with warnings.catch_warnings():
@@ -200,6 +202,7 @@ def test_em_reg_covar_and_float32(blobs):
     assert rel_err(g32.covariances.detach(), sk.covariances_) < 1e-3
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # tol=0
 def test_sample_weight_equals_repeated_rows_in_sklearn(blobs):
     x, _, (w0, m0, c0) = blobs
     counts = np.random.default_rng(4).integers(1, 4, size=len(x))
@@ -704,6 +707,7 @@ def test_constant_column_and_identical_points_fit_without_nan():
         GaussianMixture(2, 2, reg_covar=0.0).fit(t64(same))
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # tol=0
 def test_badly_scaled_feature_gives_correct_results(blobs):
     x, _, (w0, m0, c0) = blobs
     scale = np.array([1.0, 1e4, 1.0])
@@ -726,6 +730,7 @@ def test_badly_scaled_feature_gives_correct_results(blobs):
     assert torch.isfinite(res.mean).all() and torch.isfinite(res.covariance).all()
 
 
+@pytest.mark.filterwarnings("ignore::sklearn.exceptions.ConvergenceWarning")  # tol=0
 @pytest.mark.cuda
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu(blobs):

@@ -1,7 +1,9 @@
 """Properties that the peers' own test suites check, tested on torchmosaic against the peers.
 
 - scikit-learn ``sklearn/mixture/tests/test_gaussian_mixture.py``: warm starts converge
-  (``test_convergence_detected_with_warm_start``, ``test_warm_start``), ``sample`` validates
+  (``test_convergence_detected_with_warm_start``, ``test_warm_start``), EM that stops at
+  ``max_iter`` warns (``test_gaussian_mixture_fit_convergence_warning``), more starts are
+  never worse (``test_multiple_init``, ``test_init``), ``sample`` validates
   ``n_samples`` (``test_sample``), an unfitted model raises ``NotFittedError``
   (``test_gaussian_mixture_fit_predict`` / ``check_is_fitted``), degenerate data with no
   regularisation fails clearly (``test_regularisation``);
@@ -94,8 +96,98 @@ def test_warm_start_after_a_cold_fit_keeps_the_previous_bound():
     # warm_start: one iteration is then never "converged"
     h = GaussianMixture.from_parameters(g.weights.detach(), g.means.detach(),
                                         g.covariances.detach())
-    h.fit(x, init="params", max_iter=1, tol=1e-6)
+    with pytest.warns(ConvergenceWarning):     # scikit-learn's fit warns here too
+        h.fit(x, init="params", max_iter=1, tol=1e-6)
     assert not h.converged_
+
+
+def _warned(fit) -> bool:
+    """Whether ``fit()`` emitted a ConvergenceWarning (scikit-learn's class: ours is one)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        fit()
+    return any(issubclass(w.category, ConvergenceWarning) for w in caught)
+
+
+@pytest.mark.parametrize("max_iter", [1, 2, 50])
+def test_convergence_warning_exactly_when_sklearn_warns(max_iter):
+    """sklearn's test_gaussian_mixture_fit_convergence_warning and its warm starts: from the
+    same parameters, each fit warns exactly when scikit-learn's does, and only then."""
+    x = blobs(1)
+    w, m, c = start_parameters(x, 3)
+    ours = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
+    peer = SkGaussianMixture(3, covariance_type="full", tol=1e-3, max_iter=max_iter,
+                             warm_start=True, weights_init=w, means_init=m,
+                             precisions_init=np.linalg.inv(c))
+    warned = []
+    for _ in range(100):
+        sk_warned = _warned(lambda: peer.fit(x))
+        our_warned = _warned(lambda: ours.fit(t64(x), init="params", max_iter=max_iter,
+                                              tol=1e-3))
+        assert our_warned == sk_warned == (not peer.converged_)
+        warned.append(our_warned)
+        if peer.converged_:
+            break
+    assert warned[-1] is False and (warned[0] is True or max_iter == 50)
+
+
+def test_convergence_warning_class_and_message():
+    """A subclass of scikit-learn's ConvergenceWarning, exported from torchmosaic.gmm, once
+    per fit (not per start), naming the start kept; none for max_iter=0 (scikit-learn: the
+    caller asked for the initialisation only) or a converged fit."""
+    from torchmosaic.gmm import ConvergenceWarning as Ours
+
+    assert issubclass(Ours, ConvergenceWarning) and Ours.__module__ == "torchmosaic.gmm"
+    x = t64(blobs(3))
+    with pytest.warns(Ours, match=r"GaussianMixture\(n_components=3\)\.fit did not converge: "
+                                  r"EM stopped at max_iter=1 .* \(start \d, the best of "
+                                  r"n_init=4: after one iteration\); starts \[0, 1, 2, 3\]"
+                      ) as record:
+        GaussianMixture(3, 3).fit(x, max_iter=1, n_init=4)
+    assert len(record) == 1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", Ours)
+        GaussianMixture(3, 3).fit(x, max_iter=0, n_init=4)
+        assert GaussianMixture(3, 3).fit(x, max_iter=1000, n_init=2).converged_
+        select_n_components(x, [1, 2, 3], max_iter=1000, n_init=2)
+
+
+def test_select_n_components_warns_once_naming_each_k():
+    """The batched sweep fits every K (and every start) together: one warning per call,
+    naming each K whose kept start stopped at max_iter (every K, after one iteration)."""
+    x = t64(blobs(4))
+    with pytest.warns(ConvergenceWarning) as record:
+        select_n_components(x, [1, 2, 4], max_iter=1, n_init=3)
+    assert len(record) == 1
+    message = str(record[0].message)
+    assert all(f"the best start of K={k}:" in message for k in (1, 2, 4)), message
+    with pytest.warns(ConvergenceWarning, match="K=2 without fold 1") as record:
+        select_n_components(x, [1, 2], max_iter=1, criterion="heldout",
+                            folds=np.arange(len(x)) % 2)
+    assert len(record) == 1
+
+
+def test_more_starts_are_never_worse_like_sklearn():
+    """sklearn's test_multiple_init (n_init=5 scores at least n_init=1's, same seed) and
+    test_init (after one iteration, n_init=10's lower bound is at least n_init=1's, 15
+    seeds): n_init's first start is the n_init=1 start. Also for select_n_components."""
+    rng = np.random.RandomState(0)
+    x = t64(rng.randn(50, 5))
+    for init in ("kmeans++", "kmeans", "random"):
+        one = GaussianMixture(2, 5).fit(x, init=init, seed=0).score(x)
+        five = GaussianMixture(2, 5).fit(x, init=init, n_init=5, seed=0).score(x)
+        assert five >= one, init
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        for seed in range(15):
+            x = t64(np.random.RandomState(seed).rand(50, 2) * 10)
+            for init in ("kmeans++", "random"):
+                one = GaussianMixture(3, 2).fit(x, init=init, max_iter=1, seed=seed)
+                ten = GaussianMixture(3, 2).fit(x, init=init, max_iter=1, n_init=10, seed=seed)
+                assert ten.lower_bound_ >= one.lower_bound_, (seed, init)
+                sweep = [select_n_components(x, [3], init=init, max_iter=1, n_init=n,
+                                             seed=seed)[0].lower_bound_ for n in (1, 10)]
+                assert sweep[1] >= sweep[0] == one.lower_bound_, (seed, init)
 
 
 # ------------------------------------------------------------------------------------------
