@@ -482,9 +482,10 @@ class MosaicMixer(nn.Module):
         Raises
         ------
         ValueError
-            An argument holds a NaN or inf; the message names the argument and the channel.
-            It is raised before the filter or the step counter changes, so the caller can
-            skip the sample: the next step gives what it would have without it.
+            An argument holds a NaN or inf (or a value whose square overflows float64); the
+            message names the argument and the channel. It is raised before the filter or
+            the step counter changes, so the caller can skip the sample: the next step gives
+            what it would have given without it.
         """
         fast = self._current_fast_path()
         d_s = fast.d_s
