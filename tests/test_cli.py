@@ -254,3 +254,83 @@ def test_a_checkpoint_of_another_task_is_refused_by_the_robot(tmp_path):
     assert_clean_error(proc, "trained on the task 'lasa'", f"file: {path}",
                        "python -m torchmosaic.train +exp=b4")
     assert not (tmp_path / "run").exists()
+
+
+# ---- sweeps: a failed point is recorded, the others go on ------------------------------
+
+def test_a_sweep_point_with_bad_input_is_recorded_and_returns(tmp_path, capsys):
+    from torchmosaic.cli import user_errors
+    from torchmosaic.config import ConfigError
+
+    job = tmp_path / "sweep" / "3"
+    (job / ".hydra").mkdir(parents=True)
+    bad = ConfigError("config key 'mixer.smoothing': must lie in [0, 1) (got 1.5)",
+                      key="mixer.smoothing", fix="mixer.smoothing=0.95")
+    point = {"job": 3, "overrides": ["+exp=b4", "mixer.smoothing=1.5"]}
+    with user_errors("torchmosaic.train", run_dir=job, sweep_job=point):
+        raise bad                                    # recorded; no SystemExit
+    record = json.loads((job / "failed.json").read_text())
+    assert record["job"] == 3 and record["overrides"] == point["overrides"]
+    assert record["error"] == "ConfigError" and record["exit_status"] == 2
+    assert "got 1.5" in record["message"] and "fix:    mixer.smoothing=0.95" in record["message"]
+    assert record["config"] == ".hydra/config.yaml"
+    assert job.is_dir()                              # the folder stays, with its config
+    assert "stopped by a config error" in capsys.readouterr().err
+    # outside a sweep the same error stops the run, and the unused folder goes
+    with pytest.raises(SystemExit) as stop:
+        with user_errors("torchmosaic.train", run_dir=tmp_path / "single"):
+            raise bad
+    assert stop.value.code == 2
+
+
+def _write_point(args):
+    from torchmosaic.cli import record_failed_point
+    from torchmosaic.config import ConfigError
+    from torchmosaic.robot.errors import EpisodeError
+
+    folder, number, overrides = args
+    error = (EpisodeError("episode 2 of mosaic crashed") if number == 4
+             else ConfigError(f"bad point {number}", key="mixer.smoothing"))
+    return str(record_failed_point(folder, error, "torchmosaic.train",
+                                   {"job": number, "overrides": overrides}))
+
+
+def test_failed_points_written_in_parallel_are_merged_at_the_sweep_root(tmp_path, capsys):
+    """Each job writes its own record (jobs run in parallel under joblib or SLURM); the
+    sweep's end lists them all, in job order, with the overrides that tell them apart."""
+    import concurrent.futures
+    import multiprocessing
+
+    import yaml
+
+    from torchmosaic.cli import summarize_failed_points
+
+    sweep = tmp_path / "sweep"
+    common = ["+exp=b4", "model=fast"]
+    points = {n: [*common, f"mixer.smoothing={v}"] for n, v in enumerate(
+        [0.5, 1.5, 0.8, 2.0, 0.3, -1.0])}
+    for n, overrides in points.items():
+        (sweep / str(n) / ".hydra").mkdir(parents=True)
+        (sweep / str(n) / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    failing = [5, 1, 4, 3]
+    context = multiprocessing.get_context("fork")
+    with concurrent.futures.ProcessPoolExecutor(4, mp_context=context) as pool:
+        written = list(pool.map(_write_point, [(sweep / str(n), n, points[n]) for n in failing]))
+    assert len(written) == 4
+    assert summarize_failed_points(sweep) == 3          # a robot failure among them: 3
+    listing = json.loads((sweep / "failed.json").read_text())
+    assert listing["points"] == 6
+    assert [f["job"] for f in listing["failed"]] == [1, 3, 4, 5]
+    assert [f["point"] for f in listing["failed"]] == [[points[n][-1]] for n in (1, 3, 4, 5)]
+    assert [f["folder"] for f in listing["failed"]] == ["1", "3", "4", "5"]
+    assert listing["failed"][0]["overrides"] == points[1]
+    err = capsys.readouterr().err
+    assert "4 of 6 sweep points failed (exit status 3)" in err
+    assert "job 1: mixer.smoothing=1.5" in err and "bad point 1" in err
+    assert str(sweep / "failed.json") in err
+    # a sweep where every point ran: an empty list, exit status 0, no summary
+    for n in failing:
+        (sweep / str(n) / "failed.json").unlink()
+    assert summarize_failed_points(sweep) == 0
+    assert json.loads((sweep / "failed.json").read_text()) == {"points": 6, "failed": []}
+    assert capsys.readouterr().err == ""

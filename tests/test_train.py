@@ -147,6 +147,55 @@ def test_small_multirun(tmp_path, cache_dir):
     assert all(METRIC_KEYS <= set(m) for m in metrics)
 
 
+def _run_failing_sweep(args, tmp_path, timeout=600):
+    """A sweep with a failed point: exit status 2, the summary, and no traceback."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("HYDRA_FULL_ERROR", None)
+    proc = subprocess.run([sys.executable, "-m", "torchmosaic.train", "-m", *args],
+                          cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 2, proc.stdout[-3000:] + proc.stderr[-5000:]
+    assert "Traceback" not in proc.stderr and "Error executing job" not in proc.stderr
+    return proc
+
+
+@pytest.mark.slow
+def test_a_sweep_goes_on_past_a_point_with_bad_input(tmp_path, cache_dir):
+    """Point 0 has a value that only the run rejects (mixer.smoothing=1.5, a range check);
+    point 1 still runs, and the sweep ends with the list of failed points and exit 2."""
+    sweep = tmp_path / "sweep"
+    proc = _run_failing_sweep(["+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+                               f"hydra.sweep.dir={sweep}", "mixer.smoothing=1.5,0.5"],
+                              tmp_path)
+    metrics = _sweep_metrics(sweep)
+    assert len(metrics) == 1 and METRIC_KEYS <= set(metrics[0])
+    assert (sweep / "1" / "metrics.json").is_file() and not (sweep / "1" / "failed.json").exists()
+    record = json.loads((sweep / "0" / "failed.json").read_text())
+    assert record["job"] == 0 and "mixer.smoothing=1.5" in record["overrides"]
+    assert "mixer.smoothing" in record["message"] and "got 1.5" in record["message"]
+    config = yaml.safe_load((sweep / "0" / record["config"]).read_text())
+    assert config["mixer"]["smoothing"] == 1.5                  # the failed point's config
+    listing = json.loads((sweep / "failed.json").read_text())
+    assert listing["points"] == 2
+    assert [(f["job"], f["point"]) for f in listing["failed"]] == [(0, ["mixer.smoothing=1.5"])]
+    assert "1 of 2 sweep points failed (exit status 2)" in proc.stderr
+    assert "job 0: mixer.smoothing=1.5" in proc.stderr
+
+
+@pytest.mark.slow
+def test_a_parallel_sweep_lists_every_failed_point(tmp_path, cache_dir):
+    """joblib runs the points in parallel processes: each records its own failure, and the
+    sweep's end merges them (both points fail fast here, before any learning)."""
+    sweep = tmp_path / "sweep"
+    proc = _run_failing_sweep(["+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+                               f"hydra.sweep.dir={sweep}", "hydra/launcher=parallel",
+                               "mixer.smoothing=1.5,2.0"], tmp_path)
+    listing = json.loads((sweep / "failed.json").read_text())
+    assert [(f["job"], f["point"]) for f in listing["failed"]] \
+        == [(0, ["mixer.smoothing=1.5"]), (1, ["mixer.smoothing=2.0"])]
+    assert "2 of 2 sweep points failed" in proc.stderr
+
+
 @pytest.mark.slow
 def test_joblib_launcher(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"

@@ -5,21 +5,34 @@ It registers the config schemas of :mod:`torchmosaic.config` in Hydra's ConfigSt
 for ``@hydra.main`` (the shipped ``conf/``, wherever the package is installed), and turns a
 composed config into the plain arguments the library takes. Only the entry points and this
 module import Hydra.
+
+Two Hydra callbacks, configured in ``conf/hydra/default.yaml``, look after the run folders:
+:class:`ConfigCopies` writes each job's ``.hydra/{config,hydra,overrides}.yaml`` atomically
+(in place of Hydra's own copies, which a kill can leave half-written), and
+:class:`FailedPoints` ends a sweep with the list of its failed points. :func:`job_errors` is
+the entry points' ``user_errors``: in a sweep job a user error fails only that point.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+from pathlib import Path
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, OmegaConf
+from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
+from torchmosaic._io import atomic_write_text
 from torchmosaic._resources import CONF_DIR
+from torchmosaic.cli import summarize_failed_points, user_errors
 from torchmosaic.config import GROUP_SCHEMAS, Config
 
 __all__ = ["CONFIG_PATH", "CONFIG_NAME", "register_configs", "hydra_run_dir",
-           "robot_arguments"]
+           "robot_arguments", "sweep_job", "job_errors", "ConfigCopies", "FailedPoints"]
 
 #: ``config_path`` of every ``@hydra.main``: an absolute path, right in a checkout and in a
 #: wheel install alike.
@@ -41,6 +54,70 @@ register_configs()
 def hydra_run_dir() -> str | None:
     """The Hydra run folder of the current job, or None outside a Hydra job."""
     return HydraConfig.get().runtime.output_dir if HydraConfig.initialized() else None
+
+
+def sweep_job() -> dict | None:
+    """``{"job": number, "overrides": [...]}`` inside a sweep's job (``-m``), else None."""
+    if not HydraConfig.initialized():
+        return None
+    hydra_cfg = HydraConfig.get()
+    if hydra_cfg.mode != RunMode.MULTIRUN:
+        return None
+    return {"job": int(hydra_cfg.job.num), "overrides": list(hydra_cfg.overrides.task)}
+
+
+def job_errors(app: str):
+    """:func:`torchmosaic.cli.user_errors` for the current Hydra job.
+
+    A single run stops with the error's block and exit status 2 (3 for the robot's). A sweep's
+    job records the error in its folder and returns: its entry point then returns None, which
+    the sweepers take as "no objective" (optuna marks the trial failed), and the sweep goes on.
+    """
+    return user_errors(app, run_dir=hydra_run_dir(), sweep_job=sweep_job())
+
+
+class ConfigCopies(Callback):
+    """Write each job's ``config.yaml``, ``hydra.yaml`` and ``overrides.yaml`` atomically.
+
+    They are the copies Hydra writes into ``<run folder>/.hydra`` (same content), but through
+    :func:`torchmosaic._io.atomic_write_text`: a kill leaves the whole file or none, never a
+    config that does not parse beside a complete metrics.json. Hydra's own copies are turned
+    off (``hydra.output_subdir: null`` in ``conf/hydra/default.yaml``); this callback runs
+    where the job runs (a joblib worker, a SLURM node), before the app's code.
+
+    Parameters
+    ----------
+    subdir : str
+        The folder inside the run folder, ``.hydra`` as Hydra names it.
+    """
+
+    def __init__(self, subdir: str = ".hydra") -> None:
+        self.subdir = subdir
+
+    def on_job_start(self, config: DictConfig, **kwargs: Any) -> None:
+        folder = Path(config.hydra.runtime.output_dir) / self.subdir
+        task_cfg = copy.deepcopy(config)
+        with read_write(task_cfg), open_dict(task_cfg):
+            del task_cfg["hydra"]
+        copies = {"config.yaml": task_cfg, "hydra.yaml": HydraConfig.instance().cfg,
+                  "overrides.yaml": config.hydra.overrides.task}
+        for name, node in copies.items():
+            atomic_write_text(folder / name, OmegaConf.to_yaml(node))
+
+
+class FailedPoints(Callback):
+    """At the end of a sweep: ``failed.json`` at its root, a summary, a non-zero exit.
+
+    Each failed point wrote its own record (:func:`job_errors`); this merges them
+    (:func:`torchmosaic.cli.summarize_failed_points`) where the sweep was launched, and
+    exits with status 2 (3 if a point failed in the robot stack) when any point failed.
+    """
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        status = summarize_failed_points(config.hydra.sweep.dir,
+                                         app=f"torchmosaic.{config.hydra.job.name}")
+        if status:
+            raise SystemExit(status)
 
 
 def _plain(node):

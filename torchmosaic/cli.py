@@ -12,21 +12,30 @@ the scene at start-up) are printed the same way and exit with status 3 (:data:`E
 a crashed episode stops the run, it is never "success 0 %". Any other exception passes
 through, so a real bug still shows its traceback.
 
+In a sweep (``-m``) such an error stops only its own point: :func:`user_errors` records it
+in the job's folder (``failed.json``) and the job returns, so the sweep goes on;
+:func:`summarize_failed_points` lists the failed points at the sweep's end (``failed.json``
+at the sweep root, a summary, and the exit status). :func:`tensorboard_writer` gives the
+entry points a TensorBoard writer that is closed at the end and on SIGTERM.
+
 Nothing here imports Hydra: the entry points pass in what they got from it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import re
 import shutil
+import signal
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from torchmosaic._io import remove_stale_temporaries
+from torchmosaic._io import atomic_write_json, remove_stale_temporaries
 from torchmosaic._resources import CONF_DIR
 from torchmosaic.checkpoint import CheckpointError
 from torchmosaic.config import ConfigError, check_override_keys
@@ -34,7 +43,9 @@ from torchmosaic.data import RecordingError
 from torchmosaic.robot.errors import RobotError, RobotModelError
 
 __all__ = ["USER_ERRORS", "EXIT_USER_ERROR", "EXIT_ROBOT_ERROR", "exit_status", "format_error", "user_errors", "preflight",
-           "remove_unused_run_dir", "config_groups", "prepare_run_dir", "release_run_dir"]
+           "remove_unused_run_dir", "config_groups", "prepare_run_dir", "release_run_dir",
+           "FAILED_NAME", "record_failed_point", "summarize_failed_points",
+           "tensorboard_writer"]
 
 try:
     import fcntl
@@ -156,7 +167,8 @@ def remove_unused_run_dir(run_dir: str | os.PathLike | None) -> bool:
 
 
 @contextlib.contextmanager
-def user_errors(app: str, run_dir: str | os.PathLike | None = None) -> Iterator[None]:
+def user_errors(app: str, run_dir: str | os.PathLike | None = None,
+                sweep_job: dict | None = None) -> Iterator[None]:
     """Turn the package's own errors into one message and exit status 2 (3 for the robot's).
 
     Parameters
@@ -165,13 +177,175 @@ def user_errors(app: str, run_dir: str | os.PathLike | None = None) -> Iterator[
         The command, e.g. ``"torchmosaic.train"``.
     run_dir : path, optional
         The Hydra run folder; removed on such an error if the run wrote nothing into it.
+    sweep_job : dict, optional
+        ``{"job": int, "overrides": list of str}`` when this run is one point of a sweep:
+        the error is then recorded in ``run_dir`` (:func:`record_failed_point`), the folder
+        stays, and the context exits normally, so that the sweep goes on with its other
+        points.
     """
     try:
         yield
     except USER_ERRORS as error:
+        block = format_error(error, app)
+        if sweep_job is not None and run_dir is not None:
+            record_failed_point(run_dir, error, app, sweep_job, block)
+            print(block, file=sys.stderr, flush=True)
+            return
         remove_unused_run_dir(run_dir)
-        print(format_error(error, app), file=sys.stderr, flush=True)
+        print(block, file=sys.stderr, flush=True)
         raise SystemExit(exit_status(error)) from None
+
+
+# ---- sweeps whose points fail ----------------------------------------------------------
+
+#: A failed sweep point's record: in its job folder, and (the list of all) at the sweep root.
+FAILED_NAME = "failed.json"
+
+
+def record_failed_point(run_dir: str | os.PathLike, error: BaseException, app: str,
+                        sweep_job: dict, block: str | None = None) -> Path:
+    """Write ``<run_dir>/failed.json``: which point of the sweep failed, and why.
+
+    The job's config is beside it, in ``.hydra/config.yaml``. One file per job, each in its
+    own folder, so that parallel jobs (joblib, SLURM) never write the same file;
+    :func:`summarize_failed_points` merges them at the end.
+
+    Returns
+    -------
+    Path
+        The record.
+    """
+    record = {
+        "app": app,
+        "job": int(sweep_job["job"]),
+        "overrides": [str(o) for o in sweep_job["overrides"]],
+        "error": type(error).__name__,
+        "exit_status": exit_status(error),
+        "message": block if block is not None else format_error(error, app),
+        "config": ".hydra/config.yaml",
+    }
+    path = Path(run_dir) / FAILED_NAME
+    atomic_write_json(path, record)
+    return path
+
+
+def _failed_records(sweep_dir: Path) -> list[dict]:
+    records = []
+    for path in sorted(sweep_dir.rglob(FAILED_NAME)):
+        if path.parent == sweep_dir:
+            continue                            # the merged list of an earlier summary
+        try:
+            record = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as error:
+            record = {"job": None, "overrides": [], "exit_status": EXIT_USER_ERROR,
+                      "error": type(error).__name__, "message": f"unreadable {path}"}
+        record["folder"] = str(path.parent.relative_to(sweep_dir))
+        records.append(record)
+    return sorted(records, key=lambda r: (r.get("job") is None, r.get("job") or 0))
+
+
+def _point_overrides(sweep_dir: Path) -> tuple[int, set[str]]:
+    """How many points the sweep ran, and the overrides that all of them share."""
+    import yaml
+
+    lists = []
+    for path in sweep_dir.rglob("overrides.yaml"):
+        if path.parent.name == ".hydra":
+            with contextlib.suppress(OSError, yaml.YAMLError, TypeError):
+                lists.append(set(yaml.safe_load(path.read_text(encoding="utf-8")) or ()))
+    return len(lists), set.intersection(*lists) if len(lists) > 1 else set()
+
+
+def summarize_failed_points(sweep_dir: str | os.PathLike, app: str = "torchmosaic") -> int:
+    """At the end of a sweep: list its failed points and return the sweep's exit status.
+
+    Writes ``<sweep_dir>/failed.json`` (``{"points": n, "failed": [...]}``; each entry has
+    the job number, its overrides, ``point`` (those that tell it from the other points) and
+    the message; an empty list when none failed) and, when a point failed, prints a summary
+    to stderr.
+
+    Returns
+    -------
+    int
+        0 when every point ran; otherwise the highest exit status among the failed points
+        (2 for bad input, 3 for the robot stack).
+    """
+    sweep_dir = Path(sweep_dir)
+    failed = _failed_records(sweep_dir)
+    points, common = _point_overrides(sweep_dir)
+    for record in failed:
+        overrides = record.get("overrides", [])
+        record["point"] = [o for o in overrides if o not in common] or overrides
+    atomic_write_json(sweep_dir / FAILED_NAME, {"points": points, "failed": failed})
+    if not failed:
+        return 0
+    status = max(int(r.get("exit_status", EXIT_USER_ERROR)) for r in failed)
+    app = failed[0].get("app", app)
+    lines = [f"{app}: {len(failed)} of {max(points, len(failed))} sweep points failed "
+             f"(exit status {status}); the others ran", ""]
+    for record in failed:
+        message = str(record.get("message", "")).splitlines()
+        reason = next((line.strip() for line in message[1:] if line.strip()), "")
+        lines.append(f"  job {record.get('job')}: {' '.join(record['point'])}")
+        lines.append(f"    {reason}")
+        lines.append(f"    folder: {sweep_dir / record['folder']}")
+    lines += ["", f"  list:  {sweep_dir / FAILED_NAME}"]
+    print("\n".join(lines), file=sys.stderr, flush=True)
+    return status
+
+
+# ---- TensorBoard -----------------------------------------------------------------------
+
+@contextlib.contextmanager
+def _closed_on_sigterm(writer) -> Iterator[None]:
+    """Close ``writer`` on SIGTERM, then exit with status 143 (128 + SIGTERM).
+
+    An earlier Python handler (submitit's, for instance) is called instead of exiting, and
+    comes back when the block ends. SystemExit unwinds the stack, so the ``finally`` blocks
+    (the run folder's claim, an atomic write's temporary) still run. Signals go to the main
+    thread only: elsewhere, and where SIGTERM is ignored, nothing is installed.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous == signal.SIG_IGN:
+        yield
+        return
+
+    def on_sigterm(signum, frame):
+        writer.close()
+        if callable(previous):
+            previous(signum, frame)
+        else:
+            raise SystemExit(128 + signum)
+
+    signal.signal(signal.SIGTERM, on_sigterm)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+
+
+@contextlib.contextmanager
+def tensorboard_writer(log_dir: str | os.PathLike, enabled: bool = True) -> Iterator:
+    """A ``SummaryWriter`` for ``log_dir`` (None when not ``enabled``), closed at the end.
+
+    TensorBoard's event files are append-only logs: what a writer has flushed survives a
+    kill, what it still buffers does not. So the entry points flush at every stage boundary,
+    and this writer is closed (flushed) on SIGTERM too (:func:`_closed_on_sigterm`).
+    """
+    if not enabled:
+        yield None
+        return
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(log_dir=str(log_dir))
+    try:
+        with _closed_on_sigterm(writer):
+            yield writer
+    finally:
+        writer.close()
 
 
 def config_groups(conf: Path = _CONF) -> set[str]:

@@ -25,10 +25,16 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
-from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, hydra_run_dir, robot_arguments
+from torchmosaic._hydra import (
+    CONFIG_NAME,
+    CONFIG_PATH,
+    hydra_run_dir,
+    job_errors,
+    robot_arguments,
+)
 from torchmosaic._io import atomic_write_json
 from torchmosaic.checkpoint import load_checkpoint, load_controllers
-from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, user_errors
+from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, tensorboard_writer
 from torchmosaic.config import validate
 from torchmosaic.robot.evaluation import (  # noqa: F401  (the library half, re-exported)
     DEFAULT_CYCLE_ANGLE,
@@ -60,16 +66,11 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
         checkpoint = load_checkpoint(source)
         check_bottle_task(load_controllers(checkpoint, source=source), source)
     run_dir = prepare_run_dir(run_dir)
-    writer = None
-    if cfg.logger.tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
     try:
-        robot = run_robot_evaluation(checkpoint, run_dir=run_dir, writer=writer, **arguments)
+        with tensorboard_writer(run_dir / "tensorboard", cfg.logger.tensorboard) as writer:
+            robot = run_robot_evaluation(checkpoint, run_dir=run_dir, writer=writer,
+                                         **arguments)
     finally:
-        if writer is not None:
-            writer.close()
         release_run_dir(run_dir)
     metrics = {"checkpoint": None if source is None else str(source), "robot": robot}
     atomic_write_json(run_dir / "metrics.json", metrics)
@@ -78,14 +79,16 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name=CONFIG_NAME)
-def main(cfg: DictConfig) -> float:
-    """Entry point of ``python -m torchmosaic.evaluate``; returns MOSAIC's success rate."""
-    with user_errors("torchmosaic.evaluate", run_dir=hydra_run_dir()):
+def main(cfg: DictConfig) -> float | None:
+    """Entry point of ``python -m torchmosaic.evaluate``; returns MOSAIC's success rate
+    (None for a failed sweep point)."""
+    with job_errors("torchmosaic.evaluate"):
         metrics = evaluate(cfg)
-    controllers = metrics["robot"]["controllers"]
-    name = "mosaic" if "mosaic" in controllers else next(iter(controllers))
-    value = controllers[name]["success_rate"]
-    return float(value) if math.isfinite(value) else 0.0
+        controllers = metrics["robot"]["controllers"]
+        name = "mosaic" if "mosaic" in controllers else next(iter(controllers))
+        value = controllers[name]["success_rate"]
+        return float(value) if math.isfinite(value) else 0.0
+    return None
 
 
 if __name__ == "__main__":

@@ -689,9 +689,9 @@ def learn(cfg: Config, *, progress: bool = True,
 
     def done(name: str, start: float) -> None:
         seconds[name] = time.perf_counter() - start
-        log.info("stage %-8s %.2f s", name, seconds[name])
-        if on_stage is not None:
+        if on_stage is not None:     # first: the log line then says the stage's work is saved
             on_stage(name, seconds[name])
+        log.info("stage %-8s %.2f s", name, seconds[name])
 
     start = time.perf_counter()
     demos, source = load_demonstrations(cfg.data, progress=progress)

@@ -9,12 +9,15 @@ folder:
 - ``metrics.json`` (``n_modules``, ``clusters``, ``n_components``, ``heldout_rmse``,
   ``stage_seconds``, ``robot``, ...);
 - the figures as PNGs and ``table2.md``;
-- TensorBoard logs under ``tensorboard/``.
+- TensorBoard logs under ``tensorboard/`` (flushed at every stage boundary, with the
+  stage's seconds as ``stage_seconds/<stage>``, and closed on SIGTERM).
 
 If ``robot.evaluate`` is true it then calls
 :func:`torchmosaic.robot.evaluation.run_robot_evaluation` (checkpoint, RobotConfig, bottle,
 run folder) and stores the result under ``metrics["robot"]``. The app returns
 ``metrics[objective]`` so sweepers (``-m``, ``hparams_search=mosaic_optuna``) can optimize it.
+A sweep point stopped by bad input returns None instead (recorded in its folder's
+``failed.json``) and the sweep goes on; see :func:`torchmosaic._hydra.job_errors`.
 """
 
 from __future__ import annotations
@@ -34,13 +37,14 @@ from torchmosaic._hydra import (
     CONFIG_NAME,
     CONFIG_PATH,
     hydra_run_dir,
+    job_errors,
     register_configs,
     robot_arguments,
 )
 from torchmosaic._io import atomic_write_json, atomic_write_text
 from torchmosaic._version import __version__
 from torchmosaic.checkpoint import save_checkpoint
-from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, user_errors
+from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, tensorboard_writer
 from torchmosaic.config import Config, validate
 from torchmosaic.pipeline import LearningResult, learn
 from torchmosaic.progress import bar
@@ -233,16 +237,10 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
         arguments = robot_arguments(cfg)
         check_robot_stack(arguments["robot"], arguments["bottle"])
     run_dir = prepare_run_dir(_run_dir(run_dir))
-    writer = None
-    if cfg.logger.tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"))
     try:
-        metrics = _RUNNERS[plain.task.name](cfg, plain, run_dir, writer)
+        with tensorboard_writer(run_dir / "tensorboard", cfg.logger.tensorboard) as writer:
+            metrics = _RUNNERS[plain.task.name](cfg, plain, run_dir, writer)
     finally:
-        if writer is not None:
-            writer.close()
         release_run_dir(run_dir)
     objective = _lookup(metrics, cfg.objective)
     log.info("wrote %s (objective %s = %s)", run_dir, cfg.objective, objective)
@@ -258,6 +256,14 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
     return value if math.isfinite(value) else float("inf")
 
 
+def _stage_done(writer, name: str, seconds: float) -> None:
+    """A stage boundary: its seconds go to TensorBoard, and what the writer holds is flushed
+    (a kill later in the run loses none of it)."""
+    if writer is not None:
+        writer.add_scalar(f"stage_seconds/{name}", seconds, 0)
+        writer.flush()
+
+
 def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict:
     """The bottle task: :func:`~torchmosaic.pipeline.learn`, then the robot."""
     progress = bool(cfg.logger.progress)
@@ -266,8 +272,13 @@ def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict
     if cfg.robot.evaluate:
         stages.append("robot")
     overall = bar(len(stages), enabled=progress, desc="torchmosaic.train", unit="stage")
+
+    def stage_done(name: str, seconds: float) -> None:
+        _stage_done(writer, name, seconds)
+        overall.update(1)
+
     try:
-        result = learn(plain, progress=progress, on_stage=lambda name, s: overall.update(1))
+        result = learn(plain, progress=progress, on_stage=stage_done)
         start = time.perf_counter()
         from torchmosaic.robot.evaluation import robot_reference
 
@@ -285,7 +296,7 @@ def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict
         if cfg.logger.figures:
             metrics["figures"] = _write_figures(result, run_dir, writer)
         metrics["stage_seconds"]["save"] = time.perf_counter() - start
-        overall.update(1)
+        stage_done("save", metrics["stage_seconds"]["save"])
         atomic_write_json(run_dir / "metrics.json", metrics)   # the learning half is safe
         if cfg.robot.evaluate:
             start = time.perf_counter()
@@ -294,7 +305,7 @@ def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict
             metrics["robot"] = run_robot_evaluation(checkpoint_path, run_dir=run_dir,
                                                     writer=writer, **robot_arguments(cfg))
             metrics["stage_seconds"]["robot"] = time.perf_counter() - start
-            overall.update(1)
+            stage_done("robot", metrics["stage_seconds"]["robot"])
         metrics["versions"] = {"torchmosaic": __version__, "torch": torch.__version__}
         atomic_write_json(run_dir / "metrics.json", metrics)
         if writer is not None:
@@ -305,11 +316,17 @@ def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict
 
 
 def _train_lasa(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict:
-    """The LASA task: its own stages (:mod:`torchmosaic.lasa`), no robot."""
+    """The LASA task: its own stages (:mod:`torchmosaic.lasa`), no robot.
+
+    Nothing goes to TensorBoard before its last stage; the stage seconds follow it.
+    """
     from torchmosaic.lasa import train_lasa
 
-    return train_lasa(plain, run_dir, writer, progress=bool(cfg.logger.progress),
-                      figures=bool(cfg.logger.figures))
+    metrics = train_lasa(plain, run_dir, writer, progress=bool(cfg.logger.progress),
+                         figures=bool(cfg.logger.figures))
+    for name, seconds in metrics["stage_seconds"].items():
+        _stage_done(writer, name, seconds)
+    return metrics
 
 
 #: ``task.name`` -> the stages that run it (config.TASKS lists the same names)
@@ -317,10 +334,11 @@ _RUNNERS = {"bottle": _train_bottle, "lasa": _train_lasa}
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name=CONFIG_NAME)
-def main(cfg: DictConfig) -> float:
-    """Entry point of ``python -m torchmosaic.train``."""
-    with user_errors("torchmosaic.train", run_dir=hydra_run_dir()):
+def main(cfg: DictConfig) -> float | None:
+    """Entry point of ``python -m torchmosaic.train``; None for a failed sweep point."""
+    with job_errors("torchmosaic.train"):
         return train(cfg)
+    return None
 
 
 if __name__ == "__main__":
