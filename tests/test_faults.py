@@ -1,9 +1,11 @@
 """Crashes and concurrency: kills at random moments, damaged caches, stale temporaries.
 
 ``test_random_kills_lose_nothing`` is the measurement behind README.md's "Reliability"
-section: it kills a small training run (``kill -9``) at random moments over its stages, at
-least 20 times, and after each kill checks that every file under the run folder parses or
-loads, that the next run succeeds and cleans up, and that no earlier run lost a file.
+section: it kills a small training run (``kill -9``, or SIGTERM every other time) at random
+moments over its stages, at least 20 times, and after each kill checks that every file
+under the run folder parses or loads (each ``.hydra/*.yaml`` whole, the TensorBoard events
+readable up to the last finished stage), that the next run succeeds and cleans up, and that
+no earlier run lost a file.
 """
 
 from __future__ import annotations
@@ -11,7 +13,9 @@ from __future__ import annotations
 import json
 import os
 import random
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -30,7 +34,7 @@ from torchmosaic._io import (
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
-         "logger.progress=false", "logger.tensorboard=false", "logger.figures=true",
+         "logger.progress=false", "logger.tensorboard=true", "logger.figures=true",
          "data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
          "data.n_cycles=2", "model.forward_candidates=[2,3]", "model.inverse_candidates=[2,3]",
          "model.single_candidates=[2,3]", "cluster.reference=medoid"]
@@ -157,6 +161,97 @@ def test_evaluate_figures_are_written_atomically(tmp_path, monkeypatch):
     assert path.read_bytes()[:4] == b"\x89PNG"
 
 
+def test_hydra_config_copies_are_hydras_own_written_atomically(tmp_path, monkeypatch):
+    """``.hydra/*.yaml`` come from :class:`ConfigCopies` (Hydra's own, non-atomic writer is
+    off), with the bytes Hydra would write; a kill before the rename keeps the old copy."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.core.utils import _save_config
+    from omegaconf import open_dict
+
+    import torchmosaic._io
+    from torchmosaic._hydra import ConfigCopies
+
+    def job_config(smoothing):
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            cfg = compose("config", overrides=["+exp=b4", f"mixer.smoothing={smoothing}"],
+                          return_hydra_config=True)
+        with open_dict(cfg):
+            cfg.hydra.runtime.output_dir = str(tmp_path / "run")
+        return cfg
+
+    cfg = job_config(0.5)
+    assert cfg.hydra.output_subdir is None                # Hydra writes no copies itself
+    callbacks = {c["_target_"] for c in cfg.hydra.callbacks.values()}
+    assert "torchmosaic._hydra.ConfigCopies" in callbacks
+    monkeypatch.setattr(HydraConfig.instance(), "cfg", None)   # undone after the test
+    HydraConfig.instance().set_config(cfg)
+    ConfigCopies().on_job_start(config=cfg, task_function=None)
+    # the same bytes as Hydra's writer (hydra.core.utils._save_config), given the same nodes
+    reference = tmp_path / "reference"
+    task_cfg = cfg.copy()
+    with open_dict(task_cfg):
+        del task_cfg["hydra"]
+    _save_config(task_cfg, "config.yaml", reference)
+    _save_config(HydraConfig.instance().cfg, "hydra.yaml", reference)
+    _save_config(cfg.hydra.overrides.task, "overrides.yaml", reference)
+    copies = tmp_path / "run" / ".hydra"
+    for name in ("config.yaml", "hydra.yaml", "overrides.yaml"):
+        assert (copies / name).read_bytes() == (reference / name).read_bytes(), name
+    # a kill after writing, before the rename: the previous copy stays whole
+    cfg = job_config(0.8)
+    HydraConfig.instance().set_config(cfg)
+
+    def killed(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(torchmosaic._io.os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        ConfigCopies().on_job_start(config=cfg, task_function=None)
+    assert yaml.safe_load((copies / "config.yaml").read_text())["mixer"]["smoothing"] == 0.5
+    assert sorted(p.name for p in copies.iterdir()) == ["config.yaml", "hydra.yaml",
+                                                         "overrides.yaml"]
+
+
+def _scalars(folder: Path) -> dict[str, list[float]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(folder)).Reload()
+    return {tag: [e.value for e in events.Scalars(tag)] for tag in events.Tags()["scalars"]}
+
+
+def test_sigterm_closes_the_tensorboard_writer_and_exits_143(tmp_path):
+    import signal
+
+    from torchmosaic.cli import tensorboard_writer
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(SystemExit) as stop:
+        with tensorboard_writer(tmp_path / "tb") as writer:
+            writer.add_scalar("loss", 0.25, 0)       # held in the writer's queue
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)                             # the handler runs before this ends
+    assert stop.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is before  # the previous handler is back
+    assert _scalars(tmp_path / "tb") == {"loss": [0.25]}
+    # an earlier Python handler (submitit's, say) is called instead, and the run goes on
+    calls = []
+    signal.signal(signal.SIGTERM, lambda signum, frame: calls.append(signum))
+    try:
+        with tensorboard_writer(tmp_path / "tb2") as writer:
+            writer.add_scalar("loss", 0.5, 0)
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.1)
+            assert calls == [signal.SIGTERM]
+            writer.add_scalar("loss", 0.75, 1)        # written after the close: a new file
+        assert _scalars(tmp_path / "tb2") == {"loss": [0.5, 0.75]}
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    with tensorboard_writer(tmp_path / "off", enabled=False) as writer:
+        assert writer is None
+    assert not (tmp_path / "off").exists()
+
+
 # ---- random kills ----------------------------------------------------------------------
 
 def _check_file(path: Path) -> None:
@@ -178,11 +273,53 @@ def _check_file(path: Path) -> None:
         yaml.safe_load(path.read_text(encoding="utf-8"))
     elif path.suffix in (".md", ".log"):
         path.read_text(encoding="utf-8")
+    elif path.name.startswith("events.out.tfevents."):
+        from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+        for _ in EventFileLoader(str(path)).Load():   # a truncated last record ends it
+            pass
     else:
         raise AssertionError(f"unexpected file {path}")
 
 
-def _check_run(run: Path) -> int:
+def _check_hydra_copies(run: Path, reference: Path, same_overrides: bool) -> None:
+    """Each ``.hydra`` copy the run left is whole (a kill may come before they are written:
+    Hydra opens the log first). A run started as the reference run was has its config and
+    overrides; any run has every top-level key of the reference's."""
+    for name in ("config.yaml", "overrides.yaml", "hydra.yaml"):
+        path = run / ".hydra" / name
+        if not path.exists():
+            continue
+        got = yaml.safe_load(path.read_text(encoding="utf-8"))
+        want = yaml.safe_load((reference / ".hydra" / name).read_text(encoding="utf-8"))
+        if name == "hydra.yaml":
+            assert got["hydra"]["runtime"]["output_dir"] == str(run), path
+            assert set(got["hydra"]) == set(want["hydra"]), path
+        elif same_overrides:
+            assert got == want, path
+        else:
+            assert isinstance(got, type(want)) and len(got) == len(want) + (
+                name == "overrides.yaml"), path
+
+
+def _finished_stages(run: Path) -> set[str]:
+    """The stages the run's log says ended (a stage's TensorBoard events are flushed first),
+    and ``save`` once metrics.json is there."""
+    log = run / "train.log"
+    text = log.read_text(encoding="utf-8") if log.exists() else ""
+    done = set(re.findall(r"\] - stage (\w+) +[\d.]+ s$", text, flags=re.MULTILINE))
+    return done | ({"save"} if (run / "metrics.json").exists() else set())
+
+
+def _check_tensorboard(run: Path) -> None:
+    """The event files read back with every stage that ended before the kill."""
+    finished = _finished_stages(run)
+    if finished:
+        tags = set(_scalars(run / "tensorboard"))
+        assert {f"stage_seconds/{name}" for name in finished} <= tags, (finished, tags)
+
+
+def _check_run(run: Path, reference: Path | None = None, same_overrides: bool = True) -> int:
     """Check every file of a run folder (temporaries aside); return how many were checked."""
     checked = 0
     for path in sorted(p for p in run.rglob("*") if p.is_file()):
@@ -190,6 +327,9 @@ def _check_run(run: Path) -> int:
             continue                        # a killed writer's temporary: removed next start
         _check_file(path)
         checked += 1
+    if reference is not None:
+        _check_hydra_copies(run, reference, same_overrides)
+    _check_tensorboard(run)
     return checked
 
 
@@ -253,11 +393,13 @@ def test_random_kills_lose_nothing(tmp_path):
     _finish(proc)
     completed = {run: _fingerprint(run) for run in _run_folders(outputs)}
     (reference,) = completed
+    _check_run(reference)
+    assert _finished_stages(reference) == {"data", "cluster", "model", "evaluate", "save"}
     seconds = json.loads((reference / "metrics.json").read_text())["stage_seconds"]
     length = {"cache": 0.05, **seconds}
 
     plan = ["cache", "data", "cluster", "model", "evaluate", "save"]
-    kills, attempts, stages, checked = 0, 0, {}, 0
+    kills, attempts, stages, checked, signals = 0, 0, {}, 0, {"SIGKILL": 0, "SIGTERM": 0}
     while kills < 20 and attempts < 60:
         stage = plan[attempts % len(plan)]
         attempts += 1
@@ -271,14 +413,24 @@ def test_random_kills_lose_nothing(tmp_path):
             _finish(proc)
             completed.update({r: _fingerprint(r) for r in _run_folders(outputs) - before})
             continue
-        proc.kill()
-        proc.wait()
+        sigterm = kills % 2 == 1
+        if sigterm:        # closes the TensorBoard writer, then exits 143 (128 + SIGTERM)
+            proc.terminate()
+        else:
+            proc.kill()
+        code = proc.wait(timeout=600)
         killed_at = time.perf_counter()
         kills += 1
+        signals["SIGTERM" if sigterm else "SIGKILL"] += 1
         stages[stage] = stages.get(stage, 0) + 1
+        # before the writer exists SIGTERM still has its default action (-15)
+        assert code in ((128 + signal.SIGTERM, -signal.SIGTERM) if sigterm
+                        else (-signal.SIGKILL,)), (code, proc.stderr.read()[-3000:])
+        if code == 128 + signal.SIGTERM and run is not None:
+            assert not (run / ".lock").exists()       # the run let go of its folder
         # every file the killed run left parses or loads; every cache entry is whole
         if run is not None:
-            checked += _check_run(run)
+            checked += _check_run(run, reference)
         for entry in cache.glob("synthetic-*") if cache.is_dir() else []:
             assert check_manifest(entry) is None, entry
         # the next run succeeds and removes the killed run's temporaries (those older than
@@ -289,7 +441,7 @@ def test_random_kills_lose_nothing(tmp_path):
         new_runs = _run_folders(outputs) - before
         assert len(new_runs) == 1
         for done in new_runs:
-            checked += _check_run(done)
+            checked += _check_run(done, reference, same_overrides=False)
             completed[done] = _fingerprint(done)
         assert _temporaries(outputs, cache) == []
         # no completed run lost or changed a file
@@ -297,7 +449,8 @@ def test_random_kills_lose_nothing(tmp_path):
             assert _fingerprint(done) == files, done
     lost = sum(1 for done, files in completed.items() for name in files
                if not (done / name).is_file())
-    print(f"\nkills survived: {kills} of {attempts} attempts; by stage: {stages}; files "
-          f"checked: {checked}; completed runs: {len(completed)}; files lost: {lost}")
+    print(f"\nkills survived: {kills} of {attempts} attempts; by stage: {stages}; by signal: "
+          f"{signals}; files checked: {checked}; completed runs: {len(completed)}; files "
+          f"lost: {lost}")
     assert kills >= 20 and lost == 0
     assert set(stages) == set(plan), stages      # every stage was hit
