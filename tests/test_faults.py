@@ -243,7 +243,7 @@ def test_sigterm_closes_the_tensorboard_writer_and_exits_143(tmp_path):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.1)
             assert calls == [signal.SIGTERM]
-            writer.add_scalar("loss", 0.75, 1)        # written after the close: a new file
+            writer.add_scalar("loss", 0.75, 1)
         assert _scalars(tmp_path / "tb2") == {"loss": [0.5, 0.75]}
     finally:
         signal.signal(signal.SIGTERM, before)

@@ -297,13 +297,15 @@ def summarize_failed_points(sweep_dir: str | os.PathLike, app: str = "torchmosai
 # ---- TensorBoard -----------------------------------------------------------------------
 
 @contextlib.contextmanager
-def _closed_on_sigterm(writer) -> Iterator[None]:
-    """Close ``writer`` on SIGTERM, then exit with status 143 (128 + SIGTERM).
+def _exit_on_sigterm() -> Iterator[None]:
+    """On SIGTERM raise SystemExit(143) (128 + SIGTERM), so that the stack unwinds.
 
-    An earlier Python handler (submitit's, for instance) is called instead of exiting, and
-    comes back when the block ends. SystemExit unwinds the stack, so the ``finally`` blocks
-    (the run folder's claim, an atomic write's temporary) still run. Signals go to the main
-    thread only: elsewhere, and where SIGTERM is ignored, nothing is installed.
+    The ``finally`` blocks then run: the TensorBoard writer is closed (flushed), the run
+    folder's claim is given up, an atomic write's temporary is removed. The handler closes
+    nothing itself: it may interrupt the writer while that holds its lock. An earlier Python
+    handler (submitit's, for instance) is called instead, and comes back when the block
+    ends. Signals go to the main thread only: elsewhere, and where SIGTERM is ignored,
+    nothing is installed.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -314,7 +316,6 @@ def _closed_on_sigterm(writer) -> Iterator[None]:
         return
 
     def on_sigterm(signum, frame):
-        writer.close()
         if callable(previous):
             previous(signum, frame)
         else:
@@ -333,7 +334,7 @@ def tensorboard_writer(log_dir: str | os.PathLike, enabled: bool = True) -> Iter
 
     TensorBoard's event files are append-only logs: what a writer has flushed survives a
     kill, what it still buffers does not. So the entry points flush at every stage boundary,
-    and this writer is closed (flushed) on SIGTERM too (:func:`_closed_on_sigterm`).
+    and this writer is closed (flushed) on SIGTERM too (:func:`_exit_on_sigterm`).
     """
     if not enabled:
         yield None
@@ -342,7 +343,7 @@ def tensorboard_writer(log_dir: str | os.PathLike, enabled: bool = True) -> Iter
 
     writer = SummaryWriter(log_dir=str(log_dir))
     try:
-        with _closed_on_sigterm(writer):
+        with _exit_on_sigterm():
             yield writer
     finally:
         writer.close()
