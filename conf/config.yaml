@@ -15,7 +15,7 @@ defaults:
   - hparams_search: null   # e.g. hparams_search=mosaic_optuna
 
 seed: 0
-checkpoint: null        # a checkpoint to evaluate instead of training
+checkpoint: null        # evaluate/play: the checkpoint to load (train refuses one)
 episodes: 20            # robot episodes per controller
 render: false
 objective: heldout_rmse.mosaic   # the metrics.json value returned to sweepers

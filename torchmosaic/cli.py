@@ -18,6 +18,7 @@ Nothing here imports Hydra: the entry points pass in what they got from it.
 from __future__ import annotations
 
 import contextlib
+import difflib
 import logging
 import os
 import re
@@ -34,7 +35,8 @@ from torchmosaic.data import RecordingError
 from torchmosaic.robot.errors import RobotError, RobotModelError
 
 __all__ = ["USER_ERRORS", "EXIT_USER_ERROR", "EXIT_ROBOT_ERROR", "exit_status", "format_error", "user_errors", "preflight",
-           "remove_unused_run_dir", "config_groups", "prepare_run_dir", "release_run_dir"]
+           "remove_unused_run_dir", "config_groups", "group_options", "check_group_choices",
+           "prepare_run_dir", "release_run_dir"]
 
 try:
     import fcntl
@@ -181,11 +183,60 @@ def config_groups(conf: Path = _CONF) -> set[str]:
     return {str(p.relative_to(conf)) for p in conf.rglob("*") if p.is_dir()}
 
 
+def group_options(group: str, conf: Path = _CONF) -> list[str]:
+    """The options of a config group: ``conf/<group>/*.yaml`` without the suffix, sorted."""
+    folder = conf / group
+    return sorted(str(p.relative_to(folder).with_suffix("")) for p in folder.rglob("*.yaml"))
+
+
+#: How the messages call an option of a group and its options (the default: "task option",
+#: "task options").
+_GROUP_WORDS = {"exp": ("experiment", "known experiments")}
+
+
+def check_group_choices(argv: list[str], conf: Path = _CONF) -> None:
+    """Raise :class:`ConfigError` for an option of a config group that ``conf/`` lacks.
+
+    Hydra would stop ``+exp=lasaa`` with its own message and exit status 1; this names the
+    known options instead, before Hydra runs. The choices of a sweep (``+exp=b4,b5``) are
+    checked one by one; sweep functions (``choice(...)``), Hydra's own groups
+    (``hydra/...``) and runs with an added config folder (``--config-dir``,
+    ``hydra.searchpath``) are left to Hydra.
+    """
+    if any(arg in ("-cd", "--config-dir") or arg.startswith(("--config-dir=", "hydra.searchpath",
+                                                             "++hydra.searchpath"))
+           for arg in argv):
+        return
+    groups = config_groups(conf)
+    for arg in argv:
+        if arg.startswith(("-", "~")) or "=" not in arg:
+            continue
+        key, value = arg.split("=", 1)
+        group = key.lstrip("+").split("@", 1)[0].strip()
+        if group not in groups or group == "hydra" or group.startswith("hydra/") \
+                or any(c in value for c in "([{"):
+            continue
+        known = group_options(group, conf)
+        for choice in (v.strip().strip("'\"") for v in value.split(",")):
+            if choice in ("", "null") or choice in known:
+                continue
+            what, known_ones = _GROUP_WORDS.get(group, (f"{group} option", f"{group} options"))
+            close = difflib.get_close_matches(choice, known, n=1)
+            raise ConfigError(
+                f"unknown {what} {choice!r} (from the command-line argument {arg!r}): there "
+                f"is no conf/{group}/{choice}.yaml.\nThe {known_ones} (conf/{group}/*.yaml): "
+                f"{', '.join(known)}", key=group,
+                fix=f"{key.split('@', 1)[0]}={close[0] if close else known[0]}" if known
+                else f"remove {arg}")
+
+
 def preflight(app: str, argv: list[str] | None = None) -> None:
-    """Check the command-line override keys before Hydra composes (and makes a run folder)."""
+    """Check the command line before Hydra composes (and makes a run folder): the override
+    keys against the schema, the group options against ``conf/``."""
     argv = sys.argv[1:] if argv is None else argv
     with user_errors(app):
         check_override_keys(argv, config_groups())
+        check_group_choices(argv)
 
 
 _DATE_FOLDER = re.compile(r"^\d{4}-\d{2}-\d{2}$")

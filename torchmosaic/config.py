@@ -387,7 +387,9 @@ class Config:
     seed : int
         Seed of the EM initializations and the fine-tuning.
     checkpoint : str or None
-        A checkpoint to evaluate instead of training (used by ``torchmosaic.evaluate``).
+        The checkpoint that ``torchmosaic.evaluate`` evaluates and ``torchmosaic.play``
+        plays. ``torchmosaic.train`` refuses it (a config error naming
+        ``python -m torchmosaic.evaluate``): it always trains new models.
     episodes : int
         Robot episodes per controller.
     render : bool
@@ -551,6 +553,12 @@ def validate(cfg: Any) -> Any:
                 not all(isinstance(x, str) and x for x in shapes):
             fail("task.shapes", "must be a non-empty list of LASA file names",
                  "set task.shapes=[Angle,Sine]")
+        twice = [name for i, name in enumerate(shapes) if name in list(shapes)[:i]]
+        if twice:
+            unique = list(dict.fromkeys(shapes))
+            fail("task.shapes", f"lists {twice[0]!r} more than once: its demonstrations would "
+                 "be loaded twice, and a copy of each held-out one would be trained on",
+                 f"set task.shapes=[{','.join(unique)}]")
         from torchmosaic.data.lasa import LasaUnavailableError, shape_names
 
         try:

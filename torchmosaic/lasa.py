@@ -39,6 +39,7 @@ from torch import Tensor
 from torchmosaic.cluster import Clustering, adjusted_rand_index
 from torchmosaic.data.lasa import LASA, LasaDemo, load_shapes
 from torchmosaic.reproduction import dtw_distance, swept_error_area
+from torchmosaic.task import check_heldout_split
 
 __all__ = ["LasaRun", "discover", "split_heldout", "reproduce", "run_lasa", "lasa_metrics",
            "lasa_figures", "train_lasa", "CONTROLLERS"]
@@ -107,14 +108,18 @@ def discover(demos: Sequence[LasaDemo], cluster, scale) -> tuple[Tensor, float, 
     files = sorted({d.shape for d in demos})
     groups = torch.as_tensor([files.index(d.shape) for d in demos])
     distances, threshold, clustering = discover_task_modules(
-        episodes_of(demos), LASA, cluster, groups=groups, scale=scale)
+        episodes_of(demos), LASA, cluster, groups=groups, scale=scale,
+        names=[_demo_name(d) for d in demos])
     rule = ("auto" if cluster.threshold == "auto" else "fixed" if cluster.threshold is not None
             else "paper (files as setups)")
     return distances, threshold, rule, clustering
 
 
 def split_heldout(demos: Sequence[LasaDemo], heldout_index: int) -> tuple[list[int], list[int]]:
-    """Training and held-out indices: demonstration ``heldout_index`` of each pattern."""
+    """Training and held-out indices: demonstration ``heldout_index`` of each pattern.
+
+    A held-out demonstration is never trained on, not even as a copy under another file
+    (:func:`torchmosaic.task.check_heldout_split`)."""
     train, held = [], []
     for label in dict.fromkeys(d.label for d in demos):
         members = [i for i, d in enumerate(demos) if d.label == label]
@@ -129,6 +134,7 @@ def split_heldout(demos: Sequence[LasaDemo], heldout_index: int) -> tuple[list[i
                              ) from None
         held.append(out)
         train.extend(i for i in members if i != out)
+    check_heldout_split(episodes_of(demos), train, held, [_demo_name(d) for d in demos])
     return sorted(train), held
 
 
@@ -220,7 +226,8 @@ def fit_gmr_policy(demos: Sequence[LasaDemo], indices: Sequence[int], model, *, 
 
 def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
     """The whole LASA run on a plain :class:`~torchmosaic.config.Config`."""
-    from torchmosaic.pipeline import fit_task_modules, make_task_mixer
+    from torchmosaic.config import ConfigError
+    from torchmosaic.pipeline import clusters_without_training, fit_task_modules, make_task_mixer
 
     stages = {}
     start = time.perf_counter()
@@ -238,11 +245,21 @@ def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
     stages["cluster"] = time.perf_counter() - start
 
     start = time.perf_counter()
+    untrained = clusters_without_training(clustering.labels, train)
+    names = [_demo_name(d) for d in demos]
+    if untrained:                      # the library's check, in the command line's words
+        members = [n for n, c in zip(names, clustering.labels.tolist()) if c == untrained[0]]
+        raise ConfigError(f"cluster {untrained[0] + 1} of the clustering holds only held-out "
+                          f"demonstrations ({members}), so its module has nothing to train on",
+                          key="task.heldout_index",
+                          fix="hold out another demonstration (task.heldout_index=0), or "
+                              "merge clusters with a higher cluster.threshold")
     episodes = episodes_of(demos)
     train_episodes = [episodes[i] for i in train]
     modules, fits = fit_task_modules(episodes, clustering.labels, LASA, cfg.model,
                                      cluster=cfg.cluster, train_indices=train,
-                                     distances=distances, seed=cfg.seed, progress=progress)
+                                     distances=distances, seed=cfg.seed, names=names,
+                                     progress=progress)
     single, single_fits = fit_task_modules(episodes, clustering.labels, LASA, cfg.model,
                                            cluster=cfg.cluster, train_indices=train,
                                            distances=distances, single=True, seed=cfg.seed,

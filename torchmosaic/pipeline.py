@@ -35,7 +35,14 @@ from torch import Tensor
 from torchmosaic._resources import CONF_DIR
 from torchmosaic._version import __version__
 from torchmosaic.cluster import Clustering, agglomerative, threshold_auto, threshold_from_groups
-from torchmosaic.config import ClusterConfig, Config, DataConfig, MixerConfig, ModelConfig
+from torchmosaic.config import (
+    ClusterConfig,
+    Config,
+    ConfigError,
+    DataConfig,
+    MixerConfig,
+    ModelConfig,
+)
 from torchmosaic.dtw import barycenter, pairwise
 from torchmosaic.mosaic import (
     InternalModel,
@@ -46,7 +53,7 @@ from torchmosaic.mosaic import (
     fit_internal_model,
     sequence_rmse,
 )
-from torchmosaic.task import BOTTLE, Task
+from torchmosaic.task import BOTTLE, Task, check_heldout_split
 
 __all__ = [
     "data_hash",
@@ -202,6 +209,13 @@ def split_repetitions(demos, heldout: Sequence[int]) -> tuple[list[int], list[in
         raise ValueError(f"data.heldout_repetitions={sorted(heldout)} leaves "
                          f"{len(train)} training and {len(test)} held-out segments; "
                          "both must be non-empty")
+    try:
+        check_heldout_split(demos.episodes(), train, test, names=[
+            f"{s.label} r{s.repetition} from {s.source}" for s in demos.segments])
+    except ValueError as error:
+        from torchmosaic.data import RecordingError
+
+        raise RecordingError(str(error), fix="remove the copy from data.folder") from None
     return train, test
 
 
@@ -223,8 +237,8 @@ def discover_modules(demos, cluster: ClusterConfig, *, progress: bool = False
 
 
 def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig, *,
-                          groups=None, scale=None, progress: bool = False
-                          ) -> tuple[Tensor, float, Clustering]:
+                          groups=None, scale=None, names: Sequence[str] | None = None,
+                          progress: bool = False) -> tuple[Tensor, float, Clustering]:
     """:func:`discover_modules` for plain ``(states, actions)`` episodes of any task.
 
     Parameters
@@ -239,6 +253,8 @@ def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig
         Same-setup groups of the episodes for the paper's threshold rule.
     scale : sequence of float, optional
         What the series are divided by (default: ``task.scale``).
+    names : sequence of str, optional
+        One name per episode, for the messages about a bad episode.
 
     Returns
     -------
@@ -246,6 +262,7 @@ def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig
     threshold : float
     clustering : Clustering
     """
+    episodes = task.episodes(episodes, names)   # a bad episode is named before any DTW
     if cluster.threshold is None and groups is None:
         raise ValueError("cluster.threshold=null uses the paper's rule, which needs the "
                          "same-setup groups of the episodes; pass groups= or set "
@@ -321,19 +338,67 @@ def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: Mode
     return _fit_clusters(demos.episodes(), demos.task, labels, train_indices, model, cluster,
                          repetitions=[int(s.repetition) for s in demos.segments],
                          scale=demos.feature_scale, seed=seed, progress=progress,
-                         distances=distances)
+                         distances=distances,
+                         names=[f"{s.label} r{s.repetition}" for s in demos.segments])
+
+
+def clusters_without_training(labels, train_indices: Sequence[int]) -> list[int]:
+    """The clusters (labels ``0 .. K-1``) none of whose episodes is in ``train_indices``."""
+    labels = torch.as_tensor(labels).long()
+    trained = {int(labels[i]) for i in train_indices}
+    return [j for j in range(int(labels.max()) + 1) if j not in trained]
+
+
+def _named(indices: Sequence[int], names: Sequence[str] | None, limit: int = 5) -> str:
+    """``"3 ('Angle d6'), 5 ('Angle d1')"``: episodes by index and name, for messages."""
+    shown = [f"{i} ({names[i]!r})" if names is not None else str(i) for i in indices[:limit]]
+    return ", ".join(shown) + (f" and {len(indices) - limit} more" if len(indices) > limit
+                               else "")
+
+
+def _check_labels(labels, n_episodes: int, names: Sequence[str] | None = None) -> Tensor:
+    """``labels`` as a long tensor, checked: one cluster index per episode, ``0 .. K-1``,
+    every cluster non-empty. The messages speak the library's argument names."""
+    raw = torch.as_tensor(labels)
+    if raw.dim() != 1 or raw.shape[0] != n_episodes:
+        raise ValueError(f"labels has shape {tuple(raw.shape)} for {n_episodes} episodes; "
+                         "give one cluster index per episode, shape (N,)")
+    if raw.dtype == torch.bool or raw.is_complex() or (
+            raw.is_floating_point() and not bool((raw == raw.round()).all())):
+        bad = (0 if not raw.is_floating_point() else
+               int((raw != raw.round()).nonzero()[0]))
+        raise ValueError(f"labels must be integer cluster indices, got {raw[bad].item()!r} for "
+                         f"episode {_named([bad], names)}; give 0 .. K-1")
+    labels = raw.long()
+    if n_episodes and bool((labels < 0).any()):
+        i = int((labels < 0).nonzero()[0])
+        raise ValueError(f"labels: episode {_named([i], names)} has label {int(labels[i])}; "
+                         "labels are cluster indices 0 .. K-1")
+    present = sorted(set(labels.tolist()))
+    missing = [j for j in range(present[-1] + 1 if present else 0) if j not in present]
+    if missing:
+        raise ValueError(f"labels hold {present}: cluster {missing[0]} has no episode; number "
+                         "the clusters 0 .. K-1 without gaps, e.g. "
+                         "labels = torch.unique(labels, return_inverse=True)[1]")
+    return labels
 
 
 def _fit_clusters(episodes, task, labels, train_indices, model, cluster, *, repetitions,
-                  scale, seed, progress, distances):
+                  scale, seed, progress, distances, names=None):
     labels = torch.as_tensor(labels).long()
     n_clusters = int(labels.max()) + 1
+    untrained = clusters_without_training(labels, train_indices)
+    if untrained:                                      # before any fitting
+        j = untrained[0]
+        members = [i for i in range(len(labels)) if int(labels[i]) == j]
+        raise ValueError(
+            f"labels: no episode of cluster {j} is in train_indices (episodes "
+            f"{_named(members, names)} have label {j} and are all left out), so its module "
+            "has nothing to fit on; include one of them in train_indices, or give them "
+            "another cluster's label")
     modules, fits = [], []
     for j in range(n_clusters):
         members = [i for i in train_indices if int(labels[i]) == j]
-        if not members:
-            raise ValueError(f"cluster {j + 1} has no training segment (all its segments are "
-                             "held out); change data.heldout_repetitions")
         log.info("model: module %d/%d on %d segments", j + 1, n_clusters, len(members))
         module, info = _fit_one(episodes, task, members, model, cluster, seed=seed,
                                 progress=progress, name=f"cluster {j + 1}",
@@ -435,7 +500,8 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
                      *, cluster: ClusterConfig | None = None,
                      train_indices: Sequence[int] | None = None, repetitions=None,
                      distances: Tensor | None = None, single: bool = False, seed: int = 0,
-                     progress: bool = False) -> tuple[list[InternalModel], list[dict]]:
+                     names: Sequence[str] | None = None, progress: bool = False
+                     ) -> tuple[list[InternalModel], list[dict]]:
     """Fit one forward/inverse pair per cluster from plain episodes of any task.
 
     The same stage as :func:`fit_modules` (EM, the number of Gaussians by
@@ -448,8 +514,9 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
         Tensors of shapes ``(T_i, d_s)`` and ``(T_i, d_a)`` (a 1-D ``states`` when
         ``d_s = 1``), at the control rate, T_i >= 3.
     labels : Tensor or sequence of int, shape (N,)
-        Cluster of each episode, ``0 .. K-1`` (e.g. ``Clustering.labels``). Ignored when
-        ``single``.
+        Cluster of each episode, ``0 .. K-1`` with every cluster non-empty and holding at
+        least one episode of ``train_indices`` (e.g. ``Clustering.labels``); checked before
+        any fitting. Ignored when ``single``.
     task : Task
         The channels; its ``scale`` scales the series the barycenters are computed on.
     model : ModelConfig, optional
@@ -468,6 +535,8 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
         Fit one module on all training episodes instead (the single-GMM baseline, with
         ``model.single_candidates``); returns lists of length 1.
     seed : int
+    names : sequence of str, optional
+        One name per episode, for the messages about a bad episode.
     progress : bool
 
     Returns
@@ -486,7 +555,7 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
     from torchmosaic.config import ClusterConfig as _ClusterConfig
     from torchmosaic.config import ModelConfig as _ModelConfig
 
-    episodes = task.episodes(episodes)
+    episodes = task.episodes(episodes, names)   # a bad episode is named before any fitting
     model = _ModelConfig() if model is None else model
     cluster = _ClusterConfig() if cluster is None else cluster
     train = list(range(len(episodes))) if train_indices is None else [int(i) for i in
@@ -504,12 +573,10 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
                                 progress=progress, name="single", distances=distances,
                                 repetitions=reps, scale=task.scale)
         return [module], [info]
-    labels = torch.as_tensor(labels).long()
-    if labels.shape != (len(episodes),) or bool((labels < 0).any()):
-        raise ValueError(f"labels must hold one cluster index >= 0 per episode "
-                         f"({len(episodes)}), got shape {tuple(labels.shape)}")
+    labels = _check_labels(labels, len(episodes), names)
     return _fit_clusters(episodes, task, labels, train, model, cluster, repetitions=reps,
-                         scale=task.scale, seed=seed, progress=progress, distances=distances)
+                         scale=task.scale, seed=seed, progress=progress, distances=distances,
+                         names=names)
 
 
 def episode_action_scale(episodes: Sequence, task: Task,
@@ -707,6 +774,16 @@ def learn(cfg: Config, *, progress: bool = True,
     done("cluster", start)
 
     start = time.perf_counter()
+    untrained = clusters_without_training(clustering.labels, train_idx)
+    if untrained:                      # the library's check, in the command line's words
+        j = untrained[0]
+        names = sorted({f"{demos[i].label} r{demos[i].repetition}"
+                        for i in range(len(demos)) if int(clustering.labels[i]) == j})
+        raise ConfigError(
+            f"cluster {j + 1} of the clustering holds only held-out segments ({names}), so "
+            "its module has nothing to train on", key="data.heldout_repetitions",
+            fix="hold out another repetition (data.heldout_repetitions=[1]), or merge "
+                "clusters with a higher cluster.threshold")
     modules, fits = fit_modules(demos, clustering.labels, train_idx, cfg.model, cfg.cluster,
                                 seed=cfg.seed, progress=progress, distances=distances)
     single_module, single_fit = fit_single(demos, train_idx, cfg.model, cfg.cluster,

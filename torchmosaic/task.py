@@ -25,10 +25,14 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Task", "BOTTLE", "Episode"]
+__all__ = ["Task", "BOTTLE", "Episode",
+           "MIN_EPISODE_LENGTH", "check_heldout_split"]
 
 #: ``(states (T, d_s), actions (T, d_a))``
 Episode = tuple[Tensor, Tensor]
+#: The fewest samples an episode may have: an inverse-model row ``[s_t, s_{t+1}, a_{t-1},
+#: a_t]`` needs a previous and a next sample.
+MIN_EPISODE_LENGTH = 3
 
 
 @dataclass(frozen=True)
@@ -132,12 +136,29 @@ class Task:
 
     # -- episodes ---------------------------------------------------------------------------
 
-    def episode(self, states, actions) -> Episode:
+    def episode(self, states, actions, *, index: int | None = None,
+                name: str | None = None) -> Episode:
         """Check one episode and return it as tensors ``(T, d_s)``, ``(T, d_a)``.
 
         A 1-D ``states`` of length T is read as ``(T, 1)`` when ``d_s = 1`` (and a 1-D
         ``actions`` as ``(T, 1)`` when ``d_a = 1``). The dtype is kept if floating point.
+        An episode needs ``T >= 3`` samples (an inverse row uses the previous and the next
+        sample) and finite values.
+
+        Parameters
+        ----------
+        states : Tensor, shape (T, d_s)
+        actions : Tensor, shape (T, d_a)
+        index, name : int and str, optional
+            Where the episode sits in its sequence and what it is called, for the messages.
+
+        Raises
+        ------
+        ValueError
+            A wrong shape, fewer than 3 samples, or a NaN or inf; the message names the
+            episode, the channel and the sample.
         """
+        where = f"task {self.name!r}: {_episode_name(index, name)}"
         states, actions = torch.as_tensor(states), torch.as_tensor(actions)
         if not states.is_floating_point():
             states = states.to(torch.float64)
@@ -148,20 +169,49 @@ class Task:
         if actions.dim() == 1 and self.d_a == 1:
             actions = actions.unsqueeze(-1)
         if states.dim() != 2 or states.shape[1] != self.d_s:
-            raise ValueError(f"task {self.name!r}: states must have shape (T, {self.d_s}) "
+            raise ValueError(f"{where}: states must have shape (T, {self.d_s}) "
                              f"(channels {list(self.state_names)}), got {tuple(states.shape)}")
         if actions.dim() != 2 or actions.shape[1] != self.d_a:
-            raise ValueError(f"task {self.name!r}: actions must have shape (T, {self.d_a}) "
+            raise ValueError(f"{where}: actions must have shape (T, {self.d_a}) "
                              f"(channels {list(self.action_names)}), got "
                              f"{tuple(actions.shape)}")
         if states.shape[0] != actions.shape[0]:
-            raise ValueError(f"task {self.name!r}: an episode has {states.shape[0]} states but "
-                             f"{actions.shape[0]} actions; give one action per sample")
+            raise ValueError(f"{where} has {states.shape[0]} states but {actions.shape[0]} "
+                             "actions; give one action per sample")
+        if states.shape[0] < MIN_EPISODE_LENGTH:
+            raise ValueError(f"{where} has {states.shape[0]} sample(s); an episode needs at "
+                             f"least {MIN_EPISODE_LENGTH} (each inverse-model row uses the "
+                             "previous and the next sample). Drop it or pass a longer one")
+        for values, names, what in ((states, self.state_names, "states"),
+                                    (actions, self.action_names, "actions")):
+            bad = ~torch.isfinite(values)
+            if bool(bad.any()):
+                sample, column = (int(v) for v in bad.nonzero()[0])
+                more = int(bad.sum()) - 1
+                raise ValueError(
+                    f"{where}: {what} channel {names[column]!r} (column {column}) is "
+                    f"{float(values[sample, column])} at sample {sample}"
+                    + (f" ({more} more non-finite value(s) in the episode)" if more else "")
+                    + "; repair the reading (interpolate it) or drop the episode")
         return states, actions
 
-    def episodes(self, episodes: Sequence) -> list[Episode]:
-        """:meth:`episode` for each ``(states, actions)`` pair."""
-        return [self.episode(s, a) for s, a in episodes]
+    def episodes(self, episodes: Sequence, names: Sequence[str] | None = None
+                 ) -> list[Episode]:
+        """:meth:`episode` for each ``(states, actions)`` pair; a message names episode
+        ``i`` by its index and ``names[i]`` (optional, one name per episode)."""
+        episodes = list(episodes)
+        if names is not None and len(names) != len(episodes):
+            raise ValueError(f"names has {len(names)} entries for {len(episodes)} episodes; "
+                             "give one name per episode")
+        out = []
+        for i, episode in enumerate(episodes):
+            try:
+                states, actions = episode
+            except (TypeError, ValueError):
+                raise ValueError(f"task {self.name!r}: {_episode_name(i, _at(names, i))} must "
+                                 "be a pair (states, actions)") from None
+            out.append(self.episode(states, actions, index=i, name=_at(names, i)))
+        return out
 
     def forward_rows(self, episodes: Sequence) -> Tensor:
         """Forward-model rows ``[s_t, s_{t-1}, a_{t-1}]``, shape (M, 2 d_s + d_a).
@@ -229,6 +279,62 @@ class Task:
             raise ValueError(f"a task needs d_s >= 1 and d_a >= 1, got d_s={d_s}, d_a={d_a}")
         return cls(name, tuple(f"s{i}" for i in range(int(d_s))),
                    tuple(f"a{i}" for i in range(int(d_a))))
+
+
+def _episode_name(index: int | None, name: str | None) -> str:
+    """``"episode 3 ('Angle d6')"``, as the messages name an episode."""
+    text = "an episode" if index is None else f"episode {index}"
+    return text + (f" ({name!r})" if name is not None else "")
+
+
+def _at(names: Sequence[str] | None, i: int) -> str | None:
+    return None if names is None else str(names[i])
+
+
+def check_heldout_split(episodes: Sequence, train_indices: Sequence[int],
+                        heldout_indices: Sequence[int], names: Sequence[str] | None = None
+                        ) -> None:
+    """Check that no held-out episode is also a training one, by index or as a copy.
+
+    A copy (the same states and actions under another index: a file listed twice, a
+    recording copied into the folder twice) would let the models see the demonstration
+    they are scored on.
+
+    Parameters
+    ----------
+    episodes : sequence of (states, actions)
+    train_indices, heldout_indices : sequence of int
+    names : sequence of str, optional
+        One name per episode, for the message.
+
+    Raises
+    ------
+    ValueError
+        Naming the held-out episode and its training twin.
+    """
+    def label(i: int) -> str:
+        return _episode_name(i, _at(names, i))
+
+    train = [int(i) for i in train_indices]
+    both = sorted(set(train) & {int(i) for i in heldout_indices})
+    if both:
+        raise ValueError(f"{label(both[0])} is both held out and in the training set; a "
+                         "held-out episode must never be trained on")
+
+    def key(i: int) -> bytes:
+        s, a = (torch.as_tensor(x).detach().cpu().contiguous() for x in episodes[i])
+        return repr((tuple(s.shape), tuple(a.shape))).encode() + s.numpy().tobytes() \
+            + a.numpy().tobytes()
+
+    seen: dict[bytes, int] = {}
+    for i in train:
+        seen.setdefault(key(i), i)
+    for i in heldout_indices:
+        twin = seen.get(key(int(i)))
+        if twin is not None:
+            raise ValueError(f"held-out {label(int(i))} is a copy of training {label(twin)} "
+                             "(the same states and actions); a held-out episode must never "
+                             "be trained on. Give each demonstration once")
 
 
 def _cat(rows: list[Tensor], width: int) -> Tensor:

@@ -41,7 +41,7 @@ from torchmosaic._io import atomic_write_json, atomic_write_text
 from torchmosaic._version import __version__
 from torchmosaic.checkpoint import save_checkpoint
 from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, user_errors
-from torchmosaic.config import Config, validate
+from torchmosaic.config import Config, ConfigError, validate
 from torchmosaic.pipeline import LearningResult, learn
 from torchmosaic.progress import bar
 
@@ -224,6 +224,14 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
     if not isinstance(cfg, DictConfig):
         cfg = OmegaConf.structured(cfg) if not isinstance(cfg, dict) else OmegaConf.create(cfg)
     validate(cfg)
+    if cfg.get("checkpoint") is not None:
+        # evaluating belongs to torchmosaic.evaluate; training would silently ignore the key
+        raise ConfigError(
+            f"config key 'checkpoint': the training app trains new models and never reads a "
+            f"checkpoint (got {cfg.checkpoint!r}); evaluate one with torchmosaic.evaluate",
+            key="checkpoint",
+            fix=f"python -m torchmosaic.evaluate checkpoint={cfg.checkpoint} (and the same "
+                "+exp=...), or leave checkpoint unset to train")
     plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
     if plain.task.name == "bottle" and cfg.robot.evaluate:
         # MuJoCo imports, the scene compiles and steps, before any learning: a broken robot

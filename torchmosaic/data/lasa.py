@@ -202,9 +202,16 @@ def load_shape(name: str, *, rate: float = DEFAULT_RATE, dtype: torch.dtype = to
 
 def load_shapes(names: Sequence[str], *, rate: float = DEFAULT_RATE,
                 dtype: torch.dtype = torch.float64) -> list[LasaDemo]:
-    """:func:`load_shape` of each name, concatenated in order."""
+    """:func:`load_shape` of each name, concatenated in order; a name given twice is an
+    error."""
     if isinstance(names, str):
         names = [names]
     if not list(names):
         raise ValueError("names is empty; name at least one LASA shape, e.g. ['Angle', 'Sine']")
+    names = list(names)
+    twice = [name for i, name in enumerate(names) if name in names[:i]]
+    if twice:
+        raise ValueError(f"names lists {twice[0]!r} more than once; each demonstration would be "
+                         "loaded twice (and a held-out one trained on). Give each shape once: "
+                         f"{list(dict.fromkeys(names))}")
     return [demo for name in names for demo in load_shape(name, rate=rate, dtype=dtype)]
