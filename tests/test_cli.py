@@ -55,6 +55,32 @@ def test_config_errors_are_one_block_and_leave_no_run_folder(tmp_path, override,
     assert not (tmp_path / "cache").exists()
 
 
+@pytest.mark.parametrize("app", ["train", "evaluate", "play"])
+def test_an_unknown_experiment_exits_2_listing_the_known_ones(tmp_path, app):
+    experiments = ", ".join(sorted(p.stem for p in (ROOT / "conf" / "exp").glob("*.yaml")))
+    proc = run_cli(app, ["+exp=lasaa"], tmp_path, timeout=120)
+    err = assert_clean_error(proc, "unknown experiment 'lasaa'", "field: exp",
+                             "fix: +exp=lasa",
+                             f"The known experiments (conf/exp/*.yaml): {experiments}")
+    assert "Could not find" not in err            # not Hydra's message
+    assert not (tmp_path / "outputs").exists()
+
+
+def test_train_with_a_checkpoint_exits_2_naming_evaluate(tmp_path):
+    proc = run_cli("train", ["+exp=b4", "checkpoint=model.pt",
+                             f"data.cache_dir={tmp_path / 'cache'}"], tmp_path, timeout=120)
+    assert_clean_error(proc, "field: checkpoint",
+                       "fix: python -m torchmosaic.evaluate checkpoint=model.pt")
+    assert not (tmp_path / "outputs").exists() and not (tmp_path / "cache").exists()
+
+
+def test_a_lasa_shape_listed_twice_exits_2(tmp_path):
+    proc = run_cli("train", ["+exp=lasa", "task.shapes=[Angle,Angle]"], tmp_path, timeout=120)
+    assert_clean_error(proc, "field: task.shapes", "'Angle' more than once",
+                       "fix: set task.shapes=[Angle]")
+    assert not (tmp_path / "outputs").exists()
+
+
 def test_evaluate_rejects_zero_episodes(tmp_path):
     proc = run_cli("evaluate", ["+exp=b4", "episodes=0"], tmp_path)
     assert_clean_error(proc, "field: episodes", "integer >= 1")

@@ -159,6 +159,23 @@ def test_train_validates_before_doing_anything(tmp_path):
     assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
 
 
+def test_train_refuses_a_checkpoint_and_names_evaluate(tmp_path):
+    """``train checkpoint=X`` used to ignore X and retrain (issue 21): now a config error
+    that names the app that evaluates a checkpoint, before anything runs."""
+    checkpoint = tmp_path / "model.pt"
+    cfg = _compose([f"checkpoint={checkpoint}", f"data.cache_dir={tmp_path}/cache"])
+    validate(cfg)                         # the key is valid: evaluate and play read it
+    with pytest.raises(ConfigError) as info:
+        torchmosaic.train.train(cfg, run_dir=tmp_path / "run")
+    assert info.value.key == "checkpoint"
+    assert "never reads a checkpoint" in str(info.value)
+    assert info.value.fix.startswith(f"python -m torchmosaic.evaluate checkpoint={checkpoint}")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
+    comment = next(line for line in (CONF / "config.yaml").read_text().splitlines()
+                   if line.startswith("checkpoint:"))
+    assert "train refuses" in comment and "instead of training" not in comment
+
+
 @pytest.mark.parametrize("override, nearest", [
     ("+mixer.smothing=0.5", "mixer.smoothing"),       # what Hydra suggests for the typo
     ("+data.on_eror=skip", "data.on_error"),
@@ -172,6 +189,25 @@ def test_keys_added_with_plus_are_rejected_with_the_nearest_key(override, neares
     assert info.value.key == override[1:].split("=")[0]
     assert f"did you mean {nearest}?" in str(info.value)
     assert info.value.fix == f"{nearest}={override.split('=')[1]}"
+
+
+def test_group_options_are_checked_before_composition():
+    """``+exp=lasaa`` is one config error listing conf/exp/*.yaml, not Hydra's exit 1."""
+    from torchmosaic.cli import check_group_choices
+
+    check_group_choices(["-m", "+exp=b4,lasa", "model=fast", "task=lasa",
+                         "hparams_search=null", "hydra/launcher=parallel",
+                         "+exp=choice(b4,b5)", "mixer.smoothing=0.5"])
+    experiments = ", ".join(_options("exp"))
+    for argv, key, fix in [(["+exp=lasaa"], "exp", "+exp=lasa"),
+                           (["-m", "+exp=b4,b55"], "exp", "+exp=b5"),
+                           (["task=lassa"], "task", "task=lasa")]:
+        with pytest.raises(ConfigError) as info:
+            check_group_choices(argv)
+        assert info.value.key == key and info.value.fix == fix
+        if key == "exp":
+            assert f"The known experiments (conf/exp/*.yaml): {experiments}" in str(info.value)
+    check_group_choices(["+exp=lasaa", "--config-dir", "elsewhere"])   # left to Hydra
 
 
 def test_override_keys_are_checked_before_composition():

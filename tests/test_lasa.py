@@ -256,6 +256,77 @@ def test_config_names_a_misspelt_lasa_file_at_start_up():
         validate(cfg)
 
 
+def test_a_shape_listed_twice_is_a_config_error():
+    """Issue 21: task.shapes=[Angle,Angle] loaded each demonstration twice, so a copy of the
+    held-out one was trained on."""
+    _lasa()
+    from torchmosaic.config import Config, ConfigError, validate
+
+    cfg = Config()
+    cfg.task.name = "lasa"
+    cfg.task.shapes = ["Angle", "Sine", "Angle"]
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    assert info.value.key == "task.shapes"
+    assert "'Angle' more than once" in str(info.value)
+    assert info.value.fix == "set task.shapes=[Angle,Sine]"
+    with pytest.raises(ValueError, match="names lists 'Angle' more than once"):
+        _lasa().load_shapes(["Angle", "Angle"])
+
+
+def test_a_held_out_demonstration_is_never_trained_on():
+    """split_heldout refuses a pool in which a held-out demonstration is a copy of a
+    training one (here Sine's last, the held-out one, copies Angle's first)."""
+    from torchmosaic.data.lasa import LasaDemo
+    from torchmosaic.lasa import split_heldout
+
+    g = torch.Generator().manual_seed(0)
+
+    def demo(shape, index, states=None):
+        states = torch.randn(20, 2, generator=g, dtype=torch.float64) if states is None \
+            else states
+        actions = torch.zeros_like(states)
+        actions[:-1] = torch.diff(states, dim=0) * 25.0
+        return LasaDemo(shape, index, 0, 25.0, states, actions)
+
+    demos = [demo("Angle", i) for i in range(3)] + [demo("Sine", i) for i in range(2)]
+    train, held = split_heldout(demos, -1)
+    assert (train, held) == ([0, 1, 3], [2, 4])
+    demos[4] = demo("Sine", 1, demos[0].states.clone())
+    with pytest.raises(ValueError, match=r"held-out episode 4 \('Sine d1'\) is a copy of "
+                                         r"training episode 0 \('Angle d0'\)"):
+        split_heldout(demos, -1)
+
+
+def test_a_cluster_of_held_out_demonstrations_only_is_a_config_error(tmp_path, monkeypatch):
+    """The library's check that every cluster has a training episode, in the app's words:
+    a threshold so small that each demonstration is its own cluster leaves the held-out
+    ones without training data, reported before any model is fitted."""
+    _lasa()
+    from pathlib import Path
+
+    from hydra import compose, initialize_config_dir
+
+    import torchmosaic.pipeline as pipeline
+    from torchmosaic.config import ConfigError
+    from torchmosaic.train import train
+
+    def fit(*args, **kwargs):
+        raise AssertionError("a model was fitted before the bad clustering was reported")
+
+    monkeypatch.setattr(pipeline, "fit_internal_model", fit)
+    conf = Path(__file__).resolve().parent.parent / "conf"
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        cfg = compose("config", overrides=["+exp=lasa", "task.shapes=[Sine]",
+                                           "cluster.threshold=1e-9", "logger.progress=false",
+                                           "logger.tensorboard=false"])
+    with pytest.raises(ConfigError) as info:
+        train(cfg, run_dir=tmp_path / "run")
+    assert info.value.key == "task.heldout_index"
+    assert "holds only held-out demonstrations (['Sine d6'])" in str(info.value)
+    assert "cluster.threshold" in info.value.fix
+
+
 # -- the app end to end -----------------------------------------------------------------------
 
 @pytest.mark.slow
