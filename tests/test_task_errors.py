@@ -162,3 +162,26 @@ def test_the_bottle_split_rejects_a_copied_recording():
     assert "held-out episode 2 ('b1c3_1 r2 from rec_a copy') is a copy of training " \
            "episode 0 ('b1c3_1 r1 from rec_a')" in str(info.value)
     assert info.value.fix == "remove the copy from data.folder"
+
+
+def test_the_bottle_app_reports_a_cluster_of_held_out_segments_in_its_own_keys(monkeypatch,
+                                                                              no_fitting):
+    """learn(): the same check in the command line's words (data.heldout_repetitions),
+    before any model is fitted; a threshold below every distance leaves each segment its
+    own cluster, so the held-out ones have nothing to train on."""
+    from torchmosaic.config import Config, ConfigError
+    from torchmosaic.data.preprocess import DemoSet, Segment
+
+    g = torch.Generator().manual_seed(1)
+    segments = [Segment("b1c3_1", "b1c3", "b1", "c3", rep, 1, 1, torch.arange(12) / 100.0,
+                        *(torch.randn(12, generator=g, dtype=torch.float64) for _ in range(3)))
+                for rep in (1, 2, 3)]
+    monkeypatch.setattr(pipeline, "load_demonstrations",
+                        lambda data, progress=False: (DemoSet(segments), "memory"))
+    cfg = Config()
+    cfg.cluster.threshold = 1e-9
+    with pytest.raises(ConfigError) as info:
+        pipeline.learn(cfg, progress=False)
+    assert info.value.key == "data.heldout_repetitions"
+    assert "cluster 3 of the clustering holds only held-out segments (['b1c3_1 r3'])" \
+        in str(info.value)
