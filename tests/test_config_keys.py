@@ -41,10 +41,10 @@ from torchmosaic.robot.config import RobotConfig
 
 HERE = "tests/test_config_keys.py"
 
-#: keys whose effect test lives in another helper's work of issue 21 (not required here)
+#: keys whose effect test lives in another file
 COVERED_ELSEWHERE = {
-    # issue 21 item 3, first half: ``train checkpoint=X`` is rejected, naming evaluate
-    "checkpoint": "tests/test_cli.py::test_train_checkpoint_rejected",
+    # ``train checkpoint=X`` is refused, naming evaluate (evaluate and play read the key)
+    "checkpoint": "tests/test_config.py::test_train_refuses_a_checkpoint_and_names_evaluate",
 }
 
 
@@ -245,8 +245,6 @@ def test_every_schema_key_has_an_effect_test():
 
 def test_every_referenced_test_exists():
     for key, node_id in COVERAGE.items():
-        if key in COVERED_ELSEWHERE:
-            continue
         path, _, name = node_id.partition("::")
         name, _, param = name.partition("[")
         module = importlib.import_module(Path(path).with_suffix("").as_posix().replace("/", "."))
