@@ -317,6 +317,24 @@ def test_a_held_out_demonstration_is_never_trained_on():
         split_heldout(demos, -1)
 
 
+def test_a_held_out_index_out_of_range_names_the_pattern_and_the_key():
+    """The library speaks of its argument; the app names its own key before any DTW."""
+    _lasa()
+    from torchmosaic.config import Config, ConfigError
+    from torchmosaic.lasa import run_lasa, split_heldout
+
+    demos = _lasa().load_shapes(["Angle"])
+    with pytest.raises(IndexError, match=r"^heldout_index=7 is out of range for pattern "
+                                         r"Angle \(7 demonstrations\)"):
+        split_heldout(demos, 7)
+    cfg = Config()
+    cfg.task.name, cfg.task.shapes, cfg.task.heldout_index = "lasa", ["Angle"], 7
+    with pytest.raises(ConfigError) as info:
+        run_lasa(cfg)
+    assert info.value.key == "task.heldout_index"
+    assert info.value.fix.startswith("set task.heldout_index=-1")
+
+
 def test_a_cluster_of_held_out_demonstrations_only_is_a_config_error(tmp_path, monkeypatch):
     """The library's check that every cluster has a training episode, in the app's words:
     a threshold so small that each demonstration is its own cluster leaves the held-out

@@ -129,7 +129,7 @@ def split_heldout(demos: Sequence[LasaDemo], heldout_index: int) -> tuple[list[i
         try:
             out = members[heldout_index]
         except IndexError:
-            raise ValueError(f"task.heldout_index={heldout_index} is out of range for pattern "
+            raise IndexError(f"heldout_index={heldout_index} is out of range for pattern "
                              f"{label} ({len(members)} demonstrations); use -1 (the last)"
                              ) from None
         held.append(out)
@@ -233,7 +233,12 @@ def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
     start = time.perf_counter()
     task = cfg.task
     demos = load_shapes(list(task.shapes), rate=task.rate)
-    train, held = split_heldout(demos, int(task.heldout_index))
+    try:
+        train, held = split_heldout(demos, int(task.heldout_index))
+    except IndexError as error:        # the library's check, in the command line's words
+        raise ConfigError(f"config key 'task.heldout_index': {error}", key="task.heldout_index",
+                          fix="set task.heldout_index=-1 (the last demonstration of each "
+                              "pattern)") from None
     stages["data"] = time.perf_counter() - start
 
     start = time.perf_counter()

@@ -264,9 +264,9 @@ def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig
     """
     episodes = task.episodes(episodes, names)   # a bad episode is named before any DTW
     if cluster.threshold is None and groups is None:
-        raise ValueError("cluster.threshold=null uses the paper's rule, which needs the "
-                         "same-setup groups of the episodes; pass groups= or set "
-                         "cluster.threshold to a number")
+        raise ValueError("ClusterConfig(threshold=None) uses the paper's rule, which needs "
+                         "the same-setup groups of the episodes; pass groups= or set "
+                         "ClusterConfig.threshold to a number or 'auto'")
     return _discover(task.series(episodes, scale), groups, cluster, progress=progress)
 
 
