@@ -807,7 +807,7 @@ def _app_fingerprint(cfg, learned, monkeypatch, run_dir: Path, capsys) -> dict:
         patch.setattr(evaluation, "run_robot_evaluation", lambda checkpoint, **kw: seen[
             "robot"].append((kw["episodes"], kw["seed"], kw["robot"].render)) or {"ran": 1})
         patch.setattr(lasa, "train_lasa", lambda *a, **k: seen["lasa"].append(1) or {
-            "heldout_rmse": {"mosaic": 1.0, "single": 2.0}})
+            "heldout_rmse": {"mosaic": 1.0, "single": 2.0}, "stage_seconds": {"data": 0.0}})
         capsys.readouterr()
         seen["objective"] = train.train(cfg, run_dir=run_dir)
         seen["stderr_bars"] = "torchmosaic.train" in capsys.readouterr().err
