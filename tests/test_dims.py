@@ -20,9 +20,10 @@ from torchmosaic.checkpoint import CheckpointError, load_controllers, save_check
 from torchmosaic.config import MixerConfig, ModelConfig
 from torchmosaic.gmm import GaussianMixture
 from torchmosaic.gmm.quadratic import (
+    CompiledQuery,
     QuadraticFeatures,
-    affine_columns,
-    gaussian_log_density_columns,
+    feature_map,
+    mixture_columns,
     n_quadratic_features,
     quadratic_features,
 )
@@ -205,30 +206,70 @@ def test_task_rejects_bad_channels():
 # the quadratic-form helper
 # ---------------------------------------------------------------------------------------
 
-def test_quadratic_forms_against_scipy():
+def test_feature_map_and_quadratic_features():
     rng = np.random.default_rng(0)
-    k, d, n = 4, 3, 5
-    a = rng.normal(size=(d, n))
-    b = rng.normal(size=d)
-    means = rng.normal(size=(k, d))
-    factor = rng.normal(size=(k, d, d)) * 0.5
-    cov = factor @ np.swapaxes(factor, -1, -2) + 0.5 * np.eye(d)
-    log_w = np.log(rng.dirichlet(np.ones(k)))
+    d, n = 3, 5
+    a, b = rng.normal(size=(d, n)), rng.normal(size=d)
     x = rng.normal(size=(20, n))
-    columns = gaussian_log_density_columns(log_w, means, cov, a, b)
-    assert columns.shape == (n_quadratic_features(n), k) == (1 + n + n * (n + 1) // 2, k)
-    ours = quadratic_features(x) @ columns
-    z = x @ a.T + b
-    ref = np.stack([log_w[j] + multivariate_normal(means[j], cov[j]).logpdf(z)
-                    for j in range(k)], -1)
-    np.testing.assert_allclose(ours, ref, rtol=1e-11, atol=1e-11)
+    t = feature_map(a, b)
+    assert t.shape == (n_quadratic_features(d), n_quadratic_features(n)) == (10, 21)
+    np.testing.assert_allclose(quadratic_features(x) @ t.T, quadratic_features(x @ a.T + b),
+                               rtol=1e-12, atol=1e-12)
+    rows, cols = np.triu_indices(n)
+    np.testing.assert_array_equal(quadratic_features(x)[:, 1 + n:], x[:, rows] * x[:, cols])
     features = QuadraticFeatures(n)
     features.x[:] = x[3]
     np.testing.assert_allclose(features(), quadratic_features(x[3]), rtol=0, atol=0)
-    matrix, bias = rng.normal(size=(k, n, 2)), rng.normal(size=(k, 2))
-    affine = quadratic_features(x) @ affine_columns(matrix, bias)
-    np.testing.assert_allclose(affine.reshape(20, k, 2),
-                               np.einsum("ni,kio->nko", x, matrix) + bias, rtol=1e-12)
+
+
+def test_compiled_query_against_scipy():
+    """Mixture log-densities in coordinates z = a x + b, compiled and re-expressed in x, for
+    several mixtures at once (one narrow component far out on the exact route, and a query
+    where one mixture's sum underflows), against scipy; with affine values per component,
+    the blend of each mixture's posterior mean of them."""
+    from dataclasses import replace
+
+    from scipy.special import logsumexp
+
+    rng = np.random.default_rng(1)
+    d, n, m = 3, 5, 2
+    a, b = rng.normal(size=(d, n)), rng.normal(size=d)
+    mixtures = []
+    for k, offset in ((4, 0.0), (3, 40.0)):
+        means = rng.normal(size=(k, d)) + offset
+        factor = rng.normal(size=(k, d, d)) * 0.5
+        cov = factor @ np.swapaxes(factor, -1, -2) + 0.5 * np.eye(d)
+        slope, bias = rng.normal(size=(k, n, m)), rng.normal(size=(k, m))
+        mixtures.append([np.log(rng.dirichlet(np.ones(k))), means, cov, slope, bias])
+    mixtures[0][1][0] = [300.0, -200.0, 100.0]          # far and narrow: the exact route
+    mixtures[0][2][0] = np.diag([1e-4, 2e-4, 1e-3])
+    groups = []
+    for log_w, means, cov, slope, bias in mixtures:
+        columns, center = mixture_columns(*(torch.from_numpy(v) for v in (log_w, means, cov)))
+        values = np.zeros((n_quadratic_features(n), len(log_w), m))
+        values[0], values[1:1 + n] = bias, slope.transpose(1, 0, 2)   # x @ slope_k + bias_k
+        groups.append(replace(columns.reexpress(a, b - center),
+                              values=values.reshape(-1, len(log_w) * m), n_values=m))
+    assert groups[0].exact is not None and groups[0].exact[0].tolist() == [0]
+    query = CompiledQuery(groups)
+    x = np.concatenate([rng.normal(size=(6, n)),
+                        np.linalg.lstsq(a, mixtures[0][1][0] - b, rcond=None)[0][None]])
+    weights = np.array([0.3, 0.7])
+    for row in x:
+        query.x[:] = row
+        query.evaluate()
+        raw_sums = np.dot(query.terms, query.indicator)
+        z = a @ row + b
+        logs = [np.array([log_w[j] + multivariate_normal(means[j], cov[j]).logpdf(z)
+                          for j in range(len(log_w))]) for log_w, means, cov, _, _ in mixtures]
+        ref = [logsumexp(v) for v in logs]
+        np.testing.assert_allclose(query.log_sums(), ref, rtol=1e-11, atol=1e-9)
+        means_ref = np.stack([np.exp(v - r) @ (np.einsum("i,kio->ko", row, slope) + bias)
+                              for v, r, (_, _, _, slope, bias) in zip(logs, ref, mixtures)])
+        np.testing.assert_allclose(query.group_means(), means_ref, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(query.blend(weights), weights @ means_ref, rtol=1e-9,
+                                   atol=1e-10)
+    assert raw_sums[1] == 0.0         # the last query: group 1's sum underflowed, redone
 
 
 # ---------------------------------------------------------------------------------------

@@ -91,9 +91,14 @@ def test_em_e_step_equals_the_module_log_prob():
     np.testing.assert_allclose(e_step.numpy(), g.log_prob(x).detach().numpy(), rtol=1e-11)
 
 
-def test_gmr_single_query_numpy_path_equals_batched_torch_path():
-    """GMR's two evaluations of the same precomputed terms: the numpy single-query path and
-    the batched torch path (with and without a graph)."""
+@pytest.mark.parametrize("gate_idx", [None, [0, 4]])
+def test_gmr_single_query_equals_batched_torch_path_and_gmr(gate_idx):
+    """GMR's two evaluations of the same precomputed terms: the compiled single query and
+    the batched torch path (with and without a graph), both against gmr, for eq. 12 on all
+    inputs and on a gate; one component takes the exact (non-expanded) route and one query
+    lies so far from every component that the compiled query's sum underflows."""
+    from gmr import GMM, MVN
+
     from torchmosaic.gmm import GaussianMixture
 
     rng = np.random.default_rng(9)
@@ -102,17 +107,31 @@ def test_gmr_single_query_numpy_path_equals_batched_torch_path():
     c[0] *= 1e-4
     g = GaussianMixture.from_parameters(torch.from_numpy(w), torch.from_numpy(m),
                                         torch.from_numpy(c))
-    regression = g.condition([0, 3, 4], [1, 2])
-    queries = torch.from_numpy(np.concatenate([m[:1, [0, 3, 4]] + 1e-3,
-                                               rng.normal(scale=2.0, size=(6, 3))]))
+    in_idx, out_idx = [0, 3, 4], [1, 2]
+    regression = g.condition(in_idx, out_idx, gate_idx=gate_idx)
+    assert regression._cached()["exact"].tolist() == [0]
+    queries = np.concatenate([m[:1, in_idx] + 1e-3, rng.normal(scale=2.0, size=(6, 3)),
+                              [[1e3, -1e3, 5e2]]])
+    gate = in_idx if gate_idx is None else gate_idx
+    marginal = GMM(n_components=5, priors=w, means=m[:, gate],
+                   covariances=c[:, gate][:, :, gate])
     with torch.no_grad():
-        batched = regression(queries)
-    graph = regression(queries.clone().requires_grad_())
-    for i in range(len(queries)):
+        batched = regression(torch.from_numpy(queries))
+    graph = regression(torch.from_numpy(queries).requires_grad_())
+    scale = np.abs(batched.means.numpy()).max()          # the size of eq. 8's terms
+    for i, q in enumerate(queries):
         with torch.no_grad():
-            single = regression(queries[i:i + 1])
+            single = regression(torch.from_numpy(q[None]))
         for name in ("weights", "means", "mean", "covariance"):
             for other in (batched, graph):
                 np.testing.assert_allclose(getattr(single, name)[0].numpy(),
                                            getattr(other, name)[i].detach().numpy(),
-                                           rtol=1e-11, atol=1e-14)
+                                           rtol=1e-10, atol=1e-14 * scale)
+        priors = marginal.to_responsibilities(q[[in_idx.index(j) for j in gate]][None])[0]
+        means = np.stack([MVN(mean=m[k], covariance=c[k]).condition(in_idx, q).mean
+                          for k in range(5)])
+        np.testing.assert_allclose(single.weights[0].numpy(), priors, rtol=1e-8, atol=1e-12)
+        np.testing.assert_allclose(single.means[0].numpy(), means, rtol=1e-10,
+                                   atol=1e-14 * scale)
+        np.testing.assert_allclose(single.mean[0].numpy(), priors @ means, rtol=1e-8,
+                                   atol=1e-14 * scale)

@@ -1,29 +1,47 @@
-"""Gaussian log-densities as quadratic forms of a query, in float64 numpy.
+"""The compiled query: Gaussian mixtures and GMR at one query at a time, in float64 numpy.
 
-For a query ``x`` of ``n`` numbers and a Gaussian in coordinates ``z = a x + b``,
-``log w_k N(z; mu_k, Sigma_k) = x^T Q_k x + l_k^T x + c_k``. With the features
+For a query ``u`` of ``n`` numbers, each weighted component's log-density is a quadratic in
+``u`` and each GMR conditional mean (eq. 8) is affine in it. With the features
 
-    phi(x) = [1, x (n), x_i x_j for i <= j (n (n + 1) / 2)]
+    phi(u) = [1, u (n), u_i u_j for i <= j (n (n + 1) / 2)]
 
-every component's log-density, and every affine function of ``x`` (a GMR conditional mean,
-eq. 8), is one product ``phi(x) @ W`` with ``W`` precomputed from the parameters. This is
-what the online MOSAIC step (:mod:`torchmosaic.mosaic.online`) evaluates at every control
-tick; the torch log-density it must equal is :func:`torchmosaic.gmm.density.component_log_prob`.
+all of them are one product ``phi(u) @ W``. The coefficients come from
+:func:`torchmosaic.gmm.density.quadratic_coefficients` (the expanded form that EM and the
+batched GMR evaluate too), with the exact whitened form for the few components the expansion
+would round badly (:func:`~torchmosaic.gmm.density.expansion_is_inexact`). This module only
+re-expresses them in other coordinates (:meth:`QueryColumns.reexpress`) and evaluates them
+(:class:`CompiledQuery`); it derives no density of its own.
+
+Two callers: the single GMR query
+(:meth:`torchmosaic.gmm.regression.GaussianMixtureRegression.forward`, one mixture) and the
+online MOSAIC step (:mod:`torchmosaic.mosaic.online`, one mixture per module, several
+modules stacked in one matrix). Per-op overhead dominates at these sizes, so a query is a
+handful of numpy calls on preallocated buffers.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-__all__ = ["QuadraticFeatures", "n_quadratic_features", "quadratic_features",
-           "gaussian_log_density_columns", "affine_columns"]
+from torchmosaic.gmm.density import (
+    expansion_is_inexact,
+    log_normalizer,
+    precision_factors,
+    quadratic_coefficients,
+)
 
-_LOG_2PI = math.log(2.0 * math.pi)
+__all__ = ["QuadraticFeatures", "QueryColumns", "CompiledQuery", "mixture_columns",
+           "n_quadratic_features", "quadratic_features", "feature_map"]
 
+# A group whose sum of exp(log term - the group's largest normaliser) falls below this has
+# left the range where float64 keeps full relative precision; it is redone exactly.
+_TINY = 1e-250
 
-# ----------------------------------------------------------------------------------------
 
 def n_quadratic_features(n: int) -> int:
     """Length of ``phi(x)`` for ``n`` variables: ``1 + n + n (n + 1) / 2``."""
@@ -45,6 +63,122 @@ def quadratic_features(x: np.ndarray) -> np.ndarray:
     rows, cols = np.triu_indices(x.shape[-1])
     ones = np.ones((*x.shape[:-1], 1))
     return np.concatenate([ones, x, x[..., rows] * x[..., cols]], axis=-1)
+
+
+def feature_map(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The matrix ``T`` with ``phi(a x + b) = T @ phi(x)``.
+
+    Parameters
+    ----------
+    a : ndarray, shape (d, n)
+    b : ndarray, shape (d,)
+
+    Returns
+    -------
+    ndarray, shape (1 + d + d (d + 1) / 2, 1 + n + n (n + 1) / 2)
+    """
+    d, n = a.shape
+    out = np.zeros((n_quadratic_features(d), n_quadratic_features(n)))
+    out[0, 0] = 1.0
+    out[1:1 + d, 0] = b
+    out[1:1 + d, 1:1 + n] = a
+    i, j = np.triu_indices(d)
+    r, c = np.triu_indices(n)
+    # z_i z_j = b_i b_j + (b_i a_j + b_j a_i) . x + sum_rc a_ir a_jc x_r x_c
+    out[1 + d:, 0] = b[i] * b[j]
+    out[1 + d:, 1:1 + n] = b[i, None] * a[j] + b[j, None] * a[i]
+    pair = a[i][:, :, None] * a[j][:, None, :]                        # (P_d, n, n)
+    pair = pair + pair.transpose(0, 2, 1)                             # x_r x_c and x_c x_r
+    out[1 + d:, 1 + n:] = pair[:, r, c] * np.where(r == c, 0.5, 1.0)
+    return out
+
+
+@dataclass
+class QueryColumns:
+    """One mixture's coefficients against ``phi(u)``.
+
+    Attributes
+    ----------
+    log_terms : ndarray, shape (F, K)
+        ``phi(u) @ log_terms[:, k] = log w_k + log N_k(u)`` (the expanded form).
+    peaks : ndarray, shape (K,)
+        The largest value each log term takes (its normaliser ``log w_k - log|L_k| - ...``).
+    values : ndarray, shape (F, K * m)
+        Column ``k m + o``: output o of component k, affine in ``u`` (m may be 0).
+    n_values : int
+        ``m``.
+    exact : tuple of ndarray, optional
+        ``(index (R,), whiten (R, g, n), shift (R, g))``: components whose expanded form
+        would round badly, evaluated as ``peaks_r - |whiten_r u + shift_r|^2 / 2`` instead.
+    """
+
+    log_terms: np.ndarray
+    peaks: np.ndarray
+    values: np.ndarray
+    n_values: int
+    exact: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    @property
+    def n_components(self) -> int:
+        return self.log_terms.shape[1]
+
+    def reexpress(self, a: np.ndarray, b: np.ndarray, log_jacobian: float = 0.0
+                  ) -> QueryColumns:
+        """The same columns against ``phi(x)`` for ``u = a x + b``.
+
+        Parameters
+        ----------
+        a : ndarray, shape (n, n_new)
+        b : ndarray, shape (n,)
+        log_jacobian : float
+            Added to every log term (``log|det du/dx|`` for a density in ``x``).
+        """
+        t = feature_map(a, b).T                                       # (F_new, F)
+        log_terms = t @ self.log_terms
+        log_terms[0] += log_jacobian
+        exact = None
+        if self.exact is not None:
+            index, whiten, shift = self.exact
+            exact = (index, whiten @ a, np.einsum("rgn,n->rg", whiten, b) + shift)
+        return QueryColumns(log_terms, self.peaks + log_jacobian, t @ self.values,
+                            self.n_values, exact)
+
+
+def mixture_columns(log_weights: torch.Tensor, means: torch.Tensor, covariances: torch.Tensor
+                    ) -> tuple[QueryColumns, np.ndarray]:
+    """A Gaussian mixture's log-density columns, against ``phi(z - center)``.
+
+    Parameters
+    ----------
+    log_weights : Tensor, shape (K,)
+    means : Tensor, shape (K, D)
+    covariances : Tensor, shape (K, D, D)
+
+    Returns
+    -------
+    columns : QueryColumns
+        No values (m = 0).
+    center : ndarray, shape (D,)
+        The weighted mean of the means, which keeps the expansion's terms small.
+    """
+    log_weights, means, covariances = (t.detach().double().cpu()
+                                       for t in (log_weights, means, covariances))
+    d = means.shape[-1]
+    chol, inv_chol, precision = precision_factors(covariances)
+    log_norm = log_normalizer(log_weights, chol)
+    center = log_weights.exp() @ means
+    shifted = means - center
+    rows, cols = torch.triu_indices(d, d)
+    coef = quadratic_coefficients(log_norm, shifted, precision, rows, cols)
+    exact = expansion_is_inexact(shifted, covariances.diagonal(dim1=-2, dim2=-1),
+                                 precision).nonzero()[:, 0]
+    whitened = None
+    if exact.numel():
+        whiten = inv_chol[exact]                                      # (R, D, D)
+        shift = -(whiten @ shifted[exact].unsqueeze(-1)).squeeze(-1)  # L^-1 (0 - mu_r)
+        whitened = (exact.numpy(), whiten.numpy(), shift.numpy())
+    return (QueryColumns(coef.numpy(), log_norm.numpy(), np.zeros((coef.shape[0], 0)), 0,
+                         whitened), center.numpy())
 
 
 class QuadraticFeatures:
@@ -71,58 +205,162 @@ class QuadraticFeatures:
         return self.phi
 
 
-def gaussian_log_density_columns(log_weights: np.ndarray, means: np.ndarray,
-                                 covariances: np.ndarray, a: np.ndarray, b: np.ndarray
-                                 ) -> np.ndarray:
-    """Columns ``W`` with ``phi(x) @ W[:, k] = log w_k + log N(a x + b; mu_k, Sigma_k)``.
+class CompiledQuery:
+    """Groups of mixtures (:class:`QueryColumns`) evaluated at one query by one product.
+
+    Each group's log terms are stored relative to the group's largest normaliser, so
+    ``exp`` of the product is the group's terms up to one known constant and the sums need
+    no maximum; a group whose sum underflows (a query hundreds of nats from every one of its
+    components) is redone with its own maximum.
 
     Parameters
     ----------
-    log_weights : ndarray, shape (K,)
-    means : ndarray, shape (K, d)
-    covariances : ndarray, shape (K, d, d)
-    a : ndarray, shape (d, n)
-        The Gaussian's coordinates from the query ``x`` (n variables): ``z = a x + b``.
-    b : ndarray, shape (d,)
+    groups : sequence of QueryColumns
+        Over the same ``n`` variables and ``m`` values.
+    features : QuadraticFeatures, optional
+        The feature buffer to read (shared between queries on the same variables); a new
+        one if None.
 
-    Returns
-    -------
-    ndarray, shape (1 + n + n (n + 1) / 2, K)
-        Rows in the order of :func:`quadratic_features`. The Jacobian of ``x -> z`` is not
-        included (add ``log|det|`` to row 0 for a density in ``x``).
-    """
-    d, n = a.shape
-    chol = np.linalg.cholesky(covariances)                            # (K, d, d)
-    eye = np.broadcast_to(np.eye(d), covariances.shape)
-    inv_chol = np.linalg.solve(chol, eye)                             # L^{-1}
-    # white = L^{-1} (a x + b - mu) = g x + h
-    g = inv_chol @ a                                                  # (K, d, n)
-    h = np.einsum("kij,kj->ki", inv_chol, b - means)                  # (K, d)
-    log_det = np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(-1)
-    quad = -0.5 * np.einsum("kdi,kdj->kij", g, g)                     # (K, n, n), symmetric
-    lin = -np.einsum("kdi,kd->ki", g, h)                              # (K, n)
-    const = log_weights - log_det - 0.5 * d * _LOG_2PI - 0.5 * (h * h).sum(-1)
-    rows, cols = np.triu_indices(n)
-    # x^T Q x = sum_i Q_ii x_i^2 + sum_{i<j} 2 Q_ij x_i x_j
-    upper = quad[:, rows, cols] * np.where(rows == cols, 1.0, 2.0)   # (K, n (n + 1) / 2)
-    return np.concatenate([const[:, None], lin, upper], axis=1).T
-
-
-def affine_columns(matrix: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    """Columns ``W`` with ``phi(x) @ W = (x @ matrix_k + bias_k)`` for every k, flattened.
-
-    Parameters
+    Attributes
     ----------
-    matrix : ndarray, shape (K, n, m)
-    bias : ndarray, shape (K, m)
-
-    Returns
-    -------
-    ndarray, shape (1 + n + n (n + 1) / 2, K m)
-        Column ``k m + o`` gives output o of component k.
+    x : ndarray, shape (n,)
+        Write the query here (a view into the features).
+    terms : ndarray, shape (K,)
+        ``exp(log term - its group's peak)`` at the last :meth:`evaluate`.
     """
-    k, n, m = matrix.shape
-    out = np.zeros((n_quadratic_features(n), k, m))
-    out[0] = bias
-    out[1:1 + n] = np.transpose(matrix, (1, 0, 2))
-    return out.reshape(-1, k * m)
+
+    def __init__(self, groups: Sequence[QueryColumns], features: QuadraticFeatures | None = None
+                 ) -> None:
+        groups = list(groups)
+        n_features = groups[0].log_terms.shape[0]
+        n = int(round((math.sqrt(8 * n_features + 1) - 3) / 2))
+        if n_quadratic_features(n) != n_features:
+            raise ValueError(f"{n_features} coefficient rows are no phi(x) length")
+        self.features = QuadraticFeatures(n) if features is None else features
+        if self.features.n != n:
+            raise ValueError(f"features over {self.features.n} variables for columns over {n}")
+        self.x = self.features.x
+        self.n_values = m = groups[0].n_values
+        sizes = [g.n_components for g in groups]
+        self.n_groups = len(groups)
+        self.n_terms = k = sum(sizes)
+        self.offsets = np.cumsum([0] + sizes)
+        #: each group's largest normaliser, the constant taken out of its terms
+        self.group_peaks = [float(g.peaks.max()) for g in groups]
+        shift = np.repeat(self.group_peaks, sizes)
+        log_terms = np.concatenate([g.log_terms for g in groups], axis=1)
+        log_terms[0] -= shift
+        # each component's m values, then a constant 1 (so one product gives the sums too)
+        values = np.zeros((n_features, k, m + 1 if m else 0))
+        if m:
+            values[:, :, :m] = np.concatenate([g.values for g in groups], axis=1).reshape(
+                n_features, k, m)
+            values[0, :, m] = 1.0
+        self.matrix = np.ascontiguousarray(np.concatenate(
+            [log_terms, values.reshape(n_features, -1)], axis=1))
+        self.indicator = np.zeros((k, self.n_groups))                 # component -> group
+        for j in range(self.n_groups):
+            self.indicator[self.offsets[j]:self.offsets[j + 1], j] = 1.0
+        self.spread = np.ascontiguousarray(self.indicator.T)          # group -> component
+        exact = [(g.exact, off) for g, off in zip(groups, self.offsets) if g.exact is not None]
+        self._exact = None
+        if exact:
+            index = np.concatenate([e[0] + off for e, off in exact])
+            whiten = np.concatenate([e[1] for e, _ in exact])        # (R, g, n), one g
+            shift_r = np.concatenate([e[2] for e, _ in exact])
+            peaks = np.concatenate([g.peaks for g in groups])[index] - shift[index]
+            self._exact = (index, whiten, shift_r, peaks)
+        # buffers, and views into them made once (a view costs as much as a small op)
+        self._out = np.empty(self.matrix.shape[1])
+        self._log = self._out[:k]
+        self._values_ext = self._out[k:].reshape(k, values.shape[-1])
+        self._values = self._values_ext[:, :m]
+        self.terms = np.empty(k)
+        self._ones = np.ones(k)
+        self._terms_column = self.terms[:, None]
+        self._weighted = np.empty((k, values.shape[-1]))
+        self._group_totals = np.empty((self.n_groups, values.shape[-1]))
+        self._group_values = self._group_totals[:, :m]    # sum of terms * values per group
+        self._group_sums = self._group_totals[:, m] if m else None  # sum of terms per group
+
+    def evaluate(self) -> np.ndarray:
+        """Evaluate every column at the query in :attr:`x`; the methods below read the result.
+
+        Returns
+        -------
+        values : ndarray, shape (K, m)
+            Each component's values (a buffer, overwritten by the next call). The terms
+            ``exp(log term - its group's peak)`` are kept in :attr:`terms`.
+        """
+        np.dot(self.features(), self.matrix, out=self._out)
+        if self._exact is not None:
+            index, whiten, shift, peaks = self._exact
+            z = np.einsum("rgn,n->rg", whiten, self.x) + shift
+            self._log[index] = peaks - 0.5 * (z * z).sum(-1)
+        np.exp(self._log, out=self.terms)
+        return self._values
+
+    def _rescale(self) -> list[float]:
+        """Put the terms of the last :meth:`evaluate` relative to each group's own maximum
+        (for a group whose sum underflowed); returns the log of each group's constant."""
+        top = np.maximum.reduceat(self._log, self.offsets[:-1])
+        top = np.where(np.isfinite(top), top, 0.0)        # a group of -inf terms stays -inf
+        np.exp(self._log - np.repeat(top, np.diff(self.offsets)), out=self.terms)
+        return [p + t for p, t in zip(self.group_peaks, top.tolist())]
+
+    def log_sums(self) -> list[float]:
+        """Each group's log-sum-exp of its log terms (the mixture's log-density), at the
+        last :meth:`evaluate`, as G floats."""
+        sums = np.dot(self.terms, self.indicator).tolist()
+        offsets = self.group_peaks
+        if min(sums) < _TINY:
+            offsets = self._rescale()
+            sums = np.dot(self.terms, self.indicator).tolist()
+        return [math.log(s) + o if s > 0.0 else -math.inf for s, o in zip(sums, offsets)]
+
+    def weights(self) -> np.ndarray:
+        """The terms of the last :meth:`evaluate` normalized in each group (GMR's eq. 12
+        for one group), a new array (K,)."""
+        terms = self.terms
+        if self.n_groups == 1:                      # GMR: one float, no reductions
+            total = np.dot(terms, self._ones)
+            if total < _TINY:
+                self._rescale()
+                total = np.dot(terms, self._ones)
+            return terms / total
+        sums = np.dot(terms, self.indicator)
+        if min(sums.tolist()) < _TINY:
+            self._rescale()
+            sums = np.dot(terms, self.indicator)
+        return terms * np.dot(1.0 / sums, self.spread)
+
+    def _sum_groups(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per group: the sum of terms times values (G, m) and the sum of terms (G,)."""
+        np.multiply(self._terms_column, self._values_ext, out=self._weighted)
+        np.dot(self.spread, self._weighted, out=self._group_totals)
+        if min(self._group_sums.tolist()) < _TINY:
+            self._rescale()
+            np.multiply(self._terms_column, self._values_ext, out=self._weighted)
+            np.dot(self.spread, self._weighted, out=self._group_totals)
+        return self._group_values, self._group_sums
+
+    def blend(self, group_weights: np.ndarray) -> np.ndarray:
+        """``sum_g group_weights_g E_g[values]`` at the last :meth:`evaluate`: each group's
+        mean of its components' values under its normalized terms (GMR's eq. 10), blended.
+
+        Parameters
+        ----------
+        group_weights : ndarray, shape (G,)
+
+        Returns
+        -------
+        ndarray, shape (m,), a new array.
+        """
+        totals, sums = self._sum_groups()
+        return np.dot(group_weights / sums, totals)
+
+    def group_means(self) -> np.ndarray:
+        """Each group's mean of its values (eq. 10 per mixture) at the last :meth:`evaluate`,
+        a new array (G, m)."""
+        totals, sums = self._sum_groups()
+        return totals / sums[:, None]

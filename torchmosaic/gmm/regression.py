@@ -2,8 +2,9 @@
 
 `GaussianMixtureRegression` conditions a `GaussianMixture` on some of its features. Every
 query goes through one set of query-independent terms (`_precompute`); the batched torch
-path (`_block`) and the single-query numpy path (`_single_query`, kept because per-op
-overhead dominates one query) both read them.
+path (`_block`) and the single query (`_single_query`: the same coefficients compiled into a
+:class:`~torchmosaic.gmm.quadratic.CompiledQuery`, because per-op overhead dominates one
+query) both read them.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from torchmosaic.gmm.density import (
     quadratic_coefficients,
     whitened_log_prob,
 )
+from torchmosaic.gmm.quadratic import CompiledQuery, QueryColumns
 
 if TYPE_CHECKING:
     from torchmosaic.gmm.mixture import GaussianMixture
@@ -106,6 +108,35 @@ class ConditionalMixture:
         k = self.weights.shape[-1]
         n = "" if self.weights.dim() == 1 else f"N={self.weights.shape[0]}, "
         return f"ConditionalMixture({n}K={k}, Dout={self.mean.shape[-1]})"
+
+
+class _CompiledConditional(ConditionalMixture):
+    """A single query's `ConditionalMixture` from the compiled path. Its per-query tensors
+    are made from the numpy results when first read: one ``torch.from_numpy`` costs about as
+    much as a small numpy operation, and most callers read one or two of the four."""
+
+    __slots__ = ("_values",)
+
+    def __init__(self, weights, means, covariances, mean, covariance):
+        self._values = [weights, means, mean, covariance]
+        ConditionalMixture.covariances.__set__(self, covariances)
+
+
+def _lazy_tensor(index: int, name: str) -> property:
+    def get(self) -> Tensor:
+        value = self._values[index]
+        if type(value) is np.ndarray:
+            value = self._values[index] = torch.from_numpy(value)
+        return value
+
+    def put(self, value) -> None:
+        self._values[index] = value
+
+    return property(get, put, doc=f"See `ConditionalMixture.{name}`.")
+
+
+for _index, _name in enumerate(("weights", "means", "mean", "covariance")):
+    setattr(_CompiledConditional, _name, _lazy_tensor(_index, _name))
 
 
 class GaussianMixtureRegression(nn.Module):
@@ -212,20 +243,16 @@ class GaussianMixtureRegression(nn.Module):
         rows, cols = torch.triu_indices(din, din, device=dev)
         # log of eq. 12's numerator against the features [1, q, q_i q_j]: (1 + Din + P, K)
         beta_coef = quadratic_coefficients(log_norm, shifted, prec, rows, cols)
-        const, prec_mu, quad = beta_coef[0], beta_coef[1:1 + din].T, beta_coef[1 + din:].T
         reg_t = regression.mT  # (K, Din, Dout)
-        linear = torch.cat([prec_mu.T, reg_t.permute(1, 0, 2).reshape(din, k * dout)], 1)
-        offset = torch.cat([const, (mu_s - (shifted.unsqueeze(1) @ reg_t).squeeze(1))
-                            .reshape(k * dout)])
         with torch.no_grad():
             exact = expansion_is_inexact(shifted, cov_qq.diagonal(dim1=-2, dim2=-1),
                                          prec).nonzero()[:, 0]
-        # batched path: [1, q] against (1 + Din, K*Dout) for eq. 8
-        means_coef = torch.cat([offset[k:].unsqueeze(0), linear[:, k:]], 0)
-        return {"center": center, "linear": linear, "offset": offset,
-                "beta_coef": beta_coef, "means_coef": means_coef,
-                "quad": quad.T.contiguous(), "rows": rows, "cols": cols, "exact": exact,
-                "quad_full": -0.5 * prec.detach(), "gate": gate,
+        # eq. 8 against [1, q - center]: (1 + Din, K*Dout)
+        means_coef = torch.cat([(mu_s - (shifted.unsqueeze(1) @ reg_t).squeeze(1))
+                                .reshape(1, k * dout),
+                                reg_t.permute(1, 0, 2).reshape(din, k * dout)], 0)
+        return {"center": center, "beta_coef": beta_coef, "means_coef": means_coef,
+                "rows": rows, "cols": cols, "exact": exact, "gate": gate,
                 "mu_q": mu_gate, "inv_chol": inv_chol, "log_norm": log_norm,
                 "cond_cov": cond_cov, "cond_cov_flat": cond_cov.reshape(k, dout * dout)}
 
@@ -244,18 +271,24 @@ class GaussianMixtureRegression(nn.Module):
             with torch.no_grad():
                 terms = self._precompute()
             if terms["center"].device.type == "cpu":
-                arrays = {name: t.numpy() for name, t in terms.items()}
-                # the quadratic of eq. 12 as -1/2 q' P q: the full matrices, stacked (Din, K*Din)
-                quad = terms["quad_full"]
-                arrays["single_weight"] = np.concatenate(
-                    [arrays["linear"], quad.permute(1, 0, 2).reshape(quad.shape[1], -1).numpy()],
-                    1)
-                arrays["single_offset"] = np.concatenate(
-                    [arrays["offset"], np.zeros(quad.shape[0] * quad.shape[1])])
-                arrays["ones"] = np.ones(quad.shape[0])
-                terms["np"] = arrays
+                columns, center = _query_columns(terms, self._gate)
+                query = CompiledQuery([columns])
+                terms["np"] = {"query": query, "query_row": query.x[None], "center": center,
+                               "cond_cov_flat": terms["cond_cov_flat"].double().numpy(),
+                               "dtype": terms["center"].numpy().dtype}
             self._cache, self._cache_key = terms, key
         return self._cache
+
+    def query_columns(self) -> tuple[QueryColumns, np.ndarray]:
+        """The compiled single query's coefficients (float64), from the current parameters.
+
+        Returns
+        -------
+        columns : QueryColumns
+            Against ``phi(q - center)``: eq. 12's log numerators and eq. 8's K * Dout means.
+        center : ndarray, shape (Din,)
+        """
+        return _query_columns(self._cached(), self._gate)
 
     def forward(self, x_in) -> ConditionalMixture:
         """Condition on N queries.
@@ -373,42 +406,52 @@ class GaussianMixtureRegression(nn.Module):
         return self.forward(*args, **kwargs)
 
     def _single_query(self, x_in: Tensor, raw) -> ConditionalMixture | None:
-        """The same computation for one CPU query, in numpy (per-op overhead dominates, so the
-        query passes through two small dot products: ``q @ [linear | Q]`` then
-        ``(Q q) . q`` for the quadratic of eq. 12). Returns None (use the general path) when
-        the query is not finite."""
-        t = self._cached(raw)
-        c = t["np"]
+        """The same computation for one CPU query, by the compiled query (one product
+        ``phi(q - center) @ [eq. 12 | eq. 8]`` in numpy). Returns None (use the general path)
+        when the query is not finite or too large to square."""
+        c = self._cached(raw)["np"]
+        query = c["query"]
         k, din, dout = self._sizes
-        q = (x_in.detach() if x_in.requires_grad else x_in).numpy()[0]
-        if not all(map(math.isfinite, q.tolist())):
+        u = query.x
+        np.subtract((x_in.detach() if x_in.requires_grad else x_in).numpy(), c["center"],
+                    out=c["query_row"])  # (1, Din) into u
+        if not math.isfinite(np.dot(u, u)):
             return None
-        xc = q - c["center"]
-        lin = np.dot(xc, c["single_weight"])
-        lin += c["single_offset"]
-        log_beta = lin[:k]
-        log_beta += np.dot(lin[k + k * dout:].reshape(k, din), xc)  # eq. 12 numerator
-        exact = c["exact"]
-        if exact.size:
-            z = np.einsum("ri,rji->rj", q[c["gate"]] - c["mu_q"][exact], c["inv_chol"][exact])
-            log_beta[exact] = c["log_norm"][exact] - 0.5 * (z * z).sum(-1)
-        top = log_beta.max()
-        if not math.isfinite(top):
-            return None
-        beta = np.exp(log_beta - top)
-        beta /= np.dot(beta, c["ones"])  # eq. 12 (a dot is cheaper than .sum() here)
-        means = lin[k:k + k * dout].reshape(k, dout)  # eq. 8
+        values = query.evaluate()
+        beta = query.weights()  # eq. 12
+        means = values.copy()  # eq. 8, (K, Dout) (the query's buffer is reused)
         mean = np.dot(beta, means)  # eq. 10, (Dout,)
+        flat_cov = c["cond_cov_flat"]
         if self.covariance_mode == "paper":
-            cov = np.dot(beta * beta, c["cond_cov_flat"])  # eq. 11
+            cov = np.dot(beta * beta, flat_cov)  # eq. 11
         else:
             dev = means - mean
             if dout == 1:
-                cov = np.dot(beta, c["cond_cov_flat"] + dev * dev)
+                cov = np.dot(beta, flat_cov + dev * dev)
             else:
-                cov = np.dot(beta, c["cond_cov_flat"]) + np.dot(dev.T * beta, dev).reshape(-1)
-        return ConditionalMixture(torch.from_numpy(beta.reshape(1, k)),
-                                  torch.from_numpy(means.reshape(1, k, dout)), t["cond_cov"],
-                                  torch.from_numpy(mean.reshape(1, dout)),
-                                  torch.from_numpy(cov.reshape(1, dout, dout)))
+                cov = np.dot(beta, flat_cov) + np.dot(dev.T * beta, dev).reshape(-1)
+        if c["dtype"] != np.float64:
+            beta, means, mean, cov = (v.astype(c["dtype"]) for v in (beta, means, mean, cov))
+        return _CompiledConditional(beta.reshape(1, k), means.reshape(1, k, dout),
+                                    self._cache["cond_cov"], mean.reshape(1, dout),
+                                    cov.reshape(1, dout, dout))
 
+
+def _query_columns(terms: dict, gate: list[int]) -> tuple[QueryColumns, np.ndarray]:
+    """`GaussianMixtureRegression.query_columns` from the precomputed terms (float64 numpy)."""
+    arrays = {name: terms[name].detach().double().cpu().numpy()
+              for name in ("center", "beta_coef", "means_coef", "exact", "mu_q", "inv_chol",
+                           "log_norm")}
+    center = arrays["center"]
+    beta = arrays["beta_coef"]  # (F, K) against [1, u, u_i u_j], u = q - center
+    means = np.zeros((beta.shape[0], arrays["means_coef"].shape[1]))
+    means[:arrays["means_coef"].shape[0]] = arrays["means_coef"]  # affine: [1, u] rows only
+    n_values = means.shape[1] // beta.shape[1]
+    exact = None
+    index = arrays["exact"].astype(np.intp)
+    if index.size:  # L^-1 (q_gate - mu) = L^-1 E u + L^-1 (center_gate - mu)
+        inv_chol = arrays["inv_chol"][index]  # (R, G, G)
+        embed = np.eye(center.shape[0])[gate]  # (G, Din)
+        shift = np.einsum("rgh,rh->rg", inv_chol, center[gate] - arrays["mu_q"][index])
+        exact = (index, inv_chol @ embed, shift)
+    return QueryColumns(beta, arrays["log_norm"], means, n_values, exact), center

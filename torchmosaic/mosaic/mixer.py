@@ -488,74 +488,67 @@ class MosaicMixer(nn.Module):
             what it would have given without it.
         """
         fast = self._current_fast_path()
-        d_s = fast.d_s
-        # the forward query (s_t, s_prev, a_prev) and the inverse one (s_t, s_next, a_prev)
-        f_s, f_sp, f_a, i_s, i_sn, i_a = fast.views
-        _put(f_s, s_t, "s_t")
-        _put(f_sp, s_prev, "s_prev")
-        _put(f_a, a_prev, "a_prev")
+        # one query buffer: (s_t, s_prev, a_prev) for the forward models, then s_prev's
+        # place takes s*_{t+1} for the inverse ones
+        _put(fast.s_t, s_t, "s_t")
+        _put(fast.middle, s_prev, "s_prev")
+        _put(fast.a_prev, a_prev, "a_prev")
         given = s_next_desired is not None
         if given:
-            _put(i_sn, s_next_desired, "s_next_desired")
+            _put(fast.s_next, s_next_desired, "s_next_desired")
         # one dot product per query, before anything the next step depends on changes: it
         # is finite exactly when every quadratic feature x_i x_j is (no NaN, no inf, none
         # whose square overflows)
-        x = fast.forward_features.x
-        if not math.isfinite(x @ x) or (given and not math.isfinite(i_sn @ i_sn)):
+        x = fast.x
+        if not math.isfinite(np.dot(x, x)) or (given and not math.isfinite(
+                np.dot(fast.s_next, fast.s_next))):
             self._reject_non_finite(fast, given)
-        phi = fast.forward_features()
+        # K is small: the filter runs in Python floats (about 2 us against 6 us in numpy)
+        log_lik = fast.log_likelihoods()
         alpha = self.smoothing
         memory = self._memory
+        previous = memory.filtered
         if self.filter_domain == "log_likelihood":
-            # K is small: Python floats cost about 2 us here against about 6 us for numpy
-            log_lik = fast.log_likelihoods(phi).tolist()
             floor = max(log_lik) - LOG_LIKELIHOOD_FLOOR
             log_lik = [v if v > floor else floor for v in log_lik]
-            state = (log_lik if memory.filtered is None or alpha == 0.0
-                     else [alpha * p + (1 - alpha) * v for p, v in zip(memory.filtered, log_lik)])
-            memory.filtered = state
-            peak = max(state)
-            weights = [math.exp(v - peak) for v in state]
-            total = sum(weights)
-            used = np.array([w / total for w in weights])
+            state = (log_lik if previous is None or alpha == 0.0
+                     else [alpha * p + (1 - alpha) * v for p, v in zip(previous, log_lik)])
+            used = _softmax(state)
         else:
-            raw = fast.responsibilities(phi)
-            state = (raw if memory.filtered is None or alpha == 0.0
-                     else alpha * memory.filtered + (1 - alpha) * raw)
-            memory.filtered = state
-            used = state
+            raw = _softmax(log_lik)                                                # eq. 13
+            state = used = (raw if previous is None or alpha == 0.0
+                            else [alpha * p + (1 - alpha) * v for p, v in zip(previous, raw)])
+        memory.filtered = state
         if self.hard_switch:
-            used = fast.one_hot[int(used.argmax())]
-        np.copyto(i_s, f_s)
-        np.copyto(i_a, f_a)
+            best = used.index(max(used))
+            used = [0.0] * len(used)
+            used[best] = 1.0
+        weights = np.array(used)
         if given:
-            pass                       # s_next_desired was written into i_sn above
+            np.copyto(fast.middle, fast.s_next)
         elif self.desired == "constant":
-            np.add(f_s, self.desired_velocity * self.dt, out=i_sn)
+            np.add(fast.s_t, self.desired_velocity * self.dt, out=fast.middle)
+        elif self.desired == "reference" and fast.d_s == 1:
+            column = fast.increment_lists[min(memory.n, len(fast.increment_lists) - 1)]
+            fast.middle[0] = fast.s_t[0] + sum(map(operator.mul, used, column))
         else:
-            if self.desired == "reference":
-                column = fast.increments[:, min(memory.n, fast.increments.shape[1] - 1)]
-            else:
-                column = self._progress_column(fast, f_s)
-            if d_s == 1:
-                i_sn[0] = f_s[0] + float(used @ column[:, 0])
-            else:
-                np.add(f_s, used @ column, out=i_sn)
-        commands = fast.commands(fast.inverse_features())                          # (K, d_a)
-        action = used @ commands                                                   # eq. 14
-        action[0] += self.compensation_torque
+            column = (fast.increments[min(memory.n, fast.increments.shape[0] - 1)]
+                      if self.desired == "reference" else self._progress_column(fast))
+            np.add(fast.s_t, np.dot(weights, column), out=fast.middle)
+        action = fast.action(weights)                                              # eq. 14
+        if self.compensation_torque:
+            action[0] += self.compensation_torque
         memory.n += 1
-        return torch.from_numpy(action), torch.from_numpy(used.copy())
+        return torch.from_numpy(action), torch.from_numpy(weights)
 
     def _reject_non_finite(self, fast: _FastPath, given: bool) -> None:
         """Raise the ValueError of :meth:`step` for the first NaN or inf among its
-        arguments (already in the snapshot's query views), else for the largest value."""
-        f_s, f_sp, f_a, _, i_sn, _ = fast.views
+        arguments (already in the snapshot's query buffers), else for the largest value."""
         names = self.task.state_names, self.task.action_names
-        arguments = [("s_t", f_s, names[0]), ("s_prev", f_sp, names[0]),
-                     ("a_prev", f_a, names[1])]
+        arguments = [("s_t", fast.s_t, names[0]), ("s_prev", fast.middle, names[0]),
+                     ("a_prev", fast.a_prev, names[1])]
         if given:
-            arguments.append(("s_next_desired", i_sn, names[0]))
+            arguments.append(("s_next_desired", fast.s_next, names[0]))
         bad = [(argument, j, channels[j], values[j]) for argument, values, channels in arguments
                for j in np.flatnonzero(~np.isfinite(values))]
         detail = ""
@@ -571,8 +564,9 @@ class MosaicMixer(nn.Module):
                          f"values")
 
     @staticmethod
-    def _progress_column(fast: _FastPath, s_t: np.ndarray) -> np.ndarray:
+    def _progress_column(fast: _FastPath) -> np.ndarray:
         """(K, d_s) reference increments where ``s_t`` has got to (``desired="progress"``)."""
+        s_t = fast.s_t
         if fast.d_s == 1:
             return np.array([[np.interp(s_t[0], x, y)] for x, y in fast.progress])
         columns = []
@@ -584,6 +578,14 @@ class MosaicMixer(nn.Module):
         return np.array(columns)
 
 
+def _softmax(values: list[float]) -> list[float]:
+    """``softmax`` of a few Python floats (eq. 13 over the modules)."""
+    peak = max(values)
+    weights = [math.exp(v - peak) for v in values]
+    total = sum(weights)
+    return [w / total for w in weights]
+
+
 class _StepMemory:
     """What :meth:`MosaicMixer.step` carries from one step to the next (a plain object: an
     attribute write on an ``nn.Module`` costs about 1 us)."""
@@ -591,7 +593,7 @@ class _StepMemory:
     __slots__ = ("filtered", "n")
 
     def __init__(self) -> None:
-        self.filtered: np.ndarray | list[float] | None = None   # the filter's state
+        self.filtered: list[float] | None = None   # the filter's state
         self.n = 0                                               # steps since reset()
 
 
