@@ -190,10 +190,11 @@ def main() -> None:
     regression(query)  # precompute
     if "query" in only:
         inner = 200 if args.quick else 2000
-        t_ours_q, r, t_gmr_q, p = paired(lambda: regression(query),
+        # .mean: the number gmr's predict returns (the single query makes its tensors lazily)
+        t_ours_q, r, t_gmr_q, p = paired(lambda: regression(query).mean,
                                          lambda: peer.predict(in_idx, x[:1, :3]),
                                          args.repeats * 2, inner, max(inner // 100, 5))
-        err = float(np.abs(r.mean.numpy() - p).max() / np.abs(p).max())
+        err = float(np.abs(r.numpy() - p).max() / np.abs(p).max())
         rows.append(("one GMR query (3->1)", t_ours_q, t_gmr_q, "gmr predict",
                      f"mean rel diff {err:.1e}"))
     if "batch" in only:

@@ -2,9 +2,10 @@
 
 1. Online ``MosaicMixer.step`` with 3 modules of 25, 40 and 15 Gaussians (the paper's
    sizes; forward models over 4 features, inverse models over 6): 3 forward likelihoods,
-   3 inverse GMRs, the filter and the mix. Peer, in the same run: one single-point
-   ``predict`` of the ``gmr`` package on the 40-Gaussian inverse model (4 inputs -> 2
-   outputs). Target: a full step >= 100x faster than that one gmr call.
+   3 inverse GMRs, the filter and the mix. Peer, in the same run and interleaved with it
+   (rounds that time each in turn; medians, so that both see the same machine load): one
+   single-point ``predict`` of the ``gmr`` package on the 40-Gaussian inverse model
+   (4 inputs -> 2 outputs). Target (issue 19): a full step >= 300x faster than that call.
    The same for other state/action dimensions (``d_s = d_a = 2``; ``d_s = 3``, ``d_a = 6``):
    forward models over ``2 d_s + d_a`` features, inverse models over ``2 d_s + 2 d_a``, the
    peer the 40-Gaussian inverse model's gmr predict (``2 d_s + d_a`` inputs -> ``d_a``).
@@ -59,15 +60,17 @@ def build_mixer(rng, d_s: int = 1, d_a: int = 2) -> MosaicMixer:
                        desired="reference")
 
 
-def time_per_call(fn, n: int, repeats: int = 5) -> float:
-    """Median over ``repeats`` of the mean seconds per call over ``n`` calls."""
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(n):
-            fn()
-        samples.append((time.perf_counter() - start) / n)
-    return statistics.median(samples)
+def interleaved(calls: dict, rounds: int = 9) -> dict:
+    """Median seconds per call of each ``name: (fn, n)``, over ``rounds`` rounds that each
+    time every function in turn (``n`` calls each), so that all see the same load."""
+    samples = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, (fn, n) in calls.items():
+            start = time.perf_counter()
+            for _ in range(n):
+                fn()
+            samples[name].append((time.perf_counter() - start) / n)
+    return {name: statistics.median(v) for name, v in samples.items()}
 
 
 def bench_step() -> list[tuple[str, float]]:
@@ -89,8 +92,6 @@ def bench_step() -> list[tuple[str, float]]:
         mixer.step(tq[i, 0], tq[i, 1], tq[i, 2:])
 
     tq = torch.from_numpy(queries)
-    step = time_per_call(one_step, 5000)
-    step_tensor = time_per_call(one_step_tensor_inputs, 5000)
     paper_filter = mixer.with_options(filter_domain="responsibility", smoothing=0.8)
     paper_filter.reset()
 
@@ -99,7 +100,6 @@ def bench_step() -> list[tuple[str, float]]:
         q = queries[i]
         paper_filter.step(q[0], q[1], (q[2], q[3]))
 
-    step_paper = time_per_call(one_step_paper_filter, 5000)
     progress = mixer.with_options(desired="progress")  # the app's default s*_{t+1}
     progress.reset()
 
@@ -108,7 +108,6 @@ def bench_step() -> list[tuple[str, float]]:
         q = queries[i]
         progress.step(q[0], q[1], (q[2], q[3]))
 
-    step_progress = time_per_call(one_step_progress, 5000)
     # the batched torch path for a single time step, for comparison
     s = torch.zeros(1, 1, dtype=torch.float64)
     a = torch.zeros(1, 1, 2, dtype=torch.float64)
@@ -117,14 +116,18 @@ def bench_step() -> list[tuple[str, float]]:
         with torch.no_grad():
             mixer(s, s, a, s)
 
-    batched = time_per_call(torch_forward, 50)
     # peer: one single-point gmr predict on the 40-Gaussian inverse model
     inverse = mixer.internal_models[1].inverse_model.gmm
     ref = GMM(n_components=40, priors=inverse.weights.detach().numpy(),
               means=inverse.means.detach().numpy(),
               covariances=inverse.covariances.detach().numpy())
     x_in = queries[:1]
-    gmr_time = time_per_call(lambda: ref.predict(np.arange(4), x_in), 100)
+    times = interleaved({"step": (one_step, 2000), "tensor": (one_step_tensor_inputs, 2000),
+                         "paper": (one_step_paper_filter, 2000),
+                         "progress": (one_step_progress, 2000), "batched": (torch_forward, 20),
+                         "gmr": (lambda: ref.predict(np.arange(4), x_in), 20)})
+    step, step_tensor, step_paper, step_progress, batched, gmr_time = (
+        times[k] for k in ("step", "tensor", "paper", "progress", "batched", "gmr"))
     rows = [
         ("step() floats in (3 modules: 25/40/15 Gaussians)", step),
         ("step() tensor inputs", step_tensor),
@@ -137,8 +140,8 @@ def bench_step() -> list[tuple[str, float]]:
     for name, seconds in rows:
         print(f"{name:58s} {seconds * 1e6:10.1f} us {gmr_time / seconds:10.1f}x")
     ratio = gmr_time / step
-    print(f"target: step >= 100x faster than one gmr predict -> {ratio:.0f}x "
-          f"({'met' if ratio >= 100 else 'NOT met'})")
+    print(f"target: step >= 300x faster than one gmr predict -> {ratio:.0f}x "
+          f"({'met' if ratio >= 300 else 'NOT met'})")
     return rows
 
 
@@ -161,15 +164,14 @@ def _bench_dims_row(d_s: int, d_a: int) -> tuple[float, float, float, int]:
         else:
             mixer.step(q[:d_s], q[d_s:2 * d_s], q[2 * d_s:])
 
-    step = time_per_call(one_step, 3000)
-    check = time_per_call(mixer._current_fast_path, 3000)
     inverse = mixer.internal_models[1].inverse_model.gmm
     ref = GMM(n_components=40, priors=inverse.weights.detach().numpy(),
               means=inverse.means.detach().numpy(),
               covariances=inverse.covariances.detach().numpy())
     x_in = inputs[:1]
-    gmr_time = time_per_call(lambda: ref.predict(np.arange(n_in), x_in), 50)
-    return step, check, gmr_time, mixer._fast.forward_features.phi.size
+    times = interleaved({"step": (one_step, 1000), "check": (mixer._current_fast_path, 1000),
+                         "gmr": (lambda: ref.predict(np.arange(n_in), x_in), 10)})
+    return times["step"], times["check"], times["gmr"], mixer._fast.forward.features.phi.size
 
 
 def bench_dims() -> list[tuple[int, int, float, float]]:
@@ -183,8 +185,8 @@ def bench_dims() -> list[tuple[int, int, float, float]]:
               f"{gmr_time * 1e3:9.2f} {gmr_time / step:9.0f}x")
         results.append((d_s, d_a, step, gmr_time))
     worst = min(g / s for _, _, s, g in results)
-    print(f"target: step >= 100x faster than one gmr predict in every row -> worst {worst:.0f}x "
-          f"({'met' if worst >= 100 else 'NOT met'})")
+    print(f"target: step >= 300x faster than one gmr predict in every row -> worst {worst:.0f}x "
+          f"({'met' if worst >= 300 else 'NOT met'})")
     return results
 
 

@@ -10,7 +10,8 @@ same numbers:
 - ``forward(...)``: batched and teacher-forced over whole sequences ``(B, T)``, in torch,
   differentiable in every GMM parameter (used for evaluation and gradient fine-tuning);
 - ``reset()`` / ``step(...)``: online, one control step at a time, from float64 numpy arrays
-  (:mod:`torchmosaic.mosaic.online`; about 30 small array operations per step, no torch
+  (:mod:`torchmosaic.mosaic.online`: every module's models compiled into two queries of
+  :mod:`torchmosaic.gmm.quadratic`, about 20 small array operations per step, no torch
   dispatch), for a control loop at 100 Hz-1 kHz.
 
 Desired next state. The inverse models need ``s*_{t+1}``. When the caller does not give
