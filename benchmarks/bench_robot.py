@@ -64,12 +64,166 @@ def jacobian_peer(n: int = 300) -> tuple[float, float, float]:
     return t_pk, t_mj, error
 
 
+class _Profiler:
+    """Wall time per part of an episode: wraps named functions, keeps exclusive times.
+
+    Each wrapped function's time goes to its part, less the time of wrapped functions it
+    calls (a stack), so the parts add up to the episode's wall time; ``other`` is what no
+    wrapped function covers (the control step's own Python: phases, clamps, bookkeeping).
+    ``mj_step`` is timed twice on the same state (MuJoCo's ``mj_getState``/``mj_setState``):
+    once with ``noslip_iterations = 0``, then the real step, so the noslip solver's share is
+    the difference; only the real step's time is counted in the episode's wall time.
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._stack: list[list[float]] = []
+        self._undo: list[tuple] = []
+        self.discounted = 0.0
+
+    def wrap(self, part: str, owner, name: str) -> None:
+        original = getattr(owner, name)
+        self._undo.append((owner, name, original))
+        profiler = self
+
+        def timed(*args, **kwargs):
+            profiler._stack.append([0.0])
+            start = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                elapsed = time.perf_counter() - start
+                children = profiler._stack.pop()[0]
+                profiler.seconds[part] = profiler.seconds.get(part, 0.0) + elapsed - children
+                profiler.calls[part] = profiler.calls.get(part, 0) + 1
+                if profiler._stack:
+                    profiler._stack[-1][0] += elapsed
+
+        setattr(owner, name, timed)
+
+    def wrap_mj_step(self) -> None:
+        """Time ``mujoco.mj_step`` and its noslip share (see the class docstring)."""
+        original = mujoco.mj_step
+        self._undo.append((mujoco, "mj_step", original))
+        profiler, spec = self, mujoco.mjtState.mjSTATE_INTEGRATION
+        buffers: dict = {}
+
+        def timed(model, data):
+            size = mujoco.mj_stateSize(model, spec)
+            state = buffers.get(size)
+            if state is None:
+                state = buffers[size] = np.empty(size)
+            outer = time.perf_counter()
+            mujoco.mj_getState(model, data, state, spec)
+            noslip = model.opt.noslip_iterations
+            model.opt.noslip_iterations = 0
+            start = time.perf_counter()
+            original(model, data)
+            without = time.perf_counter() - start
+            model.opt.noslip_iterations = noslip
+            mujoco.mj_setState(model, data, state, spec)
+            start = time.perf_counter()
+            original(model, data)
+            end = time.perf_counter()
+            real = end - start
+            profiler.discounted += (end - outer) - real   # the measurement's own work
+            for part, seconds in (("MuJoCo mj_step without noslip", min(without, real)),
+                                  ("MuJoCo noslip iterations", max(real - without, 0.0))):
+                profiler.seconds[part] = profiler.seconds.get(part, 0.0) + seconds
+            profiler.calls["MuJoCo mj_step without noslip"] = (
+                profiler.calls.get("MuJoCo mj_step without noslip", 0) + 1)
+            if profiler._stack:
+                profiler._stack[-1][0] += end - outer
+
+        mujoco.mj_step = timed
+
+    def restore(self) -> None:
+        for owner, name, original in reversed(self._undo):
+            setattr(owner, name, original)
+        self._undo.clear()
+
+
+#: (part, owner, function) of an episode, timed by :class:`_Profiler`.
+def _parts():
+    from torchmosaic.robot import controller, kinematics, scene, wrist
+
+    return [
+        ("cap hinge friction (CapHinge.update)", scene.CapHinge, "update"),
+        ("wrist loop, Python (Episode._advance)", controller.Episode, "_advance"),
+        ("wrist loop, actuation (Scene.step)", scene.Scene, "step"),
+        ("wrist controller (CapTorqueController)", wrist.CapTorqueController, "__call__"),
+        ("sensor reads and checks", scene.Scene, "read_wrist"),
+        ("sensor reads and checks", scene.Scene, "pad_total"),
+        ("sensor reads and checks", scene.Scene, "read"),
+        ("sensor reads and checks", scene.Scene, "instability"),
+        ("sensor reads and checks", controller.Episode, "_read"),
+        ("Jacobian (pytorch-kinematics)", kinematics.ArmKinematics, "jacobian"),
+        ("J^T w, impedance, bias, clamps", kinematics.CapTorqueMapper, "__call__"),
+        ("J^T w, impedance, bias, clamps", controller.Episode, "_hold"),
+        ("J^T w, impedance, bias, clamps", scene.Scene, "bias"),
+        ("policy (MosaicMixer.step or ramp)", controller.MixerPolicy, "step"),
+        ("policy (MosaicMixer.step or ramp)", controller.RampPolicy, "step"),
+        ("logging and ground truth", controller.Episode, "_log"),
+        ("logging and ground truth", scene.Scene, "truth"),
+    ]
+
+
+def profile_episode(spec, source, cfg: RobotConfig, cycle_angle: float, record: bool):
+    """One episode under :class:`_Profiler`: (result, wall seconds, {part: seconds})."""
+    profiler = _Profiler()
+    for part, owner, name in _parts():
+        profiler.wrap(part, owner, name)
+    profiler.wrap_mj_step()
+    try:
+        start = time.perf_counter()
+        result = run_episode(spec, source, cfg, cycle_angle, record=record)
+        wall = time.perf_counter() - start - profiler.discounted
+    finally:
+        profiler.restore()
+    seconds = dict(profiler.seconds)
+    seconds["control step, other Python (phases, clamps, traces)"] = wall - sum(seconds.values())
+    return result, wall, seconds, profiler.calls
+
+
+def print_profile(result, wall: float, seconds: dict, calls: dict) -> None:
+    steps = calls.get("MuJoCo mj_step without noslip", 0)
+    print(f"\nbreakdown of one episode ({result.sim_time:.2f} s simulated, {steps} physics steps, "
+          f"{wall:.2f} s wall, real-time factor {result.sim_time / wall:.1f} under the profiler)")
+    header = f"{'part':>52} | {'seconds':>7} | {'share':>6} | {'us/step':>7}"
+    print(header)
+    print("-" * len(header))
+    for part, value in sorted(seconds.items(), key=lambda item: -item[1]):
+        print(f"{part:>52} | {value:7.3f} | {value / wall:6.1%} | {value / steps * 1e6:7.1f}")
+    print(f"{'total':>52} | {wall:7.3f} | {1:6.0%} | {wall / steps * 1e6:7.1f}")
+
+
+def pool_speedup(spec_bottle: str, source, cfg: RobotConfig, cycle_angle: float,
+                 episodes: int) -> list[tuple[int, float, float]]:
+    """Wall seconds of ``episodes`` episodes through run_episodes with 1 and 2 workers."""
+    from torchmosaic.robot.episodes import run_episodes
+
+    specs = make_episodes(load_bottle(spec_bottle), cfg, episodes, seed=0)
+    rows = []
+    for workers in (1, 2):
+        trial = dataclasses.replace(cfg, workers=workers, trace_episodes=0)
+        start = time.perf_counter()
+        results = run_episodes(specs, {"c": source}, trial, cycle_angle)["c"]
+        wall = time.perf_counter() - start
+        rows.append((workers, wall, sum(r.sim_time for r in results) / wall))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--bottle", default="b4")
     parser.add_argument("--controller", default="mosaic")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--profile", action="store_true",
+                        help="print the time per part of one episode (the default settings)")
+    parser.add_argument("--pool", type=int, default=0, metavar="N",
+                        help="also run N episodes with 1 and 2 worker processes")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -106,6 +260,15 @@ def main() -> None:
         print(f"{name:>22} | {str(result.success):>6} | {result.sim_time:6.1f} | {wall:6.2f} | "
               f"{result.sim_time / wall:6.1f} | {shares[0]:7.0%} | {shares[1]:7.0%} | "
               f"{shares[2]:7.0%} | {1 - sum(shares):6.0%} | {timing['jacobian_calls']:8d}")
+
+    if args.profile:
+        print_profile(*profile_episode(spec, source, cfg, cycle_angle, record=True))
+    if args.pool:
+        print(f"\n{args.pool} episodes through run_episodes (the process pool)")
+        print(f"{'workers':>8} | {'wall s':>7} | {'RTF':>6} | speed-up")
+        rows = pool_speedup(args.bottle, source, cfg, cycle_angle, args.pool)
+        for workers, wall, rtf in rows:
+            print(f"{workers:>8} | {wall:7.2f} | {rtf:6.1f} | {rows[0][1] / wall:5.2f}x")
 
     t_pk, t_mj, error = jacobian_peer()
     print(f"\n{'Jacobian (one config)':>22} | {'ours (pk)':>10} | {'peer mj_jacSite':>15} | "

@@ -197,6 +197,7 @@ class Episode:
                                       stiffness=cfg.joint_stiffness, damping=cfg.joint_damping,
                                       jacobian_tolerance=cfg.jacobian_tolerance)
         self.counter: ClampCounter = self.mapper.counter
+        self._limit7 = float(plant.torque_limits[6])
         self.substeps = int(round(1.0 / (cfg.control_rate_hz * cfg.physics_dt)))
         self.control_dt = self.substeps * cfg.physics_dt
         wrist = plant.wrist_dynamics()
@@ -241,38 +242,45 @@ class Episode:
         n = self.substeps
         max_change = 1500.0 * cfg.physics_dt   # fingers ramp gently (fast pads tunnel)
         torque_sum = grip_sum = 0.0
-        limit7 = float(self.plant.torque_limits[6])
-        noise = self.rng.normal(0.0, 1.0, size=(n, 2))  # F/T and joint 7 velocity
+        limit7 = self._limit7
+        # F/T and joint 7 velocity, as Python floats: numpy scalars are slow in this loop
+        noise = self.rng.normal(0.0, 1.0, size=(n, 2)).tolist()
         tau = self._arm_torque.copy()
         base7 = float(tau[6])
         finger = float(self._finger_force[0])
         pads = self._period_grip
+        # what stays fixed over the control period, looked up once (500 Hz loop below)
+        turning, opening, compensation = self._turning_now, self._opening, cfg.compensation
+        torque_noise, velocity_noise, axis7 = cfg.torque_noise, cfg.velocity_noise, self._axis7
+        previous, change = self._cap_previous, self._cap_command - self._cap_previous
+        grip_target, grip_integral = self._grip_target, self._grip_integral
+        grip_gain = cfg.grip_integral_gain * cfg.physics_dt
+        read_wrist, step, pad_total, wrist = plant.read_wrist, plant.step, plant.pad_total, \
+            self.wrist
         for i in range(n):
-            _, qd7, ft = plant.read_wrist()
+            _, qd7, ft = read_wrist()
             if not math.isfinite(qd7):
                 raise _Stop(_nan_reading("joint 7 velocity", qd7))
             if not math.isfinite(ft):
                 raise _Stop(_nan_reading("F/T torque", ft))
-            ft_read = ft + cfg.torque_noise * noise[i, 0]
-            if self._turning_now:
-                command = self._cap_previous + (self._cap_command - self._cap_previous) * (
-                    (i + 1) / n)
-                speed = self._axis7 * qd7 + cfg.velocity_noise * noise[i, 1]
-                applied = (self.wrist(command, speed, ft_read) if cfg.compensation
-                           else command)
-                tau[6] = min(max(base7 + self._axis7 * (applied - command), -limit7), limit7)
+            ft_read = ft + torque_noise * noise[i][0]
+            if turning:
+                command = previous + change * ((i + 1) / n)
+                speed = axis7 * qd7 + velocity_noise * noise[i][1]
+                applied = wrist(command, speed, ft_read) if compensation else command
+                tau[6] = min(max(base7 + axis7 * (applied - command), -limit7), limit7)
                 self._last_applied = applied
-            if self._opening:
+            if opening:
                 force = -10.0
             else:
-                if self._turning_now:
-                    self._grip_integral += cfg.grip_integral_gain * cfg.physics_dt * (
-                        self._grip_target - pads) / 2.0
-                    self._grip_integral = min(max(self._grip_integral, -20.0), 20.0)
-                force = self._grip_target / 2.0 + self._grip_integral
+                if turning:
+                    grip_integral += grip_gain * (grip_target - pads) / 2.0
+                    grip_integral = min(max(grip_integral, -20.0), 20.0)
+                    self._grip_integral = grip_integral
+                force = grip_target / 2.0 + grip_integral
             finger += min(max(force - finger, -max_change), max_change)
-            plant.step(tau, (finger, finger))
-            pads = plant.pad_total()
+            step(tau, (finger, finger))
+            pads = pad_total()
             if not math.isfinite(pads):
                 raise _Stop(_nan_reading("fingertip sensors (their sum)", pads))
             torque_sum += ft_read

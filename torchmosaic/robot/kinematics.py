@@ -133,7 +133,7 @@ def clamp_torques(tau: np.ndarray, limits: np.ndarray, counter: ClampCounter | N
     over = np.abs(tau) > limits
     if counter is not None:
         counter.joints += over
-    return np.clip(tau, -limits, limits)
+    return np.minimum(np.maximum(tau, -limits), limits)  # np.clip, without its overhead
 
 
 class CapTorqueMapper:
@@ -185,9 +185,10 @@ class CapTorqueMapper:
     def __call__(self, q: np.ndarray, qd: np.ndarray, q_ref: np.ndarray, cap_torque: float,
                  bias: np.ndarray) -> np.ndarray:
         """Clamped joint torques (7,) for ``cap_torque`` (N·m) at joint state ``q``, ``qd``."""
-        tau = np.zeros(7)
+        impedance = self.stiffness * (q_ref - q)
         if cap_torque != 0.0:
-            wrench = np.concatenate([np.zeros(3), cap_torque * self.axis])
-            tau = self.jacobian(q).T @ wrench                    # tau = J^T w
-        tau = tau + self.stiffness * (q_ref - q) - self.damping * qd + bias
+            wrench = np.zeros(6)
+            wrench[3:] = cap_torque * self.axis
+            impedance = self.jacobian(q).T @ wrench + impedance  # tau = J^T w
+        tau = impedance - self.damping * qd + bias
         return clamp_torques(tau, self.limits, self.counter)

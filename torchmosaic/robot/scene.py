@@ -183,8 +183,13 @@ def build_model(bottle: Bottle, cap: Cap, *, physics_dt: float = 0.002,
 _CONTACT_TYPES = np.array([int(getattr(mujoco.mjtConstraint, name)) for name in (
     "mjCNSTR_CONTACT_FRICTIONLESS", "mjCNSTR_CONTACT_PYRAMIDAL", "mjCNSTR_CONTACT_ELLIPTIC")])
 _EQUALITY = int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)
+# efc_type -> whether the row is a contact's: a table lookup, not np.isin, every physics step
+_IS_CONTACT = np.zeros(max(int(t) for t in mujoco.mjtConstraint.__members__.values()) + 1,
+                       dtype=bool)
+_IS_CONTACT[_CONTACT_TYPES] = True
 _INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS,
                 mujoco.mjtWarning.mjWARN_BADQVEL)
+_INSTABILITY_INDEX = np.array([int(w) for w in _INSTABILITY])
 
 
 class CapHinge:
@@ -205,6 +210,10 @@ class CapHinge:
         self.dof = int(hinge.dofadr[0])
         self.lock_id = int(model.equality("seal_lock").id)
         self.thread_id = int(model.equality("thread").id)
+        # views of the fixed-size MjModel/MjData arrays, taken once: update() runs every step
+        self._qpos, self._qvel = data.qpos, data.qvel
+        self._qfrc_applied, self._eq_active = data.qfrc_applied, data.eq_active
+        self._eq_data = model.eq_data
         self.reset()
 
     def reset(self) -> None:
@@ -212,19 +221,19 @@ class CapHinge:
         self.friction.reset()
         self.transmitted = 0.0
         self._direction = 0.0
-        self._lock(float(self.data.qpos[self.qadr]))
-        self.data.eq_active[self.thread_id] = 1
+        self._lock(float(self._qpos[self.qadr]))
+        self._eq_active[self.thread_id] = 1
         self.opened = False
 
     @property
     def angle(self) -> float:
         """Thread travel (rad), + opening."""
-        return float(self.data.qpos[self.qadr])
+        return float(self._qpos[self.qadr])
 
     def _lock(self, angle: float) -> None:
-        self.model.eq_data[self.lock_id, 0] = angle
-        self.data.eq_active[self.lock_id] = 1
-        self.data.qfrc_applied[self.dof] = 0.0
+        self._eq_data[self.lock_id, 0] = angle
+        self._eq_active[self.lock_id] = 1
+        self._qfrc_applied[self.dof] = 0.0
         self._direction = 0.0
 
     def transmitted_torque(self) -> float:
@@ -234,46 +243,46 @@ class CapHinge:
         else acting on the hinge); while sliding, the contacts' generalized force.
         """
         d = self.data
-        if d.nefc == 0:
+        nefc = d.nefc
+        if nefc == 0:
             return 0.0
         types = d.efc_type
-        ids = d.efc_id
-        jac = d.efc_J.reshape(d.nefc, self.model.nv)[:, self.dof]
+        jac = d.efc_J[self.dof:nefc * self.model.nv:self.model.nv]  # (nefc,) the hinge column
         force = d.efc_force
-        if self.data.eq_active[self.lock_id]:
-            rows = (types == _EQUALITY) & (ids == self.lock_id)
+        if self._eq_active[self.lock_id]:
+            rows = (types == _EQUALITY) & (d.efc_id == self.lock_id)
             return float(-(jac[rows] * force[rows]).sum())
-        rows = np.isin(types, _CONTACT_TYPES)
+        rows = _IS_CONTACT[types]
         return float((jac[rows] * force[rows]).sum())
 
     def update(self) -> None:
         """Advance the stick-slip state; call once before every ``mj_step``."""
-        d = self.data
-        angle = self.angle
-        velocity = float(d.qvel[self.dof])
+        eq_active, cap = self._eq_active, self.friction
+        angle = float(self._qpos[self.qadr])
+        velocity = float(self._qvel[self.dof])
         applied = self.transmitted_torque()
         self.transmitted = applied
-        was_stuck = self.friction.stuck
-        friction = self.friction.friction_torque(applied, velocity, angle)
-        if self.friction.is_open(angle):
+        was_stuck = cap.stuck
+        friction = cap.friction_torque(applied, velocity, angle)
+        if cap.is_open(angle):
             if not self.opened:
                 self.opened = True
-                d.eq_active[self.lock_id] = 0
-                d.eq_active[self.thread_id] = 0
-            d.qfrc_applied[self.dof] = 0.0
+                eq_active[self.lock_id] = 0
+                eq_active[self.thread_id] = 0
+            self._qfrc_applied[self.dof] = 0.0
             return
-        if (not self.friction.stuck and self._direction * velocity < 0.0
-                and abs(applied) <= self.friction.bottle.restart_at(angle)):
+        if (not cap.stuck and self._direction * velocity < 0.0
+                and abs(applied) <= cap.bottle.restart_at(angle)):
             # friction cannot reverse the motion: the cap stopped within the last step
-            self.friction.stuck = True
-        if self.friction.stuck:
-            if not was_stuck or not d.eq_active[self.lock_id]:
+            cap.stuck = True
+        if cap.stuck:
+            if not was_stuck or not eq_active[self.lock_id]:
                 self._lock(angle)
-                d.qvel[self.dof] = 0.0
+                self._qvel[self.dof] = 0.0
         else:
-            d.eq_active[self.lock_id] = 0
+            eq_active[self.lock_id] = 0
             self._direction = math.copysign(1.0, -friction) if friction else self._direction
-            d.qfrc_applied[self.dof] = friction
+            self._qfrc_applied[self.dof] = friction
 
 
 @dataclass
@@ -320,6 +329,14 @@ class WristDynamics:
     frictionloss: float
 
 
+def _index(ids: np.ndarray) -> slice | np.ndarray:
+    """A slice for consecutive ids (a view, and cheaper to index with), else the ids."""
+    ids = np.asarray(ids, dtype=np.int64)
+    if len(ids) and np.array_equal(ids, np.arange(ids[0], ids[0] + len(ids))):
+        return slice(int(ids[0]), int(ids[0]) + len(ids))
+    return ids
+
+
 class Scene:
     """A compiled scene with its data, the cap hinge and index helpers.
 
@@ -362,6 +379,17 @@ class Scene:
         self._torque_adr = int(m.sensor("bottle_torque").adr[0])
         self._force_adr = int(m.sensor("bottle_force").adr[0])
         self.cap_hinge = CapHinge(m, self.data, CapFriction(bottle))
+        # what the physics-rate loop touches every step: views of the fixed-size MjData arrays
+        # (they live as long as the data) and plain-int addresses, found once
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._sensordata, self._warnings = d.sensordata, d.warning.number
+        self._q7, self._qd7 = int(self.arm_qadr[6]), int(self.arm_dof[6])
+        self._touch = tuple(self._touch_adr)
+        self._ft_z = self._torque_adr + 2
+        self._arm_ctrl, self._finger_ctrl = _index(self.arm_act), _index(self.finger_act)
+        self._arm_qpos, self._arm_dofs = _index(self.arm_qadr), _index(self.arm_dof)
+        self._finger_qpos = _index(self.finger_qadr)
         mujoco.mj_forward(m, self.data)
         self.cap_center = self.data.geom_xpos[self.cap_geom].copy()
 
@@ -378,33 +406,32 @@ class Scene:
 
     def bias(self) -> np.ndarray:
         """Gravity + Coriolis torques (7,) of the arm joints, MuJoCo's ``qfrc_bias``."""
-        return self.data.qfrc_bias[self.arm_dof].copy()
+        return self.data.qfrc_bias[self._arm_dofs].copy()
 
     def read(self) -> Sensors:
         """What the robot's sensors read now (exact values; no ground truth)."""
-        d = self.data
+        sensordata = self._sensordata
         return Sensors(
-            q=d.qpos[self.arm_qadr].copy(),
-            qd=d.qvel[self.arm_dof].copy(),
-            pad_forces=np.array([d.sensordata[a] for a in self._touch_adr]),
-            bottle_torque=float(-d.sensordata[self._torque_adr + 2]),
-            bottle_force_z=float(d.sensordata[self._force_adr + 2]),
-            finger_q=d.qpos[self.finger_qadr].copy(),
+            q=self._qpos[self._arm_qpos].copy(),
+            qd=self._qvel[self._arm_dofs].copy(),
+            pad_forces=sensordata[list(self._touch)],
+            bottle_torque=float(-sensordata[self._ft_z]),
+            bottle_force_z=float(sensordata[self._force_adr + 2]),
+            finger_q=self._qpos[self._finger_qpos].copy(),
         )
 
     def pad_total(self) -> float:
         """Sum of the two fingertip forces (N): the grip the hand senses."""
-        d = self.data
-        return float(d.sensordata[self._touch_adr[0]] + d.sensordata[self._touch_adr[1]])
+        sensordata = self._sensordata
+        return float(sensordata[self._touch[0]] + sensordata[self._touch[1]])
 
     def read_wrist(self) -> tuple[float, float, float]:
         """Joint 7's encoder angle (rad) and velocity (rad/s) and the F/T torque (N·m).
 
         The inner (physics-rate) loop of the cap-torque controller reads only these.
         """
-        d = self.data
-        return (float(d.qpos[self.arm_qadr[6]]), float(d.qvel[self.arm_dof[6]]),
-                float(-d.sensordata[self._torque_adr + 2]))
+        return (float(self._qpos[self._q7]), float(self._qvel[self._qd7]),
+                float(-self._sensordata[self._ft_z]))
 
     def truth(self) -> Truth:
         """Ground truth of the cap, for evaluation only."""
@@ -427,10 +454,10 @@ class Scene:
 
     def instability(self) -> str | None:
         """The name of a MuJoCo instability warning raised so far, or None."""
-        for warning in _INSTABILITY:
-            if self.data.warning[warning].number > 0:
-                return warning.name
-        return None
+        counts = self._warnings[_INSTABILITY_INDEX]  # (3,): one numpy read, not three structs
+        if not counts.any():
+            return None
+        return next(w.name for w, count in zip(_INSTABILITY, counts) if count > 0)
 
     def safe_stop(self) -> None:
         """Open the hand and hold only gravity (after a failure)."""
@@ -442,8 +469,8 @@ class Scene:
 
     def step(self, arm_torque: np.ndarray, finger_force: tuple[float, float]) -> None:
         """One physics step with arm joint torques (7,) and finger forces (N each)."""
-        self.data.ctrl[self.arm_act] = arm_torque
-        self.data.ctrl[self.finger_act] = finger_force
+        self._ctrl[self._arm_ctrl] = arm_torque
+        self._ctrl[self._finger_ctrl] = finger_force
         self.cap_hinge.update()
         mujoco.mj_step(self.model, self.data)
 
