@@ -70,9 +70,9 @@ class _Profiler:
     Each wrapped function's time goes to its part, less the time of wrapped functions it
     calls (a stack), so the parts add up to the episode's wall time; ``other`` is what no
     wrapped function covers (the control step's own Python: phases, clamps, bookkeeping).
-    ``mj_step`` is timed twice on the same state (MuJoCo's ``mj_getState``/``mj_setState``):
-    once with ``noslip_iterations = 0``, then the real step, so the noslip solver's share is
-    the difference; only the real step's time is counted in the episode's wall time.
+    ``mj_step`` is timed, and each step's state kept, so that :meth:`noslip_share` can step
+    the same states again without the noslip solver (the recording's own time is not part of
+    the episode's wall time).
     """
 
     def __init__(self) -> None:
@@ -103,40 +103,59 @@ class _Profiler:
         setattr(owner, name, timed)
 
     def wrap_mj_step(self) -> None:
-        """Time ``mujoco.mj_step`` and its noslip share (see the class docstring)."""
+        """Time ``mujoco.mj_step``, and keep every step's state for :meth:`noslip_share`."""
         original = mujoco.mj_step
         self._undo.append((mujoco, "mj_step", original))
         profiler, spec = self, mujoco.mjtState.mjSTATE_INTEGRATION
-        buffers: dict = {}
+        self.states: list = []
 
         def timed(model, data):
-            size = mujoco.mj_stateSize(model, spec)
-            state = buffers.get(size)
-            if state is None:
-                state = buffers[size] = np.empty(size)
             outer = time.perf_counter()
+            state = np.empty(mujoco.mj_stateSize(model, spec))
             mujoco.mj_getState(model, data, state, spec)
-            noslip = model.opt.noslip_iterations
-            model.opt.noslip_iterations = 0
-            start = time.perf_counter()
-            original(model, data)
-            without = time.perf_counter() - start
-            model.opt.noslip_iterations = noslip
-            mujoco.mj_setState(model, data, state, spec)
+            profiler.states.append((model, state, model.eq_data.copy()))
             start = time.perf_counter()
             original(model, data)
             end = time.perf_counter()
-            real = end - start
-            profiler.discounted += (end - outer) - real   # the measurement's own work
-            for part, seconds in (("MuJoCo mj_step without noslip", min(without, real)),
-                                  ("MuJoCo noslip iterations", max(real - without, 0.0))):
-                profiler.seconds[part] = profiler.seconds.get(part, 0.0) + seconds
-            profiler.calls["MuJoCo mj_step without noslip"] = (
-                profiler.calls.get("MuJoCo mj_step without noslip", 0) + 1)
+            profiler.discounted += start - outer   # the recording's own work
+            part = "MuJoCo mj_step"
+            profiler.seconds[part] = profiler.seconds.get(part, 0.0) + end - start
+            profiler.calls[part] = profiler.calls.get(part, 0) + 1
             if profiler._stack:
                 profiler._stack[-1][0] += end - outer
 
         mujoco.mj_step = timed
+
+    def noslip_share(self) -> float:
+        """Share of ``mj_step``'s time that the noslip solver takes, on the episode's states.
+
+        Every recorded state is stepped again (``mj_setState`` then ``mj_step``) with the
+        model's noslip iterations and with none; the share is 1 - (time without)/(time with),
+        each the fastest of three passes.
+        """
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        model = self.states[0][0]
+        data = mujoco.MjData(model)
+        noslip = model.opt.noslip_iterations
+
+        def replay(iterations: int) -> float:
+            model.opt.noslip_iterations = iterations
+            stepping = setting = 0.0
+            for _, state, eq_data in self.states:
+                start = time.perf_counter()
+                model.eq_data[:] = eq_data
+                mujoco.mj_setState(model, data, state, spec)
+                middle = time.perf_counter()
+                mujoco.mj_step(model, data)
+                stepping += time.perf_counter() - middle
+                setting += middle - start
+            return stepping
+
+        try:
+            times = {n: min(replay(n) for _ in range(3)) for n in (noslip, 0)}
+        finally:
+            model.opt.noslip_iterations = noslip
+        return max(0.0, 1.0 - times[0] / times[noslip])
 
     def restore(self) -> None:
         for owner, name, original in reversed(self._undo):
@@ -182,12 +201,17 @@ def profile_episode(spec, source, cfg: RobotConfig, cycle_angle: float, record: 
     finally:
         profiler.restore()
     seconds = dict(profiler.seconds)
+    share = profiler.noslip_share()
+    step = seconds.pop("MuJoCo mj_step")
+    seconds["MuJoCo mj_step, noslip iterations"] = share * step
+    seconds["MuJoCo mj_step, the rest"] = (1.0 - share) * step
+    profiler.calls["physics steps"] = profiler.calls.pop("MuJoCo mj_step")
     seconds["control step, other Python (phases, clamps, traces)"] = wall - sum(seconds.values())
     return result, wall, seconds, profiler.calls
 
 
 def print_profile(result, wall: float, seconds: dict, calls: dict) -> None:
-    steps = calls.get("MuJoCo mj_step without noslip", 0)
+    steps = calls["physics steps"]
     print(f"\nbreakdown of one episode ({result.sim_time:.2f} s simulated, {steps} physics steps, "
           f"{wall:.2f} s wall, real-time factor {result.sim_time / wall:.1f} under the profiler)")
     header = f"{'part':>52} | {'seconds':>7} | {'share':>6} | {'us/step':>7}"

@@ -668,6 +668,44 @@ def test_the_kernel_build_says_that_it_is_building(tmp_path, monkeypatch, capsys
     assert capsys.readouterr().err == ""
 
 
+
+def test_a_built_kernel_is_reused_by_another_checkout_without_a_rebuild(tmp_path, monkeypatch):
+    """The build folder is keyed by the kernel's text, flags and torch version, not by the
+    checkout's path: a second checkout (or virtual environment) imports the kernel built by
+    the first, without torch's ninja step; a changed kernel gets its own build."""
+    import torch.utils.cpp_extension
+
+    from torchmosaic import _dtw_ext
+
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "cache"))
+    monkeypatch.delenv("TORCHMOSAIC_NO_EXT", raising=False)
+    text = _dtw_ext._SOURCE.read_text(encoding="utf-8")
+    checkouts = []
+    for name, source in (("a", text), ("b", text), ("c", text + "\n// changed\n")):
+        path = tmp_path / name / "dtw_kernel.cpp"
+        path.parent.mkdir()
+        path.write_text(source, encoding="utf-8")
+        checkouts.append(path)
+    builds, imports = [], []
+
+    def fake_load(name, sources, build_directory, **kwargs):
+        builds.append(build_directory)
+        (Path(build_directory) / f"{name}.so").write_bytes(b"built")
+        return "built"
+
+    def fake_import(build_dir):
+        imports.append(str(build_dir))
+        return "imported"
+
+    monkeypatch.setattr(torch.utils.cpp_extension, "load", fake_load)
+    monkeypatch.setattr(_dtw_ext, "_import_built", fake_import)
+    results = []
+    for path in checkouts:
+        monkeypatch.setattr(_dtw_ext, "_SOURCE", path)
+        results.append(_dtw_ext.load_extension())
+    assert results == ["built", "imported", "built"]
+    assert builds[0] == imports[0] != builds[1]
+
 def test_a_build_lock_left_by_a_killed_build_is_cleared(tmp_path):
     """torch's cpp_extension waits forever on a `lock` file that a killed build left; our
     flock around the build (released by the kernel when its holder dies) clears it, and

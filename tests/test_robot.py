@@ -122,6 +122,35 @@ def test_too_little_grip_slips_and_enough_grip_holds():
     assert q7 - scene.read().q[6] < 0.02
 
 
+
+def test_transmitted_torque_is_the_lock_or_contact_rows_of_mujocos_constraint_force():
+    """CapHinge reads the lock's row directly (no numpy mask, every physics step): the torque
+    is the same as the masked sum over MuJoCo's constraint rows, whose total over all rows is
+    MuJoCo's own generalized constraint force on the hinge."""
+    import mujoco
+
+    scene, mapper, q = _gripped_scene("b4", grip=280.0)
+    hinge, d, nv = scene.cap_hinge, scene.data, scene.model.nv
+    contact = [int(getattr(mujoco.mjtConstraint, f"mjCNSTR_CONTACT_{kind}"))
+               for kind in ("FRICTIONLESS", "PYRAMIDAL", "ELLIPTIC")]
+    seen = {True: 0, False: 0}
+    for torque, seconds in ((2.0, 0.3), (3.4, 0.8)):  # held below b4's seal, then sliding
+        for _ in range(int(seconds * 100)):
+            _turn(scene, mapper, q, torque, 280.0, 0.01)
+            rows = d.efc_J.reshape(d.nefc, nv)[:, hinge.dof] * d.efc_force  # (nefc,)
+            assert rows.sum() == pytest.approx(d.qfrc_constraint[hinge.dof], abs=1e-9)
+            locked = bool(d.eq_active[hinge.lock_id])
+            if locked:
+                mine = (d.efc_type == int(mujoco.mjtConstraint.mjCNSTR_EQUALITY)) & (
+                    d.efc_id == hinge.lock_id)
+                assert mine.sum() == 1
+                expected = -rows[mine].sum()
+            else:
+                expected = rows[np.isin(d.efc_type, contact)].sum()
+            assert hinge.transmitted_torque() == pytest.approx(expected, rel=1e-12, abs=1e-12)
+            seen[locked] += 1
+    assert seen[True] > 10 and seen[False] > 10  # both cases were checked
+
 # -- episodes -------------------------------------------------------------------------------
 
 def _cfg(**changes):

@@ -1,23 +1,31 @@
 """Lazy build of the C++ DTW kernel (``csrc/dtw_kernel.cpp``) with torch.utils.cpp_extension.
 
-The build is cached in ``$TORCH_EXTENSIONS_DIR/torchmosaic_dtw/<cpu>-<checkout>`` when that
-variable is set, else in ``$XDG_CACHE_HOME/torchmosaic/dtw_ext/<cpu>-<checkout>`` (default
-``~/.cache/torchmosaic``), so it runs once per machine, CPU type and checkout (about 30 s,
-announced on stderr; torch rebuilds it when the source or flags change). Compiled with ``-O3 -march=native -ffast-math``; ``-ffast-math`` is not
+The build is cached in ``$TORCH_EXTENSIONS_DIR/torchmosaic_dtw/<cpu>-<key>`` when that
+variable is set, else in ``$XDG_CACHE_HOME/torchmosaic/dtw_ext/<cpu>-<key>`` (default
+``~/.cache/torchmosaic``), where the key hashes the kernel's source text, the flags, the
+torch version and the Python ABI. A built kernel found there is imported as it is, without
+torch's ninja step, so the build runs once per CPU type, kernel source and torch version
+(about 30 s, announced on stderr), not once per checkout or per virtual environment: torch's
+own build file names the checkout's source path and the environment's torch headers, and a
+change of either rebuilt it. Compiled with ``-O3 -march=native -ffast-math``; ``-ffast-math`` is not
 passed to the linker, so the process's floating-point mode (denormals) is left untouched. Set ``TORCHMOSAIC_NO_EXT=1`` to skip it entirely.
 """
 
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import os
 import platform
 import sys
+import sysconfig
 import time
 from pathlib import Path
 
 _SOURCE = Path(__file__).parent / "csrc" / "dtw_kernel.cpp"
 _FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"]
+_LDFLAGS = ["-fopenmp", "-lmvec"]
+_LDFLAGS_TEXT = " ".join(_LDFLAGS)
 
 
 def _cpu_tag() -> str:
@@ -36,10 +44,18 @@ def _cpu_tag() -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:10]
 
 
+def _build_key() -> str:
+    """Short hash of what the built kernel depends on: its source text, the flags, the torch
+    version and the Python ABI (not the checkout's path, nor the environment's)."""
+    import torch
+
+    text = "\n".join([_SOURCE.read_text(encoding="utf-8"), " ".join(_FLAGS), _LDFLAGS_TEXT,
+                      torch.__version__, sysconfig.get_config_var("EXT_SUFFIX") or ""])
+    return hashlib.sha1(text.encode()).hexdigest()[:10]
+
+
 def _build_dir() -> Path:
-    # one build per CPU type and per checkout: torch rebuilds whenever the source path in
-    # its build file changes, so two checkouts sharing one folder would rebuild in turn
-    tag = _cpu_tag() + "-" + hashlib.sha1(str(_SOURCE.resolve()).encode()).hexdigest()[:8]
+    tag = _cpu_tag() + "-" + _build_key()
     root = os.environ.get("TORCH_EXTENSIONS_DIR")
     if root:
         path = Path(root) / "torchmosaic_dtw" / tag
@@ -51,12 +67,19 @@ def _build_dir() -> Path:
 
 
 def needs_build(build_dir: Path) -> bool:
-    """Whether no built kernel newer than its source (and these flags) is in ``build_dir``."""
-    built = build_dir / "torchmosaic_dtw.so"
-    if not built.is_file():
-        return True
-    newest = max(_SOURCE.stat().st_mtime, Path(__file__).stat().st_mtime)
-    return built.stat().st_mtime < newest
+    """Whether ``build_dir`` (keyed by source, flags and torch) holds no built kernel."""
+    return not (build_dir / "torchmosaic_dtw.so").is_file()
+
+
+def _import_built(build_dir: Path):
+    """Import the kernel built in ``build_dir`` (torch is imported, so its libraries are)."""
+    import torch  # noqa: F401  (the kernel links against libtorch, loaded by this import)
+
+    spec = importlib.util.spec_from_file_location("torchmosaic_dtw",
+                                                  build_dir / "torchmosaic_dtw.so")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 class _BuildLock:
@@ -103,6 +126,12 @@ def load_extension():
 
     build_dir = _build_dir()
     building = needs_build(build_dir)
+    if not building:
+        with _BuildLock(build_dir):  # not while another process writes it
+            try:
+                return _import_built(build_dir)
+            except (ImportError, OSError):
+                pass  # unloadable (a build killed while linking): torch's load rebuilds it
     if building:
         print(f"torchmosaic: building the C++ DTW kernel, a one-time step (about 30 s; "
               f"cached in {build_dir}; TORCHMOSAIC_NO_EXT=1 skips it) ...", file=sys.stderr,
@@ -113,7 +142,7 @@ def load_extension():
             name="torchmosaic_dtw",
             sources=[str(_SOURCE)],
             extra_cflags=_FLAGS,
-            extra_ldflags=["-fopenmp", "-lmvec"],
+            extra_ldflags=_LDFLAGS,
             build_directory=str(build_dir),
             verbose=False,
         )

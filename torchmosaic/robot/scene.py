@@ -243,17 +243,23 @@ class CapHinge:
         else acting on the hinge); while sliding, the contacts' generalized force.
         """
         d = self.data
-        nefc = d.nefc
+        nefc, nv = d.nefc, self.model.nv
         if nefc == 0:
             return 0.0
-        types = d.efc_type
-        jac = d.efc_J[self.dof:nefc * self.model.nv:self.model.nv]  # (nefc,) the hinge column
-        force = d.efc_force
         if self._eq_active[self.lock_id]:
-            rows = (types == _EQUALITY) & (d.efc_id == self.lock_id)
-            return float(-(jac[rows] * force[rows]).sum())
-        rows = _IS_CONTACT[types]
-        return float((jac[rows] * force[rows]).sum())
+            # the equality rows come first (d.ne of them); a joint equality has one row, so
+            # its torque is one product, found without a numpy mask (this runs every step)
+            ids = d.efc_id[:d.ne].tolist()
+            row = ids.index(self.lock_id) if ids.count(self.lock_id) == 1 else -1
+            if row >= 0 and d.efc_type[row] == _EQUALITY:
+                return float(-(d.efc_J[row * nv + self.dof] * d.efc_force[row]))
+            rows = (d.efc_type == _EQUALITY) & (d.efc_id == self.lock_id)
+            sign = -1.0
+        else:
+            rows = _IS_CONTACT[d.efc_type]
+            sign = 1.0
+        jac = d.efc_J[self.dof:nefc * nv:nv]  # (nefc,) the hinge's column
+        return float(sign * (jac[rows] * d.efc_force[rows]).sum())
 
     def update(self) -> None:
         """Advance the stick-slip state; call once before every ``mj_step``."""
