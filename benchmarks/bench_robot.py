@@ -64,12 +64,190 @@ def jacobian_peer(n: int = 300) -> tuple[float, float, float]:
     return t_pk, t_mj, error
 
 
+class _Profiler:
+    """Wall time per part of an episode: wraps named functions, keeps exclusive times.
+
+    Each wrapped function's time goes to its part, less the time of wrapped functions it
+    calls (a stack), so the parts add up to the episode's wall time; ``other`` is what no
+    wrapped function covers (the control step's own Python: phases, clamps, bookkeeping).
+    ``mj_step`` is timed, and each step's state kept, so that :meth:`noslip_share` can step
+    the same states again without the noslip solver (the recording's own time is not part of
+    the episode's wall time).
+    """
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._stack: list[list[float]] = []
+        self._undo: list[tuple] = []
+        self.discounted = 0.0
+
+    def wrap(self, part: str, owner, name: str) -> None:
+        original = getattr(owner, name)
+        self._undo.append((owner, name, original))
+        profiler = self
+
+        def timed(*args, **kwargs):
+            profiler._stack.append([0.0])
+            start = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                elapsed = time.perf_counter() - start
+                children = profiler._stack.pop()[0]
+                profiler.seconds[part] = profiler.seconds.get(part, 0.0) + elapsed - children
+                profiler.calls[part] = profiler.calls.get(part, 0) + 1
+                if profiler._stack:
+                    profiler._stack[-1][0] += elapsed
+
+        setattr(owner, name, timed)
+
+    def wrap_mj_step(self) -> None:
+        """Time ``mujoco.mj_step``, and keep every step's state for :meth:`noslip_share`."""
+        original = mujoco.mj_step
+        self._undo.append((mujoco, "mj_step", original))
+        profiler, spec = self, mujoco.mjtState.mjSTATE_INTEGRATION
+        self.states: list = []
+
+        def timed(model, data):
+            outer = time.perf_counter()
+            state = np.empty(mujoco.mj_stateSize(model, spec))
+            mujoco.mj_getState(model, data, state, spec)
+            profiler.states.append((model, state, model.eq_data.copy()))
+            start = time.perf_counter()
+            original(model, data)
+            end = time.perf_counter()
+            profiler.discounted += start - outer   # the recording's own work
+            part = "MuJoCo mj_step"
+            profiler.seconds[part] = profiler.seconds.get(part, 0.0) + end - start
+            profiler.calls[part] = profiler.calls.get(part, 0) + 1
+            if profiler._stack:
+                profiler._stack[-1][0] += end - outer
+
+        mujoco.mj_step = timed
+
+    def noslip_share(self) -> float:
+        """Share of ``mj_step``'s time that the noslip solver takes, on the episode's states.
+
+        Every recorded state is stepped again (``mj_setState`` then ``mj_step``) with the
+        model's noslip iterations and with none; the share is 1 - (time without)/(time with),
+        each the fastest of three passes.
+        """
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        model = self.states[0][0]
+        data = mujoco.MjData(model)
+        noslip = model.opt.noslip_iterations
+
+        def replay(iterations: int) -> float:
+            model.opt.noslip_iterations = iterations
+            stepping = setting = 0.0
+            for _, state, eq_data in self.states:
+                start = time.perf_counter()
+                model.eq_data[:] = eq_data
+                mujoco.mj_setState(model, data, state, spec)
+                middle = time.perf_counter()
+                mujoco.mj_step(model, data)
+                stepping += time.perf_counter() - middle
+                setting += middle - start
+            return stepping
+
+        try:
+            times = {n: min(replay(n) for _ in range(3)) for n in (noslip, 0)}
+        finally:
+            model.opt.noslip_iterations = noslip
+        return max(0.0, 1.0 - times[0] / times[noslip])
+
+    def restore(self) -> None:
+        for owner, name, original in reversed(self._undo):
+            setattr(owner, name, original)
+        self._undo.clear()
+
+
+#: (part, owner, function) of an episode, timed by :class:`_Profiler`.
+def _parts():
+    from torchmosaic.robot import controller, kinematics, scene, wrist
+
+    return [
+        ("cap hinge friction (CapHinge.update)", scene.CapHinge, "update"),
+        ("wrist loop, Python (Episode._advance)", controller.Episode, "_advance"),
+        ("wrist loop, actuation (Scene.step)", scene.Scene, "step"),
+        ("wrist controller (CapTorqueController)", wrist.CapTorqueController, "__call__"),
+        ("sensor reads and checks", scene.Scene, "read_wrist"),
+        ("sensor reads and checks", scene.Scene, "pad_total"),
+        ("sensor reads and checks", scene.Scene, "read"),
+        ("sensor reads and checks", scene.Scene, "instability"),
+        ("sensor reads and checks", controller.Episode, "_read"),
+        ("Jacobian (pytorch-kinematics)", kinematics.ArmKinematics, "jacobian"),
+        ("J^T w, impedance, bias, clamps", kinematics.CapTorqueMapper, "__call__"),
+        ("J^T w, impedance, bias, clamps", controller.Episode, "_hold"),
+        ("J^T w, impedance, bias, clamps", scene.Scene, "bias"),
+        ("policy (MosaicMixer.step or ramp)", controller.MixerPolicy, "step"),
+        ("policy (MosaicMixer.step or ramp)", controller.RampPolicy, "step"),
+        ("logging and ground truth", controller.Episode, "_log"),
+        ("logging and ground truth", scene.Scene, "truth"),
+    ]
+
+
+def profile_episode(spec, source, cfg: RobotConfig, cycle_angle: float, record: bool):
+    """One episode under :class:`_Profiler`: (result, wall seconds, {part: seconds})."""
+    profiler = _Profiler()
+    for part, owner, name in _parts():
+        profiler.wrap(part, owner, name)
+    profiler.wrap_mj_step()
+    try:
+        start = time.perf_counter()
+        result = run_episode(spec, source, cfg, cycle_angle, record=record)
+        wall = time.perf_counter() - start - profiler.discounted
+    finally:
+        profiler.restore()
+    seconds = dict(profiler.seconds)
+    share = profiler.noslip_share()
+    step = seconds.pop("MuJoCo mj_step")
+    seconds["MuJoCo mj_step, noslip iterations"] = share * step
+    seconds["MuJoCo mj_step, the rest"] = (1.0 - share) * step
+    profiler.calls["physics steps"] = profiler.calls.pop("MuJoCo mj_step")
+    seconds["control step, other Python (phases, clamps, traces)"] = wall - sum(seconds.values())
+    return result, wall, seconds, profiler.calls
+
+
+def print_profile(result, wall: float, seconds: dict, calls: dict) -> None:
+    steps = calls["physics steps"]
+    print(f"\nbreakdown of one episode ({result.sim_time:.2f} s simulated, {steps} physics steps, "
+          f"{wall:.2f} s wall, real-time factor {result.sim_time / wall:.1f} under the profiler)")
+    header = f"{'part':>52} | {'seconds':>7} | {'share':>6} | {'us/step':>7}"
+    print(header)
+    print("-" * len(header))
+    for part, value in sorted(seconds.items(), key=lambda item: -item[1]):
+        print(f"{part:>52} | {value:7.3f} | {value / wall:6.1%} | {value / steps * 1e6:7.1f}")
+    print(f"{'total':>52} | {wall:7.3f} | {1:6.0%} | {wall / steps * 1e6:7.1f}")
+
+
+def pool_speedup(spec_bottle: str, source, cfg: RobotConfig, cycle_angle: float,
+                 episodes: int) -> list[tuple[int, float, float]]:
+    """Wall seconds of ``episodes`` episodes through run_episodes with 1 and 2 workers."""
+    from torchmosaic.robot.episodes import run_episodes
+
+    specs = make_episodes(load_bottle(spec_bottle), cfg, episodes, seed=0)
+    rows = []
+    for workers in (1, 2):
+        trial = dataclasses.replace(cfg, workers=workers, trace_episodes=0)
+        start = time.perf_counter()
+        results = run_episodes(specs, {"c": source}, trial, cycle_angle)["c"]
+        wall = time.perf_counter() - start
+        rows.append((workers, wall, sum(r.sim_time for r in results) / wall))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default=None)
     parser.add_argument("--bottle", default="b4")
     parser.add_argument("--controller", default="mosaic")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--profile", action="store_true",
+                        help="print the time per part of one episode (the default settings)")
+    parser.add_argument("--pool", type=int, default=0, metavar="N",
+                        help="also run N episodes with 1 and 2 worker processes")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -106,6 +284,15 @@ def main() -> None:
         print(f"{name:>22} | {str(result.success):>6} | {result.sim_time:6.1f} | {wall:6.2f} | "
               f"{result.sim_time / wall:6.1f} | {shares[0]:7.0%} | {shares[1]:7.0%} | "
               f"{shares[2]:7.0%} | {1 - sum(shares):6.0%} | {timing['jacobian_calls']:8d}")
+
+    if args.profile:
+        print_profile(*profile_episode(spec, source, cfg, cycle_angle, record=True))
+    if args.pool:
+        print(f"\n{args.pool} episodes through run_episodes (the process pool)")
+        print(f"{'workers':>8} | {'wall s':>7} | {'RTF':>6} | speed-up")
+        rows = pool_speedup(args.bottle, source, cfg, cycle_angle, args.pool)
+        for workers, wall, rtf in rows:
+            print(f"{workers:>8} | {wall:7.2f} | {rtf:6.1f} | {rows[0][1] / wall:5.2f}x")
 
     t_pk, t_mj, error = jacobian_peer()
     print(f"\n{'Jacobian (one config)':>22} | {'ours (pk)':>10} | {'peer mj_jacSite':>15} | "
