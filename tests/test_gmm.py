@@ -497,10 +497,13 @@ def test_select_n_components_finds_the_true_number():
     ll = scipy_log_prob(x, w, m, c).sum()
     assert scores[4] == pytest.approx(-2 * ll + best.n_parameters() * math.log(len(x)),
                                       rel=1e-10)
-    # each candidate's BIC is no worse than scikit-learn's fit of the same K (up to 0.5%)
+    # each candidate's BIC is no worse than scikit-learn's fit of the same K with as many
+    # starts (up to 0.5%); with one start each, K=3 (two of the four clusters merged: several
+    # local optima) lands on either side depending on the start
+    _, scores5 = select_n_components(t64(x), range(1, 8), init="kmeans", seed=0, n_init=5)
     for k in (1, 3, 4, 6):
-        sk = SkGaussianMixture(k, random_state=0).fit(x)
-        assert scores[k] <= sk.bic(x) + 5e-3 * abs(sk.bic(x))
+        sk = SkGaussianMixture(k, random_state=0, n_init=5).fit(x)
+        assert scores5[k] <= sk.bic(x) + 5e-3 * abs(sk.bic(x))
     # one at a time (not batched), AIC, and n_init > 1 work too
     best_aic, aic = select_n_components(t64(x), [3, 4, 5], criterion="aic", batched=False,
                                         n_init=2)

@@ -331,9 +331,9 @@ def _start_generators(seed: int, device) -> tuple[torch.Generator, torch.Generat
 
 
 def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
-                generators: tuple[torch.Generator, torch.Generator], *, reg_covar: float,
-                max_iter: int, tol: float, sample_weight: Tensor | None,
-                progress: bool = False, desc: str = "EM") -> dict:
+                generators: tuple[torch.Generator, torch.Generator] | None, *,
+                reg_covar: float, max_iter: int, tol: float, sample_weight: Tensor | None,
+                progress: bool = False, desc: str = "EM", seed: int | None = None) -> dict:
     """``n_init`` initialisations and EM runs for each entry of ``n_components``.
 
     Returns `_run_em`'s result with the rows grouped by entry (the starts of entry ``i`` are
@@ -343,18 +343,31 @@ def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
     result is the same to the last bit and the best of ``n_init`` starts is never worse than
     one start (scikit-learn runs its starts one after another and has the same property).
     The other starts draw from ``generators[1]`` and run as a second batch.
+
+    With ``seed`` (and ``generators=None``), every entry draws its starts from its own fresh
+    ``_start_generators(seed)``: entry ``K`` then starts exactly as a lone fit of ``K``
+    components with that seed, whichever entries share its batch (`select_n_components`
+    relies on this, so that its chunks and folds do not change any candidate's start).
     """
-    first, restarts = generators
     options = {"reg_covar": reg_covar, "max_iter": max_iter, "tol": tol,
                "sample_weight": sample_weight, "progress": progress}
-    state = _init_state(x, n_components, init, first, reg_covar, sample_weight)
+    more = int(n_init) - 1
+
+    def starts(which: int, repeat: int) -> _EMState:
+        entries = [k for k in n_components for _ in range(repeat)]
+        if seed is None:
+            return _init_state(x, entries, init, generators[which], reg_covar, sample_weight)
+        return _stack_states([
+            _init_state(x, [k] * repeat, init, _start_generators(seed, x.device)[which],
+                        reg_covar, sample_weight) for k in n_components])
+
+    state = starts(0, 1)
     result = _run_em(x, state, desc=desc, **options)
     result["valid"] = state.valid
-    if int(n_init) == 1:
+    if more == 0:
         return result
-    m, more = len(n_components), int(n_init) - 1
-    state = _init_state(x, [k for k in n_components for _ in range(more)], init, restarts,
-                        reg_covar, sample_weight)
+    m = len(n_components)
+    state = starts(1, more)
     extra = _run_em(x, state, desc=f"{desc} (restarts)", **options)
     extra["valid"] = state.valid
     order = [row for i in range(m) for row in [i] + [m + i * more + j for j in range(more)]]
@@ -364,6 +377,22 @@ def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
             both = torch.cat([value, extra[key]])
             merged[key] = both[torch.as_tensor(order, device=both.device)]
     return merged
+
+
+def _stack_states(states: Sequence[_EMState]) -> _EMState:
+    """One batch of the mixtures of ``states``, padded to the largest K (padded components:
+    weight 0, mean 0, identity covariance, not ``valid``)."""
+    k = max(s.means.shape[1] for s in states)
+    parts: dict[str, list[Tensor]] = {"lw": [], "mu": [], "cov": [], "valid": []}
+    for s in states:
+        b, ks, d = s.means.shape
+        pad = k - ks
+        parts["lw"].append(torch.nn.functional.pad(s.log_weights, (0, pad), value=-math.inf))
+        parts["mu"].append(torch.nn.functional.pad(s.means, (0, 0, 0, pad)))
+        eye = torch.eye(d, dtype=s.covariances.dtype, device=s.covariances.device)
+        parts["cov"].append(torch.cat([s.covariances, eye.expand(b, pad, d, d)], 1))
+        parts["valid"].append(torch.nn.functional.pad(s.valid, (0, pad), value=False))
+    return _EMState(*(torch.cat(parts[key]) for key in ("lw", "mu", "cov", "valid")))
 
 
 def _warn_not_converged(what: str, fits: Sequence[tuple[str, Sequence[float]]], max_iter: int,

@@ -3,8 +3,10 @@ likelihood (the paper's Fig. 9 uses BIC).
 
 100 Hz trajectory samples are far from independent, so `select_n_components` also offers BIC
 with the effective sample size of autocorrelated segments (`effective_sample_size`) and
-held-out likelihood. All candidates are fitted by the batched EM engine in a few padded
-batches.
+held-out likelihood. The candidates are fitted by the batched EM engine in a few padded
+batches, in ascending chunks, and the sweep stops once the criterion has not improved for
+``patience`` candidates. Held-out selection over segments uses a few grouped folds
+(:func:`grouped_folds`, scikit-learn's ``GroupKFold``), not one fold per segment.
 """
 
 from __future__ import annotations
@@ -22,10 +24,16 @@ from torchmosaic.gmm.em import (
     _Features,
     _log_likelihood,
     _run_starts,
-    _start_generators,
     _warn_not_converged,
 )
 from torchmosaic.gmm.mixture import GaussianMixture
+from torchmosaic.progress import bar
+
+#: Grouped folds of ``criterion="heldout"`` when only ``groups`` is given (scikit-learn's
+#: ``GroupKFold`` default).
+N_FOLDS = 5
+#: Candidates without improvement after which a sweep stops (``patience``).
+PATIENCE = 3
 
 
 def _buckets(candidates: list[int], max_columns: int) -> list[list[int]]:
@@ -131,7 +139,61 @@ def _group_labels(values, n: int, name: str) -> Tensor:
     return labels
 
 
-def _sweep(xc: Tensor, cands: list[int], *, init: str, generators: tuple, reg_covar: float,
+def grouped_folds(groups, n_folds: int = N_FOLDS) -> Tensor:
+    """The fold of each row: whole groups in ``min(n_folds, number of groups)`` folds.
+
+    scikit-learn's ``GroupKFold`` (without shuffling) assignment: the groups, largest first
+    (ties: the later group first), each go to the fold with the fewest rows so far, so the
+    folds hold about the same number of rows and no group is split.
+
+    Parameters
+    ----------
+    groups : Tensor or array, shape (N,)
+        The group (segment) of each row.
+    n_folds : int
+        Folds wanted (>= 2); fewer groups than that give one fold per group.
+
+    Returns
+    -------
+    Tensor of int64, shape (N,)
+        The fold ``0 .. F-1`` of each row; fold ``f`` is the ``f``-th test set of
+        ``GroupKFold(F).split(x, groups=groups)``.
+    """
+    if isinstance(n_folds, bool) or not isinstance(n_folds, (int, np.integer)) or n_folds < 2:
+        raise ValueError(f"n_folds must be an integer >= 2 (the grouped folds of "
+                         f"criterion='heldout'); got {n_folds!r}.")
+    labels = np.asarray(torch.as_tensor(np.asarray(groups)).reshape(-1))
+    unique, group_of_row = np.unique(labels, return_inverse=True)
+    folds = min(int(n_folds), len(unique))
+    sizes = np.bincount(group_of_row)
+    order = np.argsort(sizes, kind="stable")[::-1]      # GroupKFold's order
+    rows_in_fold = np.zeros(folds)
+    fold_of_group = np.zeros(len(unique), dtype=np.int64)
+    for g in order:
+        lightest = int(np.argmin(rows_in_fold))
+        rows_in_fold[lightest] += sizes[g]
+        fold_of_group[g] = lightest
+    return torch.from_numpy(fold_of_group[group_of_row])
+
+
+def _chunks(cands: list[int], patience: int | None) -> list[list[int]]:
+    """The ascending candidates in chunks of ``patience`` (all at once without patience):
+    the sweep can stop after any chunk."""
+    if patience is None:
+        return [cands]
+    return [cands[i:i + patience] for i in range(0, len(cands), patience)]
+
+
+def _stalled(scores: dict[int, float], patience: int | None) -> bool:
+    """Whether ``patience`` or more candidates above the best (lowest) score fail to beat it."""
+    if patience is None:
+        return False
+    order = sorted(scores)
+    best = min(order, key=scores.get)
+    return len(order) - 1 - order.index(best) >= patience
+
+
+def _sweep(xc: Tensor, cands: list[int], *, init: str, seed: int, reg_covar: float,
            max_iter: int, tol: float, n_init: int, sw: Tensor | None, progress: bool,
            batched: bool, evaluate: Tensor | None = None) -> dict[int, dict]:
     """EM for every candidate size on the centred rows ``xc`` (N, D), in padded batches.
@@ -145,9 +207,10 @@ def _sweep(xc: Tensor, cands: list[int], *, init: str, generators: tuple, reg_co
     fits: dict[int, dict] = {}
     for group in groups:
         with torch.no_grad(), _naming_reg_covar(reg_covar):
-            result = _run_starts(xc, group, int(n_init), init, generators, reg_covar=reg_covar,
+            result = _run_starts(xc, group, int(n_init), init, None, reg_covar=reg_covar,
                                  max_iter=int(max_iter), tol=float(tol), sample_weight=sw,
-                                 progress=progress, desc=f"EM K={group[-1]}..{group[0]}")
+                                 progress=progress, desc=f"EM K={group[-1]}..{group[0]}",
+                                 seed=seed)
             # log-likelihood of the final parameters (one more batched E-step)
             final = _EMState(result["log_weights"], result["means"], result["covariances"],
                              result["valid"])
@@ -171,15 +234,21 @@ def _sweep(xc: Tensor, cands: list[int], *, init: str, generators: tuple, reg_co
 
 
 def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
-                        groups=None, folds=None, reg_covar: float = 1e-6, max_iter: int = 200,
-                        tol: float = 1e-4, init: str = "kmeans++", n_init: int = 1,
-                        seed: int = 0, sample_weight=None, progress: bool = False,
-                        batched: bool = True, dtype: torch.dtype | None = None, device=None
+                        groups=None, folds=None, n_folds: int = N_FOLDS,
+                        patience: int | None = PATIENCE, reg_covar: float = 1e-6,
+                        max_iter: int = 200, tol: float = 1e-4, init: str = "kmeans++",
+                        n_init: int = 1, seed: int = 0, sample_weight=None,
+                        progress: bool = False, batched: bool = True,
+                        dtype: torch.dtype | None = None, device=None
                         ) -> tuple[GaussianMixture, dict[int, float]]:
     """Choose the number of components (the paper's Fig. 9 uses BIC).
 
-    All candidates are fitted by EM in a few padded batches (several K at once), each model
-    with its own convergence test. Every criterion is "lower is better":
+    The candidates are fitted by EM in padded batches (several K at once), each model with
+    its own convergence test, in ascending chunks of ``patience`` candidates; the sweep
+    stops after a chunk once the ``patience`` candidates above the best one so far all
+    score worse. Each candidate ``K`` starts as ``GaussianMixture(K).fit(x, seed=seed)``
+    does, whatever else shares its batch, chunk or fold, so stopping early never changes
+    the score of a candidate it fitted. Every criterion is "lower is better":
 
     - ``"bic"``: ``-2 L + p log N`` (``L`` the log-likelihood, ``p`` the free parameters),
       every row counted as an independent sample;
@@ -189,8 +258,9 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
       integrated autocorrelation time. Rows of a smooth 100 Hz trajectory are not
       independent, and plain BIC then keeps adding components;
     - ``"heldout"``: ``-2`` times the log-likelihood of held-out rows: for each fold
-      (``folds``, default ``groups``), every candidate is fitted on the other folds and
-      scored on this one; the chosen K is then refitted on all rows.
+      (``folds``, or else ``n_folds`` grouped folds of ``groups``), every candidate is
+      fitted on the other folds and scored on this one; the chosen K is then refitted on
+      all rows.
 
     Parameters
     ----------
@@ -201,12 +271,26 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
     groups : Tensor or array of int, shape (N,), optional
         The segment (one contiguous recording) of each row, rows of a segment in time order.
         Needed by ``"bic_effective"`` (without it all rows are one series) and, unless
-        ``folds`` is given, by ``"heldout"``.
+        ``folds`` is given, by ``"heldout"``, which then splits the segments into
+        ``n_folds`` grouped folds (:func:`grouped_folds`).
     folds : Tensor or array of int, shape (N,), optional
         The held-out fold of each row for ``"heldout"`` (e.g. the repetition of its segment:
-        leave one repetition out in turn). At least 2 distinct values.
+        leave one repetition out in turn). At least 2 distinct values. Overrides
+        ``n_folds``.
+    n_folds : int
+        Grouped folds of ``"heldout"`` when only ``groups`` is given (default 5, as
+        scikit-learn's ``GroupKFold``; fewer segments give one fold per segment). Each
+        segment lies whole in one fold. Before, every segment was its own fold, which
+        costs one sweep per segment.
+    patience : int or None
+        Stop the sweep once this many candidates above the best one have not improved on
+        it (default 3; ``None`` fits every candidate). The candidates are taken in
+        ascending order, so a criterion with a single minimum ends the sweep a few
+        candidates past it. The returned scores hold the candidates fitted.
     reg_covar, max_iter, tol, init, n_init, seed, sample_weight, progress
-        As in `GaussianMixture.fit` (``init="params"`` is not available here).
+        As in `GaussianMixture.fit` (``init="params"`` is not available here). With
+        ``progress``, a bar counts the candidate fits (per fold for ``"heldout"``) besides
+        each EM batch's bar.
     batched : bool
         Fit several candidates per EM batch (default) or one at a time.
     dtype, device
@@ -217,8 +301,9 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
     best : GaussianMixture
         The fitted model (on all rows) with the lowest criterion.
     scores : dict int -> float
-        The criterion for each candidate (for ``"heldout"``, the candidates small enough
-        for every fold's training rows).
+        The criterion for each candidate fitted (for ``"heldout"``, of the candidates
+        small enough for every fold's training rows; with ``patience``, up to where the
+        sweep stopped).
     """
     if criterion not in CRITERIA:
         raise ValueError(f"criterion={criterion!r} is not known: use one of {list(CRITERIA)}.")
@@ -228,6 +313,12 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
     cands = sorted({int(k) for k in candidates})
     if not cands or cands[0] < 1:
         raise ValueError(f"candidates must be positive integers; got {list(candidates)}.")
+    if patience is not None and (isinstance(patience, bool) or
+                                 not isinstance(patience, (int, np.integer)) or patience < 1):
+        raise ValueError(f"patience must be an integer >= 1 (candidates without improvement "
+                         f"before the sweep stops) or None (fit every candidate); got "
+                         f"{patience!r}.")
+    patience = None if patience is None else int(patience)
     if dtype is None:
         dtype = x.dtype if isinstance(x, Tensor) and x.is_floating_point() else torch.float64
     if device is None:
@@ -240,7 +331,7 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         groups = _group_labels(groups, n, "groups")
     if folds is not None:
         folds = _group_labels(folds, n, "folds")
-    options = {"init": init, "generators": _start_generators(seed, xc.device),
+    options = {"init": init, "seed": int(seed),
                "reg_covar": reg_covar, "max_iter": max_iter, "tol": tol, "n_init": n_init,
                "progress": progress, "batched": batched}
     unconverged: list[tuple[str, list[float]]] = []   # (which fit, its history)
@@ -265,8 +356,11 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         return model
 
     if criterion == "heldout":
-        fold_of = folds if folds is not None else groups
-        if fold_of is None:
+        if folds is not None:
+            fold_of = folds
+        elif groups is not None:
+            fold_of = grouped_folds(groups, n_folds)
+        else:
             raise ValueError("criterion='heldout' needs folds (the held-out fold of each row, "
                              "e.g. its repetition) or groups (its segment).")
         values = torch.unique(fold_of).tolist()
@@ -278,23 +372,28 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         if not kept:
             raise ValueError(f"no candidate fits the smallest training fold ({smallest} rows): "
                              "use fewer components.")
-        scores = dict.fromkeys(kept, 0.0)
-        for v in values:
-            train = fold_of != v
-            fits = _sweep(xc[train], kept, sw=None if sw is None else sw[train],
-                          evaluate=xc[~train], **options)
-            note(fits, f" without fold {v}")
-            for k in kept:
-                scores[k] += -2.0 * fits[k]["evaluate_total"]
+        scores: dict[int, float] = {}
+        with bar(len(kept) * len(values), enabled=progress, desc="heldout: K x fold",
+                 unit="fit") as count:
+            for chunk in _chunks(kept, patience):
+                part = dict.fromkeys(chunk, 0.0)
+                for v in values:
+                    train = fold_of != v
+                    fits = _sweep(xc[train], chunk, sw=None if sw is None else sw[train],
+                                  evaluate=xc[~train], **options)
+                    note(fits, f" without fold {v}")
+                    for k in chunk:
+                        part[k] += -2.0 * fits[k]["evaluate_total"]
+                    count.update(len(chunk))
+                scores.update(part)
+                if _stalled(scores, patience):
+                    break
         best_k = min(scores, key=scores.get)
         refit = _sweep(xc, [best_k], sw=sw, **options)
         note(refit, " on all rows")
         warn_unconverged()
         return model_from(best_k, refit[best_k]), scores
 
-    fits = _sweep(xc, cands, sw=sw, **options)
-    note(fits)
-    warn_unconverged()
     total_weight = float(n if sw is None else sw.sum())
     if criterion == "bic_effective":
         n_eff = effective_sample_size(xc, None if groups is None else groups.cpu())
@@ -302,12 +401,21 @@ def select_n_components(x, candidates: Iterable[int], *, criterion: str = "bic",
         shrink, penalty = n_eff / total_weight, math.log(n_eff)
     else:
         shrink, penalty = 1.0, (math.log(n) if criterion == "bic" else 2.0)
-    scores = {}
-    for k in cands:
-        n_params = (k - 1) + k * d + k * d * (d + 1) // 2
-        scores[k] = -2.0 * shrink * fits[k]["total"] + n_params * penalty
+    fits, scores = {}, {}
+    with bar(len(cands), enabled=progress, desc=f"{criterion}: K", unit="fit") as count:
+        for chunk in _chunks(cands, patience):
+            part = _sweep(xc, chunk, sw=sw, **options)
+            note(part)
+            for k in chunk:
+                n_params = (k - 1) + k * d + k * d * (d + 1) // 2
+                scores[k] = -2.0 * shrink * part[k]["total"] + n_params * penalty
+            fits.update(part)
+            count.update(len(chunk))
+            if _stalled(scores, patience):
+                break
+    warn_unconverged()
     best_k = min(scores, key=scores.get)
-    return model_from(best_k, fits[best_k]), {k: scores[k] for k in cands}
+    return model_from(best_k, fits[best_k]), scores
 
 
 GaussianMixture.select_n_components = staticmethod(select_n_components)
