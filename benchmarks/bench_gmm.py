@@ -3,11 +3,17 @@
 Workload (issue 2): N=12,000 points in D=4 drawn from a 40-component mixture; K=40; float64;
 CPU. The selection sweeps try K = 1..60 (issue 11): plain BIC, and the held-out criterion
 with 3 folds (each K fitted on two thirds of the rows and scored on the rest, against the
-same loop of scikit-learn fits). Every timing is the best of ``--repeats`` runs, the peer measured in the same process
+same loop of scikit-learn fits). The grouped sweep (issue 19) is held-out selection with
+``groups`` only: 40 segments of 200 rows (N=8,000, D=4) from a known 5-component mixture,
+K = 1..30, 5 grouped folds, against scikit-learn's ``GridSearchCV(GaussianMixture,
+cv=GroupKFold(5))`` scored by held-out log-likelihood (``GaussianMixture.score``), once with
+every candidate fitted (``patience=None``, the same fits) and once with the default early
+stop. Every timing is the best of ``--repeats`` runs, the peer measured in the same process
 on the same data.
 
     python benchmarks/bench_gmm.py            # full workload (the sklearn sweeps take ~2 min)
     python benchmarks/bench_gmm.py --quick    # small smoke run
+    python benchmarks/bench_gmm.py --only grouped   # the grouped held-out sweep alone
 """
 
 from __future__ import annotations
@@ -79,6 +85,38 @@ def fmt(seconds: float) -> str:
     return f"{seconds * 1e6:.1f} us"
 
 
+def grouped_sweep_rows(args) -> list[tuple]:
+    """Rows of the grouped held-out sweep (issue 19): ours with every candidate and with
+    the default early stop, each against GridSearchCV with GroupKFold(5) (the same fits)."""
+    from sklearn.model_selection import GridSearchCV, GroupKFold
+
+    n_segments, length, sweep = (10, 100, range(1, 9)) if args.quick else (40, 200, range(1, 31))
+    xg = make_data(n_segments * length, 4, 5, seed=1)
+    segments = np.arange(len(xg)) // length
+    xgt = torch.from_numpy(xg)
+    options = {"criterion": "heldout", "groups": segments, "tol": 1e-3, "max_iter": 100}
+
+    def peer():
+        search = GridSearchCV(SkGaussianMixture(covariance_type="full", tol=1e-3,
+                                                max_iter=100, random_state=0),
+                              {"n_components": list(sweep)}, cv=GroupKFold(5))
+        return search.fit(xg, groups=segments)
+
+    label = f"held-out, {n_segments} groups, K={sweep.start}..{sweep.stop - 1}"
+    peer_name = "sklearn GridSearchCV GroupKFold(5)"
+    t_full, (best, scores), t_sk, search = paired(
+        lambda: select_n_components(xgt, sweep, patience=None, **options), peer,
+        args.sweep_repeats)
+    sk_k = search.best_params_["n_components"]
+    # the early stop right after, against the same peer time (the peer fits every K)
+    t_early, (best_e, scores_e) = best_time(
+        lambda: select_n_components(xgt, sweep, **options), args.sweep_repeats)
+    return [(f"{label}, every K", t_full, t_sk, peer_name,
+             f"best K {best.n_components} ({len(scores)} K fitted) vs K {sk_k} (true 5)"),
+            (f"{label}, early stop", t_early, t_sk, peer_name,
+             f"best K {best_e.n_components} ({len(scores_e)} K fitted) vs K {sk_k} (true 5)")]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small smoke run")
@@ -89,8 +127,8 @@ def main() -> None:
                         help="threads for torch and for numpy's BLAS alike (default 1: the "
                              "machine's cores are shared, and oversubscribed threads make "
                              "timings erratic)")
-    parser.add_argument("--only", default="em,sweep,heldout,query,batch",
-                        help="comma-separated subset of em,sweep,heldout,query,batch")
+    parser.add_argument("--only", default="em,sweep,heldout,grouped,query,batch",
+                        help="comma-separated subset of em,sweep,heldout,grouped,query,batch")
     args = parser.parse_args()
     warnings.filterwarnings("ignore", category=ConvergenceWarning)
     torch.set_grad_enabled(False)
@@ -180,6 +218,10 @@ def main() -> None:
                      t_sk_h, "scikit-learn",
                      f"best K {best_h.n_components} (score {scores_h[best_h.n_components]:.1f})"
                      f" vs K {sk_k} ({sk_h[sk_k]:.1f})"))
+
+    # 2c. held-out selection with groups only: 5 grouped folds, against GridSearchCV
+    if "grouped" in only:
+        rows.extend(grouped_sweep_rows(args))
 
     # 3./4. regression 3 -> 1 with the fitted K-component model
     peer = GMM(n_components=k, priors=g.weights.numpy(), means=g.means.numpy(),

@@ -94,7 +94,7 @@ def main(argv=None) -> dict:
         seconds[name] = time.perf_counter() - start
         if profiler is not None:
             profiler.disable()
-    print(f"\n| fit | seconds | Gaussians (forward/inverse) | candidates scored |")
+    print("\n| fit | seconds | Gaussians (forward/inverse) | candidates scored |")
     print("|---|---|---|---|")
     for name in ("modules", "single"):
         ks = ", ".join(f"{f['n_components']['forward']}/{f['n_components']['inverse']}"

@@ -103,6 +103,10 @@ MODEL_CASES = {  # fit_task_modules
     "model.differences": False,
     "model.inverse_inputs": "all",
 }
+SWEEP_CASES = {  # fit_task_modules -> select_n_components, a held-out sweep over segments
+    "model.heldout_folds": 2,
+    "model.selection_patience": 1,
+}
 GRADIENT_CASES = {  # learn -> fine_tune
     "model.training": "gradient",
     "model.gradient_steps": 3,
@@ -200,7 +204,8 @@ LASA_CASES = {  # run_lasa: the pool, the split, the series' scale
 
 _GROUPS = {
     "test_data_key": DATA_CASES, "test_cluster_key": CLUSTER_CASES,
-    "test_model_key": MODEL_CASES, "test_gradient_key": GRADIENT_CASES,
+    "test_model_key": MODEL_CASES, "test_sweep_key": SWEEP_CASES,
+    "test_gradient_key": GRADIENT_CASES,
     "test_mixer_key": MIXER_CASES, "test_bottle_key": BOTTLE_CASES,
     "test_episode_key": EPISODE_CASES, "test_turn_key": TURN_CASES,
     "test_cycle_key": CYCLE_CASES, "test_evaluation_key": EVALUATION_CASES,
@@ -392,6 +397,32 @@ def test_model_key(key, demos):
     before = _model_fingerprint(_fit(demos, _BASE_MODEL, single=single))
     after = _model_fingerprint(_fit(demos, changed, single=single))
     assert _differs(before, after), f"{key}={MODEL_CASES[key]!r} changed nothing"
+
+
+_SWEEP_MODEL = dataclasses.replace(_BASE_MODEL, selection="heldout",
+                                   single_candidates=[1, 2, 3, 4, 6, 8, 12, 16],
+                                   inverse_candidates=[1, 2, 3, 4, 6, 8, 12, 16], max_iter=20)
+
+
+@pytest.mark.parametrize("key", SWEEP_CASES)
+def test_sweep_key(key, demos):
+    # the single baseline on the 4 episodes without repetitions: heldout splits them into
+    # model.heldout_folds grouped folds (default 5, so one per episode here), and the sweep
+    # stops model.selection_patience candidates past the best
+    changed = _set(_SWEEP_MODEL, _field(key), SWEEP_CASES[key])
+    validate(_set(Config(), key, SWEEP_CASES[key]))
+
+    def fit(model):
+        return _model_fingerprint(pipeline.fit_task_modules(
+            demos.episodes(), None, demos.task, model, single=True,
+            cluster=ClusterConfig(reference="medoid"), distances=torch.ones(4, 4) - torch.eye(4)))
+
+    before, after = fit(_SWEEP_MODEL), fit(changed)
+    assert _differs(before, after), f"{key}={SWEEP_CASES[key]!r} changed nothing"
+    if key == "model.selection_patience":   # fewer candidates scored, the same for those
+        full, short = before["fits"][0]["bic"]["inverse"], after["fits"][0]["bic"]["inverse"]
+        assert set(short) < set(full)
+        assert all(short[k] == pytest.approx(full[k], rel=1e-9) for k in short)
 
 
 class _Reached(Exception):

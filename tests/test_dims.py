@@ -622,3 +622,25 @@ def test_discover_task_modules_finds_the_two_strategies():
     assert adjusted_rand_index(clustering.labels, labels) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="groups"):
         discover_task_modules(episodes, task, ClusterConfig())
+
+
+def test_task_api_shows_progress_and_uses_grouped_folds(capsys):
+    # progress=True: the selection sweeps' bars on stderr (the DTW matrix's for discovery);
+    # without repetitions, heldout holds out model.heldout_folds grouped folds of episodes
+    from torchmosaic.config import ClusterConfig
+    from torchmosaic.pipeline import discover_task_modules
+
+    task = Task.generic(3, 6)
+    episodes, labels = synthetic_episodes(3, 6, 12, seed=5)
+    model = ModelConfig(selection="heldout", forward_candidates=[1, 2], inverse_candidates=[1],
+                        single_candidates=[1], max_iter=20)
+    capsys.readouterr()
+    discover_task_modules(episodes, task, ClusterConfig(), groups=labels, progress=True)
+    assert "pairwise" in capsys.readouterr().err
+    fit_task_modules(episodes, labels, task, model, single=True, progress=True)
+    err = capsys.readouterr().err
+    assert "heldout: K x fold" in err and "EM K=" in err
+    # 12 episodes in 5 grouped folds: the one candidate is fitted 5 times, not 12
+    assert "heldout: K x fold:   0%|          | 0/5 [" in err and "0/12 [" not in err
+    fit_task_modules(episodes, labels, task, model, single=True)
+    assert capsys.readouterr().err == ""

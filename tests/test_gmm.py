@@ -586,6 +586,103 @@ def test_selection_on_autocorrelated_trajectories(seed):
     np.testing.assert_allclose(best1.means.detach().numpy()[0], xn.mean(0), atol=1e-9)
 
 
+def test_grouped_folds_are_group_kfolds():
+    from sklearn.model_selection import GroupKFold
+
+    from torchmosaic.gmm.selection import grouped_folds
+
+    rng = np.random.default_rng(4)
+    # 23 segments of 20-80 rows (ties included), in shuffled order
+    groups = rng.permutation(np.repeat(np.arange(23), rng.integers(20, 81, size=23)))
+    folds = grouped_folds(groups).numpy()
+    assert sorted(set(folds.tolist())) == list(range(5))          # the default: 5 folds
+    for g in np.unique(groups):                                   # every segment whole
+        assert len(set(folds[groups == g].tolist())) == 1
+    splits = GroupKFold(5).split(np.zeros(len(groups)), groups=groups)
+    for f, (_, test) in enumerate(splits):                        # scikit-learn's test sets
+        np.testing.assert_array_equal(np.flatnonzero(folds == f), test)
+    # fewer segments than folds: one fold per segment; n_folds sets the number
+    few = np.repeat([7, 3, 9], [30, 50, 40])
+    few_folds = grouped_folds(few).numpy()
+    assert sorted({(g, f) for g, f in zip(few.tolist(), few_folds.tolist())}) == \
+        [(3, 0), (7, 2), (9, 1)]                                   # largest first, as sklearn
+    assert len(set(grouped_folds(groups, n_folds=3).tolist())) == 3
+    with pytest.raises(ValueError, match="n_folds"):
+        grouped_folds(groups, n_folds=1)
+
+
+def test_heldout_with_groups_scores_five_grouped_folds():
+    # groups and no folds: the held-out score is that of GroupKFold(5) splits (K=1 by scipy:
+    # its fit on the training rows is their mean and biased covariance), not leave-one-out
+    from sklearn.model_selection import GroupKFold
+
+    x, segment, _ = _autocorrelated_segments(2, n_segments=12, length=60)
+    _, scores = select_n_components(x, [1], criterion="heldout", groups=segment,
+                                    reg_covar=1e-6)
+    xn, expected = x.numpy(), 0.0
+    for train, test in GroupKFold(5).split(xn, groups=segment):
+        cov = np.cov(xn[train].T, bias=True) + 1e-6 * np.eye(2)
+        expected += -2 * multivariate_normal(xn[train].mean(0), cov).logpdf(xn[test]).sum()
+    assert scores[1] == pytest.approx(expected, rel=1e-9)
+    # folds= still overrides, and n_folds changes the split
+    _, by_fold = select_n_components(x, [1], criterion="heldout", groups=segment,
+                                     folds=segment % 2)
+    _, three = select_n_components(x, [1], criterion="heldout", groups=segment, n_folds=3)
+    assert by_fold[1] != pytest.approx(scores[1]) and three[1] != pytest.approx(scores[1])
+
+
+@pytest.mark.parametrize("criterion", ["bic", "heldout"])
+def test_early_stopping_picks_the_full_sweeps_k_with_fewer_fits(criterion):
+    # a clear case: 4 well separated clusters in 3-D, 16 segments of 100 rows
+    rng = np.random.default_rng(15)
+    means = np.array([[6.0, 0, 0], [-6, 0, 0], [0, 6, 0], [0, 0, 6]])
+    a = rng.normal(size=(4, 3, 3)) * 0.4
+    covs = a @ a.transpose(0, 2, 1) + 0.2 * np.eye(3)
+    x = sample_np(rng, np.full(4, 0.25), means, covs, 1600)
+    segment = np.repeat(np.arange(16), 100)
+    options = {"criterion": criterion, "groups": segment, "init": "kmeans", "seed": 0}
+    full_model, full = select_n_components(t64(x), range(1, 13), patience=None, **options)
+    early_model, early = select_n_components(t64(x), range(1, 13), patience=2, **options)
+    assert early_model.n_components == full_model.n_components == 4
+    assert set(early) < set(full) and max(early) < 12            # it stopped early ...
+    assert all(early[k] == pytest.approx(full[k], rel=1e-9) for k in early)  # same fits
+    # ... after 2 candidates past the best (in chunks of 2: 4 is best after 3..4, worse 5, 6)
+    assert max(early) == 6
+    # scikit-learn picks the same K: lowest BIC, or held-out log-likelihood over the
+    # same GroupKFold(5) splits (GridSearchCV's scoring with GaussianMixture.score)
+    from sklearn.model_selection import GridSearchCV, GroupKFold
+
+    if criterion == "bic":
+        sk = {k: SkGaussianMixture(k, random_state=0).fit(x).bic(x) for k in range(1, 13)}
+        assert min(sk, key=sk.get) == 4
+    else:
+        search = GridSearchCV(SkGaussianMixture(random_state=0),
+                              {"n_components": list(range(1, 13))}, cv=GroupKFold(5))
+        search.fit(x, groups=segment)
+        assert search.best_params_["n_components"] == 4
+
+
+def test_sweep_candidates_start_as_lone_fits():
+    # each candidate's fit is that of GaussianMixture(K).fit with the same seed, whichever
+    # candidates share its batch or chunk
+    rng = np.random.default_rng(8)
+    x = t64(sample_np(rng, *random_gmm(rng, 3, 2), 600))
+    _, scores = select_n_components(x, [2, 3, 5], patience=None, seed=3)
+    for k in (2, 3, 5):
+        alone = GaussianMixture(k, 2, dtype=torch.float64).fit(x, seed=3, max_iter=200)
+        assert scores[k] == pytest.approx(float(alone.bic(x)), rel=1e-9)
+
+
+def test_selection_shows_progress(capsys):
+    x, segment, _ = _autocorrelated_segments(0, n_segments=6, length=40)
+    select_n_components(x, [1, 2], criterion="heldout", groups=segment, progress=True)
+    assert "heldout: K x fold" in capsys.readouterr().err
+    select_n_components(x, [1, 2], progress=True)
+    assert "bic: K" in capsys.readouterr().err
+    select_n_components(x, [1, 2])
+    assert capsys.readouterr().err == ""
+
+
 def test_selection_input_errors():
     x, segment, fold = _autocorrelated_segments(0, n_segments=3, length=50)
     with pytest.raises(ValueError, match=r"needs folds"):
@@ -594,6 +691,10 @@ def test_selection_input_errors():
         select_n_components(x, [1, 2], criterion="heldout", folds=np.zeros(len(x)))
     with pytest.raises(ValueError, match=r"groups has 3 entries"):
         select_n_components(x, [1, 2], criterion="bic_effective", groups=[0, 1, 2])
+    with pytest.raises(ValueError, match=r"patience must be an integer >= 1"):
+        select_n_components(x, [1, 2], patience=0)
+    with pytest.raises(ValueError, match=r"n_folds must be an integer >= 2"):
+        select_n_components(x, [1, 2], criterion="heldout", groups=segment, n_folds=1)
 
 
 # ------------------------------------------------------------------------------------------

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
 from torchmosaic.mosaic.models import INVERSE_INPUTS
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
@@ -201,6 +202,15 @@ class ModelConfig:
         The same for each inverse model.
     single_candidates : list of int
         The same for the single-module baseline trained on all data.
+    heldout_folds : int
+        Folds of ``selection="heldout"`` where there are no repetitions to leave out (a
+        single training repetition, or the Task API without ``repetitions``): the segments
+        are split into this many grouped folds, each segment whole in one fold
+        (scikit-learn's ``GroupKFold``; fewer segments give one fold per segment), >= 2.
+    selection_patience : int or None
+        The candidate sweep (in ascending order) stops once this many candidates past the
+        best one have not improved on it, >= 1; ``None`` fits every candidate.
+        docs/results.md, "Number of Gaussians", gives its effect on the chosen numbers.
     max_iter : int
         EM iterations per fit.
     tol : float
@@ -249,6 +259,8 @@ class ModelConfig:
     forward_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     inverse_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     single_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
+    heldout_folds: int = N_FOLDS
+    selection_patience: int | None = PATIENCE
     max_iter: int = 100
     tol: float = 1e-4
     n_init: int = 1
@@ -522,6 +534,9 @@ def validate(cfg: Any) -> Any:
     choice("model.selection", SELECTIONS)
     for key in ("model.forward_candidates", "model.inverse_candidates", "model.single_candidates"):
         candidates(key)
+    integer("model.heldout_folds", 2)
+    if _get(cfg, "model.selection_patience") is not None:
+        integer("model.selection_patience", 1)
     integer("model.max_iter", 1)
     if number("model.tol") < 0:
         fail("model.tol", "must be >= 0", "set model.tol=1e-4")

@@ -219,7 +219,8 @@ def fit_gmr_policy(demos: Sequence[LasaDemo], indices: Sequence[int], model, *, 
     gmm, bic = select_n_components(x.to(torch.float64), list(model.single_candidates),
                                    criterion="bic", reg_covar=float(model.reg_covar),
                                    max_iter=int(model.max_iter), tol=float(model.tol),
-                                   n_init=int(model.n_init), seed=int(seed))
+                                   n_init=int(model.n_init), seed=int(seed),
+                                   patience=model.selection_patience)
     return GMRPolicy(gmm), {"n_components": int(gmm.n_components),
                             "bic": {str(k): float(v) for k, v in bic.items()}}
 

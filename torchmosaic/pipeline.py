@@ -255,6 +255,8 @@ def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig
         What the series are divided by (default: ``task.scale``).
     names : sequence of str, optional
         One name per episode, for the messages about a bad episode.
+    progress : bool
+        A progress bar on stderr for the pairwise soft-DTW matrix.
 
     Returns
     -------
@@ -320,7 +322,8 @@ def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
     return {"selection": model.selection,
             "differences": model.differences, "reg_covar": model.reg_covar,
             "max_iter": model.max_iter, "tol": model.tol, "n_init": model.n_init,
-            "seed": seed, "progress": progress, "inverse_inputs": model.inverse_inputs}
+            "seed": seed, "progress": progress, "inverse_inputs": model.inverse_inputs,
+            "n_folds": model.heldout_folds, "patience": model.selection_patience}
 
 
 def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: ModelConfig,
@@ -436,8 +439,9 @@ def _fit_one(episodes, task, members, model, cluster, *, seed, progress, name,
     regs = {kind: size_aware_reg_covar(model, getattr(model, f"{kind}_reg_per_demo"),
                                        len(members)) for kind in ("forward", "inverse")}
     # heldout selection leaves one training repetition out in turn; with a single training
-    # repetition it leaves one segment out, and with a single segment it cannot hold
-    # anything out and falls back to bic_effective (recorded in the fit's "selection")
+    # repetition (or none given) it holds out model.heldout_folds grouped folds of whole
+    # segments, and with a single segment it cannot hold anything out and falls back to
+    # bic_effective (recorded in the fit's "selection")
     if repetitions is None:
         repetitions = [0] * len(episodes)
     forward_groups, forward_reps = _row_groups(episodes, repetitions, members, 1)
@@ -528,7 +532,8 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
         The episodes to fit on (all by default).
     repetitions : sequence of int, shape (N,), optional
         A fold per episode for ``model.selection="heldout"`` (leave one fold out); without
-        it each episode is its own fold.
+        it the episodes are split into ``model.heldout_folds`` grouped folds (default 5),
+        each episode whole in one fold.
     distances : Tensor, shape (N, N), optional
         Pairwise distances between the episodes, for ``cluster.reference="medoid"``.
     single : bool
@@ -538,6 +543,8 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
     names : sequence of str, optional
         One name per episode, for the messages about a bad episode.
     progress : bool
+        Progress bars on stderr: one per model's selection sweep (candidate fits, per fold
+        for ``heldout``) and one per EM batch.
 
     Returns
     -------
@@ -565,7 +572,7 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
     if repetitions is not None and len(repetitions) != len(episodes):
         raise ValueError(f"repetitions has {len(repetitions)} entries for {len(episodes)} "
                          "episodes; give one per episode")
-    reps = list(range(len(episodes))) if repetitions is None else [int(r) for r in repetitions]
+    reps = None if repetitions is None else [int(r) for r in repetitions]
     if single:
         single_model = dataclasses.replace(model,
                                            forward_candidates=list(model.single_candidates))

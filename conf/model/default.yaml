@@ -7,6 +7,8 @@ selection: heldout       # the best held-out likelihood on repetition 3 in 12 ru
 forward_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 inverse_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 single_candidates: [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
+heldout_folds: 5         # heldout without repetitions to leave out: grouped folds of whole segments
+selection_patience: 3    # stop the sweep 3 candidates past the best (null: try every candidate)
 max_iter: 100
 tol: 1.0e-4
 n_init: 1

@@ -30,6 +30,7 @@ import torch
 from torch import Tensor, nn
 
 from torchmosaic.gmm import GaussianMixture, mixture_log_prob, select_n_components
+from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
 
 __all__ = [
     "ForwardModel",
@@ -526,7 +527,7 @@ def _standardization(z_raw: Tensor) -> tuple[Tensor, Tensor]:
 def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bool,
                 reg_covar: float, max_iter: int, tol: float, n_init: int, seed: int,
                 progress: bool, selection: str = "bic", groups=None, folds=None, d_s: int = 1,
-                **options):
+                n_folds: int = N_FOLDS, patience: int | None = PATIENCE, **options):
     if data.dim() != 2:
         raise ValueError(f"{cls.__name__} data must be rows of shape (M, D), got "
                          f"{tuple(data.shape)}")
@@ -539,8 +540,9 @@ def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bo
     if not candidates:
         raise ValueError(f"no candidate number of Gaussians fits {z.shape[0]} samples")
     best, scores = select_n_components(z, candidates, criterion=selection, groups=groups,
-                                       folds=folds, reg_covar=reg_covar, max_iter=max_iter,
-                                       tol=tol, n_init=n_init, seed=seed, progress=progress)
+                                       folds=folds, n_folds=n_folds, patience=patience,
+                                       reg_covar=reg_covar, max_iter=max_iter, tol=tol,
+                                       n_init=n_init, seed=seed, progress=progress)
     model = cls(best, differences=differences, loc=loc, scale=scale, d_s=d_s, **options)
     return model, {int(k): float(v) for k, v in scores.items()}
 
@@ -548,7 +550,8 @@ def _fit_latent(cls, data: Tensor, candidates: Sequence[int], *, differences: bo
 def fit_forward_model(data: Tensor, candidates: Sequence[int], *, differences: bool = True,
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
                       n_init: int = 1, seed: int = 0, progress: bool = False,
-                      selection: str = "bic", groups=None, folds=None, d_s: int = 1
+                      selection: str = "bic", groups=None, folds=None, d_s: int = 1,
+                      n_folds: int = N_FOLDS, patience: int | None = PATIENCE
                       ) -> tuple[ForwardModel, dict[int, float]]:
     """EM with selection of the number of Gaussians (paper sec. 4.3.2, Fig. 9: BIC).
 
@@ -563,11 +566,14 @@ def fit_forward_model(data: Tensor, candidates: Sequence[int], *, differences: b
         The criterion of :func:`torchmosaic.gmm.select_n_components`.
     groups : Tensor, shape (M,), optional
         The segment of each row (``bic_effective``'s autocorrelation times; ``heldout``'s
-        folds when ``folds`` is not given).
+        ``n_folds`` grouped folds when ``folds`` is not given).
     folds : Tensor, shape (M,), optional
         The held-out fold of each row for ``heldout`` (e.g. the repetition of its segment).
     d_s : int
         Number of state channels.
+    n_folds, patience
+        As in :func:`torchmosaic.gmm.select_n_components` (defaults 5 grouped folds, and a
+        sweep that stops 3 candidates past the best).
 
     Returns
     -------
@@ -579,14 +585,16 @@ def fit_forward_model(data: Tensor, candidates: Sequence[int], *, differences: b
     return _fit_latent(ForwardModel, torch.as_tensor(data, dtype=torch.float64), candidates,
                        differences=differences, reg_covar=reg_covar, max_iter=max_iter,
                        tol=tol, n_init=n_init, seed=seed, progress=progress,
-                       selection=selection, groups=groups, folds=folds, d_s=d_s)
+                       selection=selection, groups=groups, folds=folds, d_s=d_s,
+                       n_folds=n_folds, patience=patience)
 
 
 def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: bool = True,
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
                       n_init: int = 1, seed: int = 0, progress: bool = False,
                       selection: str = "bic", groups=None, folds=None, d_s: int = 1,
-                      inputs: str = "state_gate") -> tuple[InverseModel, dict[int, float]]:
+                      inputs: str = "state_gate", n_folds: int = N_FOLDS,
+                      patience: int | None = PATIENCE) -> tuple[InverseModel, dict[int, float]]:
     """As :func:`fit_forward_model` for rows ``[s_t, s_{t+1}, a_{t-1}, a_t]``
     (:meth:`torchmosaic.task.Task.inverse_rows`), data : Tensor, shape (M, 2 d_s + 2 d_a);
     ``inputs`` is :class:`InverseModel`'s (what the command is conditioned on)."""
@@ -594,7 +602,7 @@ def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: b
                        differences=differences, reg_covar=reg_covar, max_iter=max_iter,
                        tol=tol, n_init=n_init, seed=seed, progress=progress,
                        selection=selection, groups=groups, folds=folds, d_s=d_s,
-                       inputs=inputs)
+                       n_folds=n_folds, patience=patience, inputs=inputs)
 
 
 def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
