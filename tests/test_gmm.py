@@ -673,6 +673,31 @@ def test_sweep_candidates_start_as_lone_fits():
         assert scores[k] == pytest.approx(float(alone.bic(x)), rel=1e-9)
 
 
+def test_small_em_runs_on_one_thread_and_restores_the_count(monkeypatch):
+    # a module-sized problem runs on one thread; the caller's thread count comes back, and
+    # the fit is scikit-learn's (same start, same iterations) either way
+    from torchmosaic.gmm import em
+
+    rng = np.random.default_rng(2)
+    w, m, c = random_gmm(rng, 3, 2)
+    x = sample_np(rng, w, m, c, 500)
+    seen = []
+    real = em._em_iteration
+    monkeypatch.setattr(em, "_em_iteration",
+                        lambda *a, **k: seen.append(torch.get_num_threads()) or real(*a, **k))
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c)).fit(
+            t64(x), init="params", max_iter=30, tol=0.0)
+        assert torch.get_num_threads() == 2 and set(seen) == {1}
+    finally:
+        torch.set_num_threads(before)
+    sk = SkGaussianMixture(3, tol=0.0, max_iter=30, weights_init=w, means_init=m,
+                           precisions_init=np.linalg.inv(c)).fit(x)
+    assert g.lower_bound_ == pytest.approx(sk.lower_bound_, rel=1e-9)
+
+
 def test_selection_shows_progress(capsys):
     x, segment, _ = _autocorrelated_segments(0, n_segments=6, length=40)
     select_n_components(x, [1, 2], criterion="heldout", groups=segment, progress=True)

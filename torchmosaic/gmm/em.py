@@ -10,13 +10,18 @@ The E-step evaluates ``log w_k + log N(x | k)`` with the expanded quadratic form
 against per-component coefficients), and the exact form
 (:func:`torchmosaic.gmm.density.whitened_log_prob`) for the few components the expansion
 would round badly.
+
+Small problems (the models of a module: a few hundred rows, a few dozen components) run on
+one CPU thread (`_threads_for`): their GEMMs and batched Cholesky factorizations are too
+small to split, and on shared cores the threads' synchronization made them up to 8x slower.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import Tensor
@@ -32,6 +37,27 @@ from torchmosaic.gmm.density import (
     whitened_log_prob,
 )
 from torchmosaic.progress import bar
+
+#: Below this many ``rows x features x components`` per EM iteration, EM on the CPU runs on
+#: one thread (`_threads_for`).
+_ONE_THREAD_WORK = 1 << 22
+
+
+@contextlib.contextmanager
+def _threads_for(x: Tensor, n_columns: int) -> Iterator[None]:
+    """Run the enclosed EM on one CPU thread when it is small: ``x`` (N, D) the rows,
+    ``n_columns`` the components of the whole batch. Restores torch's thread count after."""
+    n, d = x.shape
+    work = n * (1 + d + d * (d + 1) // 2) * max(int(n_columns), 1)
+    threads = torch.get_num_threads()
+    if x.device.type != "cpu" or threads == 1 or work >= _ONE_THREAD_WORK:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 _LLOYD_ITERATIONS = 20
 
@@ -265,6 +291,16 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     for a fresh start, the last ``lower_bound_`` for a warm start (scikit-learn's
     ``warm_start``).
     """
+    with _threads_for(x, state.means.shape[0] * state.means.shape[1]):
+        return _run_em_loop(x, state, reg_covar=reg_covar, max_iter=max_iter, tol=tol,
+                            sample_weight=sample_weight, progress=progress, desc=desc,
+                            previous_bound=previous_bound)
+
+
+def _run_em_loop(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol: float,
+                 sample_weight: Tensor | None, progress: bool, desc: str,
+                 previous_bound: float) -> dict:
+    """`_run_em`'s iterations (on the threads it chose)."""
     b = state.means.shape[0]
     n, d = x.shape
     feats = _Features(x, sample_weight)
@@ -361,6 +397,13 @@ def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
             _init_state(x, [k] * repeat, init, _start_generators(seed, x.device)[which],
                         reg_covar, sample_weight) for k in n_components])
 
+    with _threads_for(x, int(n_init) * sum(int(k) for k in n_components)):
+        return _run_starts_on(x, n_components, more, starts, desc, options)
+
+
+def _run_starts_on(x: Tensor, n_components: Sequence[int], more: int, starts, desc: str,
+                   options: dict) -> dict:
+    """`_run_starts`'s initialisations and EM runs (on the threads it chose)."""
     state = starts(0, 1)
     result = _run_em(x, state, desc=desc, **options)
     result["valid"] = state.valid
