@@ -111,10 +111,15 @@ def grouped_sweep_rows(args) -> list[tuple]:
     # the early stop right after, against the same peer time (the peer fits every K)
     t_early, (best_e, scores_e) = best_time(
         lambda: select_n_components(xgt, sweep, **options), args.sweep_repeats)
-    return [(f"{label}, every K", t_full, t_sk, peer_name,
-             f"best K {best.n_components} ({len(scores)} K fitted) vs K {sk_k} (true 5)"),
-            (f"{label}, early stop", t_early, t_sk, peer_name,
-             f"best K {best_e.n_components} ({len(scores_e)} K fitted) vs K {sk_k} (true 5)")]
+
+    def note(model, got: dict) -> str:
+        k = model.n_components   # our score (-2 held-out log-lik) at our K and at the peer's
+        at_peer = f", {got[sk_k]:.1f} at K {sk_k}" if sk_k in got and sk_k != k else ""
+        return (f"best K {k} ({len(got)} K fitted; score {got[k]:.1f}{at_peer}) vs K {sk_k} "
+                f"(true 5)")
+
+    return [(f"{label}, every K", t_full, t_sk, peer_name, note(best, scores)),
+            (f"{label}, early stop", t_early, t_sk, peer_name, note(best_e, scores_e))]
 
 
 def main() -> None:
