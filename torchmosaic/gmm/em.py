@@ -38,9 +38,10 @@ from torchmosaic.gmm.density import (
 )
 from torchmosaic.progress import bar
 
-#: Below this many ``rows x features x components`` per EM iteration, EM on the CPU runs on
+#: Below this many ``rows x features x components`` per EM iteration (about 33 M: every model
+#: of a module, and the single baseline of README's Task example), EM on the CPU runs on
 #: one thread (`_threads_for`).
-_ONE_THREAD_WORK = 1 << 22
+_ONE_THREAD_WORK = 1 << 25
 
 
 @contextlib.contextmanager
