@@ -631,7 +631,7 @@ def test_heldout_with_groups_scores_five_grouped_folds():
     assert by_fold[1] != pytest.approx(scores[1]) and three[1] != pytest.approx(scores[1])
 
 
-@pytest.mark.parametrize("criterion", ["bic", "heldout"])
+@pytest.mark.parametrize("criterion", ["bic", pytest.param("heldout", marks=pytest.mark.slow)])
 def test_early_stopping_picks_the_full_sweeps_k_with_fewer_fits(criterion):
     # a clear case: 4 well separated clusters in 3-D, 16 segments of 100 rows
     rng = np.random.default_rng(15)
