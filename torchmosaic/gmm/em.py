@@ -10,13 +10,18 @@ The E-step evaluates ``log w_k + log N(x | k)`` with the expanded quadratic form
 against per-component coefficients), and the exact form
 (:func:`torchmosaic.gmm.density.whitened_log_prob`) for the few components the expansion
 would round badly.
+
+Small problems (the models of a module: a few hundred rows, a few dozen components) run on
+one CPU thread (`_threads_for`): their GEMMs and batched Cholesky factorizations are too
+small to split, and on shared cores the threads' synchronization made them up to 8x slower.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import Tensor
@@ -32,6 +37,28 @@ from torchmosaic.gmm.density import (
     whitened_log_prob,
 )
 from torchmosaic.progress import bar
+
+#: Below this many ``rows x features x components`` per EM iteration (about 33 M: every model
+#: of a module, and the single baseline of README's Task example), EM on the CPU runs on
+#: one thread (`_threads_for`).
+_ONE_THREAD_WORK = 1 << 25
+
+
+@contextlib.contextmanager
+def _threads_for(x: Tensor, n_columns: int) -> Iterator[None]:
+    """Run the enclosed EM on one CPU thread when it is small: ``x`` (N, D) the rows,
+    ``n_columns`` the components of the whole batch. Restores torch's thread count after."""
+    n, d = x.shape
+    work = n * (1 + d + d * (d + 1) // 2) * max(int(n_columns), 1)
+    threads = torch.get_num_threads()
+    if x.device.type != "cpu" or threads == 1 or work >= _ONE_THREAD_WORK:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 _LLOYD_ITERATIONS = 20
 
@@ -265,6 +292,16 @@ def _run_em(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol:
     for a fresh start, the last ``lower_bound_`` for a warm start (scikit-learn's
     ``warm_start``).
     """
+    with _threads_for(x, state.means.shape[0] * state.means.shape[1]):
+        return _run_em_loop(x, state, reg_covar=reg_covar, max_iter=max_iter, tol=tol,
+                            sample_weight=sample_weight, progress=progress, desc=desc,
+                            previous_bound=previous_bound)
+
+
+def _run_em_loop(x: Tensor, state: _EMState, *, reg_covar: float, max_iter: int, tol: float,
+                 sample_weight: Tensor | None, progress: bool, desc: str,
+                 previous_bound: float) -> dict:
+    """`_run_em`'s iterations (on the threads it chose)."""
     b = state.means.shape[0]
     n, d = x.shape
     feats = _Features(x, sample_weight)
@@ -331,9 +368,9 @@ def _start_generators(seed: int, device) -> tuple[torch.Generator, torch.Generat
 
 
 def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
-                generators: tuple[torch.Generator, torch.Generator], *, reg_covar: float,
-                max_iter: int, tol: float, sample_weight: Tensor | None,
-                progress: bool = False, desc: str = "EM") -> dict:
+                generators: tuple[torch.Generator, torch.Generator] | None, *,
+                reg_covar: float, max_iter: int, tol: float, sample_weight: Tensor | None,
+                progress: bool = False, desc: str = "EM", seed: int | None = None) -> dict:
     """``n_init`` initialisations and EM runs for each entry of ``n_components``.
 
     Returns `_run_em`'s result with the rows grouped by entry (the starts of entry ``i`` are
@@ -343,18 +380,38 @@ def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
     result is the same to the last bit and the best of ``n_init`` starts is never worse than
     one start (scikit-learn runs its starts one after another and has the same property).
     The other starts draw from ``generators[1]`` and run as a second batch.
+
+    With ``seed`` (and ``generators=None``), every entry draws its starts from its own fresh
+    ``_start_generators(seed)``: entry ``K`` then starts exactly as a lone fit of ``K``
+    components with that seed, whichever entries share its batch (`select_n_components`
+    relies on this, so that its chunks and folds do not change any candidate's start).
     """
-    first, restarts = generators
     options = {"reg_covar": reg_covar, "max_iter": max_iter, "tol": tol,
                "sample_weight": sample_weight, "progress": progress}
-    state = _init_state(x, n_components, init, first, reg_covar, sample_weight)
+    more = int(n_init) - 1
+
+    def starts(which: int, repeat: int) -> _EMState:
+        entries = [k for k in n_components for _ in range(repeat)]
+        if seed is None:
+            return _init_state(x, entries, init, generators[which], reg_covar, sample_weight)
+        return _stack_states([
+            _init_state(x, [k] * repeat, init, _start_generators(seed, x.device)[which],
+                        reg_covar, sample_weight) for k in n_components])
+
+    with _threads_for(x, int(n_init) * sum(int(k) for k in n_components)):
+        return _run_starts_on(x, n_components, more, starts, desc, options)
+
+
+def _run_starts_on(x: Tensor, n_components: Sequence[int], more: int, starts, desc: str,
+                   options: dict) -> dict:
+    """`_run_starts`'s initialisations and EM runs (on the threads it chose)."""
+    state = starts(0, 1)
     result = _run_em(x, state, desc=desc, **options)
     result["valid"] = state.valid
-    if int(n_init) == 1:
+    if more == 0:
         return result
-    m, more = len(n_components), int(n_init) - 1
-    state = _init_state(x, [k for k in n_components for _ in range(more)], init, restarts,
-                        reg_covar, sample_weight)
+    m = len(n_components)
+    state = starts(1, more)
     extra = _run_em(x, state, desc=f"{desc} (restarts)", **options)
     extra["valid"] = state.valid
     order = [row for i in range(m) for row in [i] + [m + i * more + j for j in range(more)]]
@@ -364,6 +421,22 @@ def _run_starts(x: Tensor, n_components: Sequence[int], n_init: int, init: str,
             both = torch.cat([value, extra[key]])
             merged[key] = both[torch.as_tensor(order, device=both.device)]
     return merged
+
+
+def _stack_states(states: Sequence[_EMState]) -> _EMState:
+    """One batch of the mixtures of ``states``, padded to the largest K (padded components:
+    weight 0, mean 0, identity covariance, not ``valid``)."""
+    k = max(s.means.shape[1] for s in states)
+    parts: dict[str, list[Tensor]] = {"lw": [], "mu": [], "cov": [], "valid": []}
+    for s in states:
+        b, ks, d = s.means.shape
+        pad = k - ks
+        parts["lw"].append(torch.nn.functional.pad(s.log_weights, (0, pad), value=-math.inf))
+        parts["mu"].append(torch.nn.functional.pad(s.means, (0, 0, 0, pad)))
+        eye = torch.eye(d, dtype=s.covariances.dtype, device=s.covariances.device)
+        parts["cov"].append(torch.cat([s.covariances, eye.expand(b, pad, d, d)], 1))
+        parts["valid"].append(torch.nn.functional.pad(s.valid, (0, pad), value=False))
+    return _EMState(*(torch.cat(parts[key]) for key in ("lw", "mu", "cov", "valid")))
 
 
 def _warn_not_converged(what: str, fits: Sequence[tuple[str, Sequence[float]]], max_iter: int,
