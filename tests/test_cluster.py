@@ -181,3 +181,125 @@ def test_bad_inputs_raise_clear_errors():
         threshold_from_groups(good, [0, 0], margin=-0.1)
     with pytest.raises(ValueError, match="different lengths"):
         adjusted_rand_index([0, 1], [0, 1, 2])
+
+
+# ---- issue 19: discovery for thousands of series without O(N^3) steps --------------------
+
+def _random_matrices(count=8, seed=10):
+    """Random symmetric matrices (uniform, Gaussian blobs, integer distances with ties)."""
+    from scipy.spatial.distance import cdist
+
+    rng = np.random.default_rng(seed)
+    for k in range(count):
+        n = int(rng.integers(6, 90))
+        if k % 3 == 0:
+            a = rng.random((n, n))
+            d = (a + a.T) / 2
+        elif k % 3 == 1:
+            centres = rng.normal(scale=3.0, size=(4, 3))
+            pts = centres[rng.integers(0, 4, n)] + 0.5 * rng.normal(size=(n, 3))
+            d = cdist(pts, pts)
+        else:  # many tied merge heights
+            a = rng.integers(1, 5, (n, n)).astype(float)
+            d = np.minimum(a, a.T)
+        np.fill_diagonal(d, 0.0)
+        yield d, float(np.quantile(d[np.triu_indices(n, 1)], rng.uniform(0.02, 0.5)))
+
+
+def _algorithm1_reference(d, threshold):
+    """Algorithm 1 as the module docstring states it, recomputing every average linkage
+    from the members (the slow, literal transcription)."""
+    clusters = [[i] for i in range(len(d))]
+    passes = []
+    merged = True
+    while merged:
+        merged = False
+        level = []
+        for start in [c[0] for c in clusters]:  # clusters at the pass start, in series order
+            here = [c for c in clusters if c[0] == start]
+            if not here or len(clusters) < 2:
+                continue
+            a = here[0]
+            others = [c for c in clusters if c is not a]
+            avg = [d[np.ix_(a, c)].mean() for c in others]
+            b = others[int(np.argmin(avg))]
+            if min(avg) < threshold:
+                level.append((sorted(a), sorted(b), float(min(avg))))
+                a.extend(b)
+                clusters.remove(b)
+                merged = True
+        if level:
+            passes.append(level)
+    return sorted(sorted(c) for c in clusters), passes
+
+
+def test_algorithm1_equals_its_literal_transcription():
+    for d, threshold in _random_matrices():
+        result = agglomerative(torch.tensor(d), threshold)
+        groups, passes = _algorithm1_reference(d, threshold)
+        labels = result.labels.numpy()
+        assert sorted(np.flatnonzero(labels == k).tolist()
+                      for k in range(result.n_clusters)) == groups
+        members = {i: [i] for i in range(len(d))}
+        got = []
+        for level in result.history:
+            got.append([])
+            for m in level:
+                got[-1].append((sorted(members[m.a]), sorted(members[m.b]), m.distance))
+                members[m.new_id] = members.pop(m.a) + members.pop(m.b)
+        assert [[(a, b) for a, b, _ in level] for level in got] == \
+            [[(a, b) for a, b, _ in level] for level in passes]
+        np.testing.assert_allclose([x for level in got for _, _, x in level],
+                                   [x for level in passes for _, _, x in level], rtol=1e-12)
+
+
+def test_to_linkage_above_the_threshold_is_scipys_average_linkage():
+    from scipy.cluster.hierarchy import linkage
+    from scipy.spatial.distance import squareform
+
+    for d, threshold in _random_matrices(seed=11):
+        if len(np.unique(d)) < d.size // 4:
+            continue  # tied heights: scipy and a greedy search may pick different ties
+        # a threshold below every distance: Algorithm 1 merges nothing, so the whole tree is
+        # the average-linkage join of the singletons
+        tiny = agglomerative(torch.tensor(d), float(d[d > 0].min()) / 2)
+        assert tiny.n_clusters == len(d)
+        ref = linkage(squareform(d, checks=False), method="average")
+        z = tiny.to_linkage()
+        np.testing.assert_array_equal(z[:, [0, 1, 3]], ref[:, [0, 1, 3]])
+        np.testing.assert_allclose(z[:, 2], ref[:, 2], rtol=1e-12)
+        # above Algorithm 1's merges: the same join of its final clusters, brute force
+        result = agglomerative(torch.tensor(d), threshold)
+        z = result.to_linkage()
+        n, done = len(d), len(d) - result.n_clusters
+        members = {i: [i] for i in range(n)}
+        for k, row in enumerate(z[:done]):
+            members[n + k] = members.pop(int(row[0])) + members.pop(int(row[1]))
+        for k, row in enumerate(z[done:], start=done):
+            ids = sorted(members)
+            best = min(((d[np.ix_(members[a], members[b])].mean(), a, b)
+                        for i, a in enumerate(ids) for b in ids[i + 1:]))
+            assert (int(row[0]), int(row[1])) == best[1:]
+            assert row[2] == pytest.approx(best[0], rel=1e-12)
+            members[n + k] = members.pop(best[1]) + members.pop(best[2])
+
+
+def test_threshold_auto_scores_every_cut_as_sklearn_does():
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+    from sklearn.metrics import silhouette_score as sk_silhouette
+
+    from torchmosaic.cluster import threshold_auto
+
+    for d, _ in _random_matrices(seed=12):
+        auto = threshold_auto(torch.tensor(d), min_silhouette=0.0)
+        z = linkage(squareform(d, checks=False), method="average")
+        expected = {}
+        for k in range(2, len(d)):
+            labels = fcluster(z, k, criterion="maxclust")
+            if len(np.unique(labels)) == k:   # tied heights: no cut into exactly k
+                expected[k] = sk_silhouette(d, labels, metric="precomputed")
+        assert auto.scores.keys() == expected.keys()
+        np.testing.assert_allclose([auto.scores[k] for k in expected], list(expected.values()),
+                                   rtol=0, atol=1e-12)
+        assert auto.n_clusters == max(expected, key=lambda k: (expected[k], -k))

@@ -17,6 +17,12 @@ every decision uses the true average distances of the clusters as they are at th
 Consequently the *stop property* holds: after the last pass no pair of clusters has an
 average distance below the threshold (each cluster's nearest neighbour is at or above it).
 
+Cost (issue 19): each visit and each merge costs O(N) (clusters keep fixed slots in one
+(N, N) table of running sums), so a pass is O(N^2) time and the table O(N^2) memory;
+:meth:`Clustering.to_linkage` joins the final clusters by the nearest-neighbour chain
+(O(K^2)), and :func:`threshold_auto` scores all N - 2 cuts by replaying the merges with
+running sums instead of one O(N^2) silhouette per cut. 2,000 series take seconds.
+
 ``method="average"`` is the reference: scipy's average linkage (UPGMA, which always merges
 the globally closest pair) cut at the same threshold. On well-separated data both agree; they
 can differ where clusters chain, because Algorithm 1 lets the visited cluster merge with its
@@ -102,30 +108,74 @@ class Clustering:
         rows = [[m.a, m.b, m.distance, m.size] for m in merges]
         if self.distances is not None and self.n_clusters > 1:
             # join the final clusters with average linkage (distances >= threshold)
-            dist = self.distances.to(torch.float64)
             members = {i: [i] for i in range(n)}
-            alive = set(range(n))
             for m in merges:
-                members[m.new_id] = members[m.a] + members[m.b]
-                alive.difference_update((m.a, m.b))
-                alive.add(m.new_id)
-            alive = sorted(alive)
-            next_id = n + len(merges)
-            while len(alive) > 1:
-                best = None
-                for p in range(len(alive)):
-                    for q in range(p + 1, len(alive)):
-                        ma, mb = members[alive[p]], members[alive[q]]
-                        d = float(dist[ma][:, mb].mean())
-                        if best is None or d < best[0]:
-                            best = (d, p, q)
-                d, p, q = best
-                a, b = alive[p], alive[q]
-                members[next_id] = members[a] + members[b]
-                rows.append([a, b, d, len(members[next_id])])
-                alive = [x for x in alive if x not in (a, b)] + [next_id]
-                next_id += 1
+                members[m.new_id] = members.pop(m.a) + members.pop(m.b)
+            ids = sorted(members)
+            rows += _average_linkage([members[i] for i in ids], ids, n + len(merges),
+                                     self.distances.to(torch.float64).numpy())
         return np.asarray(rows, dtype=np.float64).reshape(-1, 4)
+
+
+def _average_linkage(groups: list[list[int]], ids: list[int], next_id: int,
+                     distances: np.ndarray) -> list[list[float]]:
+    """Average linkage (UPGMA) of the clusters ``groups`` (linkage ids ``ids``), as scipy's
+    linkage rows ``[id_a, id_b, distance, size]`` with new ids from ``next_id``.
+
+    The nearest-neighbour chain (Muellner 2011, scipy's algorithm for average linkage): O(K^2)
+    time for K clusters, from their summed cross-pair distances (one O(N^2) pass over the
+    matrix). Its merges sorted by distance (stably) are the globally-closest-pair merges.
+    """
+    k = len(groups)
+    order = np.concatenate([np.asarray(g, dtype=np.int64) for g in groups])
+    starts = np.cumsum([0] + [len(g) for g in groups[:-1]])
+    permuted = distances[np.ix_(order, order)]
+    sums = np.add.reduceat(np.add.reduceat(permuted, starts, axis=0), starts, axis=1)  # (K, K)
+    del permuted
+    sizes = np.array([len(g) for g in groups], dtype=np.float64)
+    dead = np.zeros(k)
+    found = []                                   # (distance, slot a, slot b) in chain order
+    chain: list[int] = []
+    for _ in range(k - 1):
+        while True:
+            if not chain:
+                chain.append(int(np.flatnonzero(dead == 0.0)[0]))
+            a = chain[-1]
+            avg = sums[a] / (sizes[a] * sizes) + dead
+            avg[a] = math.inf
+            b = int(np.argmin(avg))
+            if len(chain) > 1 and avg[chain[-2]] <= avg[b]:
+                b = chain[-2]                    # ties: back along the chain (it terminates)
+            if len(chain) > 1 and b == chain[-2]:
+                break
+            chain.append(b)
+        chain.pop()
+        chain.pop()
+        found.append((float(avg[b]), a, b))
+        sums[a] += sums[b]                       # b joins a's slot
+        sums[:, a] += sums[:, b]
+        sizes[a] += sizes[b]
+        dead[b] = math.inf
+    # sorted merges, relabelled through a union-find of the slots (scipy's ``label`` step)
+    parent = list(range(k))
+    label = list(ids)
+    size = [len(g) for g in groups]
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    rows = []
+    for dist, a, b in sorted(found, key=lambda t: t[0]):
+        ra, rb = root(a), root(b)
+        rows.append([min(label[ra], label[rb]), max(label[ra], label[rb]), dist,
+                     size[ra] + size[rb]])
+        parent[rb] = ra
+        label[ra], size[ra] = next_id, size[ra] + size[rb]
+        next_id += 1
+    return rows
 
 
 def _check_distances(distances) -> Tensor:
@@ -168,48 +218,53 @@ def _relabel(groups_of_points: list[list[int]], n: int) -> Tensor:
     return labels
 
 
+def _alive_members(members: list[list[int]], dead: np.ndarray) -> list[list[int]]:
+    return [members[p] for p in np.flatnonzero(dead == 0.0).tolist()]
+
+
 def _algorithm1(d: Tensor, threshold: float):
     n = d.shape[0]
-    clusters = [[i] for i in range(n)]  # members, in list order = order of smallest member
-    ids = list(range(n))  # linkage id of each cluster
-    sums = d.clone()  # sums[p, q] = sum of cross-pair distances of clusters p and q
-    sizes = torch.ones(n, dtype=torch.float64)
+    # Clusters live in fixed slots (a merged cluster keeps the slot of the visitor A, B's slot
+    # is retired), so the slot order is the order of smallest members and nothing is copied
+    # on a merge: each visit and each merge costs O(N), a pass O(N^2) (not O(N^3)).
+    members = [[i] for i in range(n)]
+    ids = list(range(n))                     # linkage id of the cluster in each slot
+    sums = d.numpy().copy()                  # sums[p, q]: summed cross-pair distances
+    sizes = np.ones(n)
+    dead = np.zeros(n)                       # +inf on retired slots
+    alive = n
     next_id = n
     history, levels = [], []
     mergeable = True
     while mergeable:  # one pass = one hierarchy level
         mergeable = False
         level = []
-        visit = [ids[p] for p in range(len(clusters))]
-        for cid in visit:
-            if cid not in ids:  # absorbed into another cluster earlier in this pass
+        for a in np.flatnonzero(dead == 0.0).tolist():   # the clusters at the pass's start
+            if dead[a] != 0.0:    # absorbed into another cluster earlier in this pass
                 continue
-            a = ids.index(cid)
-            if len(clusters) < 2:
+            if alive < 2:
                 break
-            avg = sums[a] / (sizes[a] * sizes)  # average linkage to every cluster
+            avg = sums[a] / (sizes[a] * sizes) + dead  # average linkage to every cluster
             avg[a] = math.inf
-            b = int(torch.argmin(avg))  # first minimum: smallest member order
+            b = int(np.argmin(avg))  # first minimum: smallest member order
             dist = float(avg[b])
             if dist < threshold:
-                # merge B into A: A keeps its place in the visiting order
-                clusters[a] = clusters[a] + clusters[b]
+                # merge B into A: A keeps its slot, so its place in the visiting order
+                members[a] = members[a] + members[b]
                 sums[a] += sums[b]
                 sums[:, a] += sums[:, b]
                 sums[a, a] = 0.0
                 sizes[a] += sizes[b]
-                level.append(Merge(ids[a], ids[b], dist, len(clusters[a]), next_id))
+                dead[b] = math.inf
+                alive -= 1
+                level.append(Merge(ids[a], ids[b], dist, len(members[a]), next_id))
                 ids[a] = next_id
                 next_id += 1
-                keep = [p for p in range(len(clusters)) if p != b]
-                sums = sums[keep][:, keep]
-                sizes = sizes[keep]
-                del clusters[b], ids[b]
                 mergeable = True
         if level:
             history.append(level)
-            levels.append(_relabel(clusters, n))
-    return clusters, history, levels
+            levels.append(_relabel(_alive_members(members, dead), n))
+    return _alive_members(members, dead), history, levels
 
 
 def _scipy_average(d: Tensor, threshold: float):
@@ -324,6 +379,67 @@ def silhouette_score(distances, labels) -> float:
     return float(s.mean())
 
 
+def _cut_silhouettes(d: np.ndarray, z: np.ndarray, top: int) -> dict:
+    """Mean silhouette of every cut of the linkage tree ``z`` into k = 2..top clusters.
+
+    The cut into k clusters is the partition after the first N - k merges of ``z`` (what
+    ``fcluster(z, k, "maxclust")`` returns); where the merge heights on both sides of it tie
+    there is no such cut (fcluster gives fewer clusters) and k is skipped. Instead of one
+    O(N^2) silhouette per cut (O(N^3) over all cuts), the merges are replayed with running
+    sums ``sums[i, c]`` of each series' distances to each cluster: a merge changes ``a(i)``
+    only for the merged cluster's members, and ``b(i)`` only for the series whose nearest
+    other cluster was one of the two merged (the merged cluster's mean distance is a
+    weighted mean of theirs, never below the smaller), so each merge recomputes few rows.
+
+    d : ndarray, shape (N, N); z : ndarray, shape (N - 1, 4). Returns {k: mean silhouette}.
+    """
+    n = d.shape[0]
+    sums = d.copy()                                  # (N, C) summed distances to cluster slots
+    sizes = np.ones(n)
+    dead = np.zeros(n)                               # +inf on retired slots
+    slot_of = np.arange(n)                           # cluster slot of each series
+    members = [[i] for i in range(n)]
+    slot_of_id = list(range(n))                      # linkage id -> slot
+    everyone = np.arange(n)
+    own = np.zeros(n)                                # a(i)
+    other = np.empty(n)                              # b(i)
+    nearest = np.empty(n, dtype=np.int64)            # the cluster slot giving b(i)
+    silhouette = np.zeros(n)                         # s(i), 0 for a series alone
+
+    def update_nearest(rows: np.ndarray) -> None:
+        means = sums[rows] / sizes + dead            # (R, C)
+        means[np.arange(rows.size), slot_of[rows]] = math.inf
+        nearest[rows] = np.argmin(means, axis=1)
+        other[rows] = means[np.arange(rows.size), nearest[rows]]
+
+    def update_silhouette(rows: np.ndarray) -> None:
+        a, b = own[rows], other[rows]
+        with np.errstate(invalid="ignore"):  # b = inf at the last merge (one cluster left)
+            s = (b - a) / np.maximum(np.maximum(a, b), 1e-300)
+        silhouette[rows] = np.where(sizes[slot_of[rows]] > 1, s, 0.0)
+
+    update_nearest(everyone)
+    scores = {}
+    for m in range(n - 1):
+        p, q = slot_of_id[int(z[m, 0])], slot_of_id[int(z[m, 1])]
+        sums[:, p] += sums[:, q]                     # q joins p's slot
+        sizes[p] += sizes[q]
+        dead[q] = math.inf
+        members[p] += members[q]
+        merged = np.asarray(members[p])
+        slot_of[merged] = p
+        slot_of_id.append(p)
+        own[merged] = sums[merged, p] / (sizes[p] - 1)
+        stale = np.flatnonzero((nearest == p) | (nearest == q))
+        if stale.size:
+            update_nearest(stale)
+        update_silhouette(np.union1d(merged, stale))
+        k = n - m - 1
+        if 2 <= k <= top and z[m + 1, 2] > z[m, 2]:
+            scores[k] = float(silhouette.mean())
+    return scores
+
+
 @dataclass(frozen=True)
 class AutoThreshold:
     """Result of :func:`threshold_auto`.
@@ -391,7 +507,7 @@ def threshold_auto(distances, *, max_clusters: int | None = None,
     -------
     AutoThreshold
     """
-    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.cluster.hierarchy import linkage
     from scipy.spatial.distance import squareform
 
     d = _check_distances(distances)
@@ -405,12 +521,7 @@ def threshold_auto(distances, *, max_clusters: int | None = None,
     top = min(top, n - 1)
     z = linkage(squareform(d.numpy(), checks=False), method="average")
     heights = np.maximum.accumulate(z[:, 2])  # UPGMA heights are monotone; guard rounding
-    scores = {}
-    for k in range(2, top + 1):
-        labels = fcluster(z, k, criterion="maxclust")
-        if len(np.unique(labels)) != k:  # tied heights: no cut with exactly k clusters
-            continue
-        scores[k] = silhouette_score(d, torch.as_tensor(labels))
+    scores = _cut_silhouettes(d.numpy(), z, top)
     if not scores:
         raise ValueError("no cut of the dendrogram could be scored (all merge heights tied); "
                          "set a fixed cluster.threshold")
