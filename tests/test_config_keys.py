@@ -88,6 +88,9 @@ CLUSTER_CASES = {  # discover_modules and the module reference trajectory
     "cluster.reference": "medoid",
     "cluster.barycenter_gamma": 1.0,
     "cluster.barycenter_max_iter": 1,
+    "cluster.backend": "dask",
+    "cluster.scheduler_address": "a test cluster's",   # replaced by its address
+    "cluster.tile_size": 1,
 }
 MODEL_CASES = {  # fit_task_modules
     "model.selection": "heldout",
@@ -362,8 +365,71 @@ def _cluster_fingerprint(demos, cluster: ClusterConfig, key: str) -> dict:
     return found
 
 
+_TILE_KEYS = ("cluster.backend", "cluster.scheduler_address", "cluster.tile_size")
+
+
+def _where_tiles_ran(demos, cluster: ClusterConfig, monkeypatch, dask_cluster) -> dict:
+    """Distances, and the tiles computed here, on the test's Dask cluster and on a
+    LocalCluster that the run started itself."""
+    from torchmosaic import dtw
+
+    here, real = [], dtw._run_tile
+    monkeypatch.setattr(dtw, "_run_tile", lambda job: here.append(job[4:6]) or real(job))
+    started = []
+    if dask_cluster is not None:
+        import distributed
+
+        real_cluster = distributed.LocalCluster
+
+        def local_cluster(**kwargs):   # a started LocalCluster, in threads (quick to start)
+            started.append(kwargs)
+            return real_cluster(n_workers=1, processes=False, dashboard_address=None)
+
+        monkeypatch.setattr(distributed, "LocalCluster", local_cluster)
+        before = set(dask_cluster.scheduler.task_prefixes)
+    distances, _, _ = pipeline.discover_modules(demos, cluster)
+    monkeypatch.undo()
+    found = {"distances": _round(distances, 12), "tiles here": sorted(here),
+             "local clusters started": len(started)}
+    if dask_cluster is not None:
+        found["on the test cluster"] = sorted(set(dask_cluster.scheduler.task_prefixes) - before)
+    return found
+
+
+def _check_tile_key(key, demos, monkeypatch):
+    if key == "cluster.tile_size":   # 4 series: 1 tile of 256, or 10 tiles of 1
+        before = _where_tiles_ran(demos, ClusterConfig(), monkeypatch, None)
+        after = _where_tiles_ran(demos, ClusterConfig(tile_size=1), monkeypatch, None)
+        assert len(before["tiles here"]) == 1 and len(after["tiles here"]) == 10
+        assert before["distances"] == after["distances"]
+        return
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as dask_cluster:
+        address = dask_cluster.scheduler_address
+        if key == "cluster.backend":
+            base = ClusterConfig(scheduler_address=address)
+            changed = dataclasses.replace(base, backend="dask")
+        else:
+            base = ClusterConfig(backend="dask")
+            changed = dataclasses.replace(base, scheduler_address=address)
+        validate(_set(Config(), "cluster", changed))
+        before = _where_tiles_ran(demos, base, monkeypatch, dask_cluster)
+        after = _where_tiles_ran(demos, changed, monkeypatch, dask_cluster)
+    assert before["distances"] == after["distances"]
+    assert after["on the test cluster"]            # the tiles went to the test cluster
+    if key == "cluster.backend":      # local: computed here, nothing sent to the cluster
+        assert before["tiles here"] and before["on the test cluster"] == []
+    else:                             # null: a LocalCluster of its own, not the test's
+        assert before["local clusters started"] == 1 and before["on the test cluster"] == []
+        assert after["local clusters started"] == 0
+
+
 @pytest.mark.parametrize("key", CLUSTER_CASES)
-def test_cluster_key(key, demos):
+def test_cluster_key(key, demos, monkeypatch):
+    if key in _TILE_KEYS:   # the matrix is the same by design: where its tiles ran differs
+        _check_tile_key(key, demos, monkeypatch)
+        return
     base = ClusterConfig(barycenter_max_iter=3)
     if key == "cluster.algorithm":
         base = dataclasses.replace(base, threshold=1e3)     # merge all: the order differs

@@ -167,6 +167,15 @@ class ClusterConfig:
         Soft-DTW smoothing of each cluster's barycenter (the module's reference trajectory).
     barycenter_max_iter : int
         Optimizer iterations of the barycenter.
+    backend : str
+        Where the pairwise matrix's tiles run: ``"local"`` (this process) or ``"dask"`` (a
+        Dask cluster, ``pip install "torchmosaic[distributed]"``; docs/distributed.md).
+    scheduler_address : str or None
+        With ``backend="dask"``: the scheduler (``"tcp://host:8786"``); ``None`` starts a
+        ``LocalCluster`` on this machine.
+    tile_size : int
+        Series per side of a tile of the pairwise matrix (>= 1); more tiles, more workers
+        busy. The matrix does not depend on it.
     """
 
     method: str = "divergence"
@@ -179,6 +188,9 @@ class ClusterConfig:
     reference: str = "barycenter"
     barycenter_gamma: float = 0.1
     barycenter_max_iter: int = 30
+    backend: str = "local"
+    scheduler_address: str | None = None
+    tile_size: int = 256
 
 
 @dataclass
@@ -518,6 +530,12 @@ def validate(cfg: Any) -> Any:
     choice("cluster.reference", ("barycenter", "medoid"))
     positive("cluster.barycenter_gamma")
     integer("cluster.barycenter_max_iter", 1)
+    choice("cluster.backend", ("local", "dask"))
+    address = _get(cfg, "cluster.scheduler_address")
+    if address is not None and (not isinstance(address, str) or not address.strip()):
+        fail("cluster.scheduler_address", "must be a Dask scheduler address or null",
+             "set cluster.scheduler_address=tcp://host:8786 (null: a local cluster)")
+    integer("cluster.tile_size", 1)
     # model
     choice("model.selection", SELECTIONS)
     for key in ("model.forward_candidates", "model.inverse_candidates", "model.single_candidates"):

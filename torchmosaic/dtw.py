@@ -53,6 +53,8 @@ __all__ = [
     "dtw",
     "dtw_path",
     "pairwise",
+    "pairwise_tiles",
+    "pairwise_tile",
     "barycenter",
     "kernel_available",
 ]
@@ -791,7 +793,7 @@ _NORMALIZE = (None, "none", "path")
 def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
              normalize: str | None = "path", band: int | None = None,
              chunk_size: int | None = None, progress: bool = False, lengths=None,
-             backend: str = "auto") -> Tensor:
+             backend: str = "auto", tile_size: int | None = None, executor=None) -> Tensor:
     """Pairwise distance matrix of a set of time series, computed over i <= j only.
 
     Parameters
@@ -826,6 +828,14 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
     lengths : Tensor, shape (N,), optional
         Lengths for a padded ``series`` tensor.
     backend : {"auto", "torch", "cpp"}
+    tile_size : int, optional
+        Series per side of a tile (default :data:`TILE_SIZE`, 256): the no-grad matrix is
+        computed tile by tile (:func:`pairwise_tiles`, :func:`pairwise_tile`), which bounds
+        the working memory and gives ``progress`` one step per tile.
+    executor : concurrent.futures.Executor, optional
+        Runs the tiles (its ``map``), e.g. a Dask cluster's
+        (:func:`torchmosaic.distributed.dask_executor`); default: in this process, one tile
+        after the other (the C++ kernel uses every core on each). The matrix is the same.
 
     Returns
     -------
@@ -860,63 +870,128 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
     if method != "dtw" and _wants_grad(padded):
         return _pairwise_soft_grad(padded, ln, method, gamma, normalize, band, chunk_size,
                                    progress)
+    if tile_size is not None and (isinstance(tile_size, bool) or not isinstance(tile_size, int)
+                                  or tile_size < 1):
+        raise ValueError(f"tile_size must be a positive int or None, got {tile_size!r}")
     with torch.no_grad():
         padded = _check_series(padded.detach(), ln, "series")
         n = padded.shape[0]
-        iu, ju = torch.triu_indices(n, n, offset=0 if method != "dtw" else 1)
-        iu, ju = iu.to(padded.device), ju.to(padded.device)
         out = padded.new_zeros((n, n))
         plen = padded.new_ones((n, n))
-        use_cpp = _use_cpp(backend, padded)
-        if iu.numel() == 0:
-            return out
-        if use_cpp:
-            ext = _extension()
-            xs, lc = padded.contiguous(), ln.cpu()
-            pb = bar(1, enabled=progress, desc=f"pairwise {method}")
-            if method == "dtw":
-                vals, lens = ext.hard_forward(xs, xs, lc, lc, iu.cpu(), ju.cpu(), _band_arg(band))
-                vals = vals.sqrt()
-            else:
-                vals, lens = ext.soft_forward(xs, xs, lc, lc, iu.cpu(), ju.cpu(), gamma,
-                                              _band_arg(band), normalize == "path")
+        tiles = pairwise_tiles(n, tile_size or TILE_SIZE)
+        settings = {"method": method, "gamma": gamma, "normalize": normalize, "band": band,
+                    "backend": backend, "chunk_size": chunk_size}
+        jobs = [(padded[r0:r1], ln[r0:r1], padded[c0:c1], ln[c0:c1], r0, c0, settings)
+                for r0, r1, c0, c1 in tiles]
+        done = map(_run_tile, jobs) if executor is None else executor.map(_run_tile, jobs)
+        pb = bar(len(tiles), enabled=progress, desc=f"pairwise {method}")
+        for (r0, r1, c0, c1), (vals, lens) in zip(tiles, done):
+            out[r0:r1, c0:c1] = vals
+            plen[r0:r1, c0:c1] = lens
             pb.update(1)
-            pb.close()
-            out[iu, ju] = vals
-            if normalize == "path":
-                plen[iu, ju] = lens
-        else:
-            # batch pairs of similar lengths together to limit padding work
-            order = torch.argsort(ln[iu] * (ln.max() + 1) + ln[ju])
-            iu_s, ju_s = iu[order], ju[order]
-            t = padded.shape[1]
-            if chunk_size is None:
-                item = (padded.element_size() if method == "dtw"
-                        else torch.empty(0, dtype=_dp_dtype(padded)).element_size())
-                per_pair = (t + 2) ** 2 * item * 3
-                chunk_size = max(1, (256 << 20) // per_pair)
-            starts = range(0, iu_s.numel(), chunk_size)
-            pb = bar(len(starts), enabled=progress, desc=f"pairwise {method}")
-            for s in starts:
-                a, b = iu_s[s:s + chunk_size], ju_s[s:s + chunk_size]
-                la, lb = ln[a], ln[b]
-                xa = padded[a, : int(la.max())]
-                xb = padded[b, : int(lb.max())]
-                if method == "dtw":
-                    _, v, pl = _dtw_torch(xa, xb, la, lb, band)
-                    v = v.sqrt()
-                else:
-                    cost = _soft_cost(xa, xb, la, lb, band)
-                    r, pmat = _soft_forward_torch(cost, gamma, band is not None,
-                                                  normalize == "path")
-                    v = _end_values(r, la, lb).to(out.dtype)
-                    pl = _end_values(pmat, la, lb).to(out.dtype) if pmat is not None else None
-                out[a, b] = v
-                if normalize == "path":
-                    plen[a, b] = pl
-                pb.update(1)
-            pb.close()
+        pb.close()
         return _finish_pairwise(out, plen, method, normalize, padded.shape[1])
+
+
+#: Series per side of a tile of the pairwise matrix (see :func:`pairwise_tiles`).
+TILE_SIZE = 256
+
+
+def pairwise_tiles(n: int, tile_size: int = TILE_SIZE) -> list[tuple[int, int, int, int]]:
+    """The tiles of the upper triangle of an (n, n) pairwise matrix.
+
+    Returns
+    -------
+    list of (r0, r1, c0, c1)
+        Blocks ``rows r0:r1 x columns c0:c1`` with ``r0 <= c0``, row-major; together they
+        hold every pair i <= j once. Each is an independent task (:func:`pairwise_tile`).
+    """
+    starts = list(range(0, n, tile_size))
+    return [(r0, min(r0 + tile_size, n), c0, min(c0 + tile_size, n))
+            for k, r0 in enumerate(starts) for c0 in starts[k:]]
+
+
+def _run_tile(job) -> tuple[Tensor, Tensor]:
+    rows, row_lengths, cols, col_lengths, first_row, first_col, settings = job
+    return pairwise_tile(rows, row_lengths, cols, col_lengths, first_row=first_row,
+                         first_col=first_col, **settings)
+
+
+def pairwise_tile(rows: Tensor, row_lengths: Tensor, cols: Tensor, col_lengths: Tensor, *,
+                  first_row: int, first_col: int, method: str, gamma: float, normalize,
+                  band: int | None, backend: str = "auto", chunk_size: int | None = None
+                  ) -> tuple[Tensor, Tensor]:
+    """Raw values and path lengths of one tile of :func:`pairwise` (no grad, checked input).
+
+    Series ``first_row + a`` (``rows[a]``) against ``first_col + b`` (``cols[b]``), for the
+    pairs with ``i <= j`` (``i < j`` for ``"dtw"``); each pair's numbers do not depend on the
+    tile it is in, so any tiling, on any worker, gives the same matrix.
+
+    Parameters
+    ----------
+    rows : Tensor, shape (R, T, D); row_lengths : Tensor, shape (R,)
+    cols : Tensor, shape (C, T', D); col_lengths : Tensor, shape (C,)
+    first_row, first_col : int
+        Global indices of ``rows[0]`` and ``cols[0]``.
+    method, gamma, normalize, band, backend, chunk_size
+        As :func:`pairwise` (already checked).
+
+    Returns
+    -------
+    values : Tensor, shape (R, C)
+        Raw soft-DTW (``"soft"``, ``"divergence"``) or DTW values; 0 outside the pairs.
+    lengths : Tensor, shape (R, C)
+        Path lengths where ``normalize == "path"``, else 1; 1 outside the pairs.
+    """
+    r, c = rows.shape[0], cols.shape[0]
+    a, b = torch.meshgrid(torch.arange(r), torch.arange(c), indexing="ij")
+    keep = (a + first_row <= b + first_col) if method != "dtw" else (a + first_row < b + first_col)
+    iu, ju = a[keep], b[keep]
+    out = rows.new_zeros((r, c))
+    plen = rows.new_ones((r, c))
+    if iu.numel() == 0:
+        return out, plen
+    if _use_cpp(backend, rows):
+        ext = _extension()
+        xs, ys = rows.contiguous(), cols.contiguous()
+        if method == "dtw":
+            vals, lens = ext.hard_forward(xs, ys, row_lengths.cpu(), col_lengths.cpu(), iu, ju,
+                                          _band_arg(band))
+            vals = vals.sqrt()
+        else:
+            vals, lens = ext.soft_forward(xs, ys, row_lengths.cpu(), col_lengths.cpu(), iu, ju,
+                                          gamma, _band_arg(band), normalize == "path")
+        out[iu, ju] = vals
+        if normalize == "path":
+            plen[iu, ju] = lens
+        return out, plen
+    iu, ju = iu.to(rows.device), ju.to(rows.device)
+    # batch pairs of similar lengths together to limit padding work
+    order = torch.argsort(row_lengths[iu] * (col_lengths.max() + 1) + col_lengths[ju])
+    iu_s, ju_s = iu[order], ju[order]
+    t = max(rows.shape[1], cols.shape[1])
+    if chunk_size is None:
+        item = (rows.element_size() if method == "dtw"
+                else torch.empty(0, dtype=_dp_dtype(rows)).element_size())
+        per_pair = (t + 2) ** 2 * item * 3
+        chunk_size = max(1, (256 << 20) // per_pair)
+    for s in range(0, iu_s.numel(), chunk_size):
+        ia, jb = iu_s[s:s + chunk_size], ju_s[s:s + chunk_size]
+        la, lb = row_lengths[ia], col_lengths[jb]
+        xa = rows[ia, : int(la.max())]
+        xb = cols[jb, : int(lb.max())]
+        if method == "dtw":
+            _, v, pl = _dtw_torch(xa, xb, la, lb, band)
+            v = v.sqrt()
+        else:
+            cost = _soft_cost(xa, xb, la, lb, band)
+            r_, pmat = _soft_forward_torch(cost, gamma, band is not None, normalize == "path")
+            v = _end_values(r_, la, lb).to(out.dtype)
+            pl = _end_values(pmat, la, lb).to(out.dtype) if pmat is not None else None
+        out[ia, jb] = v
+        if normalize == "path":
+            plen[ia, jb] = pl
+    return out, plen
 
 
 def _finish_pairwise(out: Tensor, plen: Tensor, method: str, normalize, t: int) -> Tensor:

@@ -272,9 +272,19 @@ def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig
 
 def _discover(series, groups, cluster: ClusterConfig, *, progress: bool
               ) -> tuple[Tensor, float, Clustering]:
-    distances = pairwise(series, method=cluster.method, gamma=cluster.gamma,
-                         normalize=None if cluster.normalize == "none" else cluster.normalize,
-                         band=cluster.band, progress=progress)
+    def distances_on(executor) -> Tensor:
+        return pairwise(series, method=cluster.method, gamma=cluster.gamma,
+                        normalize=None if cluster.normalize == "none" else cluster.normalize,
+                        band=cluster.band, progress=progress, tile_size=cluster.tile_size,
+                        executor=executor)
+
+    if cluster.backend == "dask":
+        distances = _on_dask(distances_on, cluster.scheduler_address)
+    elif cluster.backend == "local":
+        distances = distances_on(None)
+    else:
+        raise ConfigError(f"cluster.backend must be 'local' or 'dask', got {cluster.backend!r}",
+                          key="cluster.backend", fix="cluster.backend=local")
     if cluster.threshold == "auto":
         threshold = threshold_auto(distances).threshold
     elif cluster.threshold is not None:
@@ -283,6 +293,26 @@ def _discover(series, groups, cluster: ClusterConfig, *, progress: bool
         threshold = threshold_from_groups(distances, groups, margin=cluster.margin)
     clustering = agglomerative(distances, threshold, method=cluster.algorithm)
     return distances, threshold, clustering
+
+
+def _on_dask(compute, scheduler_address: str | None) -> Tensor:
+    """``compute(executor)`` on a Dask cluster; a missing package or a scheduler that does
+    not answer is a :class:`ConfigError` naming the key to change."""
+    from torchmosaic.distributed import (
+        DaskUnavailableError,
+        SchedulerUnreachableError,
+        dask_executor,
+    )
+
+    try:
+        with dask_executor(scheduler_address) as executor:
+            return compute(executor)
+    except DaskUnavailableError as error:
+        raise ConfigError(f"cluster.backend='dask': {error}", key="cluster.backend",
+                          fix="cluster.backend=local") from None
+    except SchedulerUnreachableError as error:
+        raise ConfigError(f"cluster.scheduler_address: {error}", key="cluster.scheduler_address",
+                          fix="cluster.scheduler_address=tcp://<scheduler host>:8786") from None
 
 
 # ----------------------------------------------------------------------------------------

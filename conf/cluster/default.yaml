@@ -9,3 +9,6 @@ threshold: null         # null: the rule above; a number: fixed; auto: best-silh
 reference: barycenter   # module reference trajectory: barycenter | medoid
 barycenter_gamma: 0.1
 barycenter_max_iter: 30
+backend: local          # where the pairwise tiles run: local (this process) | dask
+scheduler_address: null # backend=dask: tcp://host:8786; null starts a local Dask cluster
+tile_size: 256          # series per side of a tile of the pairwise matrix
