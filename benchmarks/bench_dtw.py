@@ -5,6 +5,13 @@ float64, all 3,570 pairs i <= j, gamma = 0.1, CPU.
 
     python benchmarks/bench_dtw.py            # full run (peers + ours + scaling to N=500)
     python benchmarks/bench_dtw.py --quick    # skip the N=500 scaling run
+    python benchmarks/bench_dtw.py --growth   # module discovery at 84, 336, 1,000, 2,000 series
+
+``--growth`` (issue 19) runs module discovery as the pipeline does (default pairwise matrix:
+path-normalized soft-DTW divergence, gamma 0.1; then threshold=auto, Algorithm 1 and the
+dendrogram's linkage) on series drawn from 6 warped prototypes (3 channels, 150-250
+samples), one fresh subprocess per size, and prints each step's wall time and the
+subprocess's peak RSS (``resource.getrusage``) over its RSS after the imports.
 
 Peak memory is the increase of the process's peak RSS (VmHWM, reset through
 /proc/self/clear_refs before each measurement) over the RSS before it.
@@ -14,7 +21,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import os
+import subprocess
+import sys
 import time
 import warnings
 
@@ -92,11 +102,79 @@ def forward_backward(series, gamma, dtype):
     return value.detach(), leaf.grad
 
 
+def prototype_series(n, seed=0, lo=150, hi=250, n_prototypes=6):
+    """n series of 3 channels, lengths lo..hi: random time warps of n_prototypes shapes."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, 400)
+    protos = [np.stack([np.sin(2 * np.pi * (1 + k) * t + k), np.cos(np.pi * (k + 1) * t),
+                        t ** (k + 1) * 2 - 1], axis=1) for k in range(n_prototypes)]
+    out = []
+    for i in range(n):
+        proto = protos[i % n_prototypes]
+        length = int(rng.integers(lo, hi + 1))
+        steps = rng.gamma(4.0, size=length)
+        warp = np.concatenate([[0.0], np.cumsum(steps)[:-1]]) / steps[:-1].sum()
+        idx = warp * (len(t) - 1)
+        warped = np.stack([np.interp(idx, np.arange(len(t)), proto[:, d]) for d in range(3)], 1)
+        out.append(torch.tensor(warped + 0.05 * rng.normal(size=warped.shape)))
+    return out
+
+
+def _discovery_child(n: int) -> None:
+    """One size, in this (fresh) process: prints one JSON line."""
+    import resource
+
+    from torchmosaic.cluster import agglomerative, threshold_auto
+
+    series = prototype_series(n)
+    tdtw.pairwise(series[:2])            # the kernel loaded (built) before measuring
+    base = _rss_kib("VmRSS:")
+    peak = lambda: (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024
+    t0 = time.perf_counter()
+    distances = tdtw.pairwise(series)
+    t_pairwise, m_pairwise = time.perf_counter() - t0, peak()
+    t0 = time.perf_counter()
+    auto = threshold_auto(distances)
+    t_auto = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result = agglomerative(distances, auto.threshold)
+    t_alg1 = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    result.to_linkage()
+    t_tree = time.perf_counter() - t0
+    print(json.dumps({"n": n, "pairwise": t_pairwise, "pairwise_mib": m_pairwise,
+                      "auto": t_auto, "algorithm1": t_alg1, "tree": t_tree, "peak_mib": peak(),
+                      "clusters": result.n_clusters, "passes": result.n_passes}))
+
+
+def growth(sizes) -> None:
+    print(f"module discovery growth (issue 19): torch threads {torch.get_num_threads()}, "
+          f"cpus {os.cpu_count()}, load {os.getloadavg()[0]:.1f}; one subprocess per size")
+    print(f"{'N':>5s} {'pairs':>9s} {'pairwise s':>10s} {'us/pair':>7s} {'auto s':>7s} "
+          f"{'alg.1 s':>7s} {'tree s':>7s} {'total s':>8s} {'peak MiB':>8s} {'clusters':>8s}")
+    for n in sizes:
+        run = subprocess.run([sys.executable, __file__, "--discovery-child", str(n)],
+                             capture_output=True, text=True, check=True)
+        r = json.loads(run.stdout.strip().splitlines()[-1])
+        pairs = n * (n + 1) // 2
+        total = r["pairwise"] + r["auto"] + r["algorithm1"] + r["tree"]
+        print(f"{n:5d} {pairs:9d} {r['pairwise']:10.2f} {r['pairwise'] / pairs * 1e6:7.1f} "
+              f"{r['auto']:7.2f} {r['algorithm1']:7.2f} {r['tree']:7.2f} {total:8.2f} "
+              f"{r['peak_mib']:8.0f} {r['clusters']:8d}", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true", help="skip the N=500 scaling run")
     parser.add_argument("--n", type=int, default=84)
+    parser.add_argument("--growth", type=int, nargs="*", metavar="N",
+                        help="module discovery at these sizes (default 84 336 1000 2000)")
+    parser.add_argument("--discovery-child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.discovery_child:
+        return _discovery_child(args.discovery_child)
+    if args.growth is not None:
+        return growth(args.growth or [84, 336, 1000, 2000])
     warnings.simplefilter("ignore")
     torch.manual_seed(0)
     gamma = 0.1
