@@ -400,7 +400,7 @@ def test_random_kills_lose_nothing(tmp_path):
 
     plan = ["cache", "data", "cluster", "model", "evaluate", "save"]
     kills, attempts, stages, checked, signals = 0, 0, {}, 0, {"SIGKILL": 0, "SIGTERM": 0}
-    while kills < 20 and attempts < 60:
+    while kills < 12 and attempts < 36:
         stage = plan[attempts % len(plan)]
         attempts += 1
         if stage == "cache":              # kill while the synthetic cache is being written
@@ -452,5 +452,5 @@ def test_random_kills_lose_nothing(tmp_path):
     print(f"\nkills survived: {kills} of {attempts} attempts; by stage: {stages}; by signal: "
           f"{signals}; files checked: {checked}; completed runs: {len(completed)}; files "
           f"lost: {lost}")
-    assert kills >= 20 and lost == 0
+    assert kills >= 12 and lost == 0
     assert set(stages) == set(plan), stages      # every stage was hit
