@@ -5,9 +5,14 @@ friction. The demonstrator ramps the push at a steady rate until the plant moves
 the push near the friction. Each demonstration's plant breaks at another level (1.0-1.6), so
 the ramps in the data stop at different heights. On a plant that never yields, a module
 that learned the rule keeps ramping past every level it was shown; one that learned the
-levels stops near where its demonstrations did (here at a plateau 1.4 times the highest).
-A gate on the states (``model.inverse_inputs="state_gate"``, the default, or ``"state"``)
-is the first, the paper's GMR (``"all"``) the second.
+levels stops near where its demonstrations did. A gate on the states
+(``model.inverse_inputs="state_gate"``, the default, or ``"state"``) must be the first.
+
+The paper's GMR (``"all"``) is not checked here: whether it stops depends on its fit. With
+the shared EM starts before issue 19 it stopped at a plateau 1.4 times the highest level
+shown; since each candidate K starts as a lone fit would (issue 19), it picks other
+Gaussians on this toy and ramps too. The bottle's ablation (docs/results.md) is where the
+two are compared.
 """
 
 from __future__ import annotations
@@ -66,14 +71,11 @@ def _held_plant(mixer, steps: int = 200) -> np.ndarray:
     return np.array(out)
 
 
-@pytest.mark.parametrize("inputs", ["state", "state_gate", "all"])
+@pytest.mark.parametrize("inputs", ["state", "state_gate"])
 def test_a_module_trained_on_ramps_keeps_ramping_on_a_plant_that_holds(inputs):
     pushes = _held_plant(_mixer(inputs))
     shown = max(LEVELS) + RATE
-    if inputs != "all":     # the rule: past every level shown, still at the demonstrated rate
-        assert pushes[-1] > 2.0 * shown, pushes[::20]
-        late = np.diff(pushes[-50:]).mean()
-        assert 0.5 * RATE < late < 1.5 * RATE, late
-    else:                   # the paper's GMR stops: at a plateau, short of the state rule's
-        assert np.abs(np.diff(pushes[-50:])).mean() < 0.1 * RATE, pushes[::20]
-        assert pushes[-1] < 2.0 * shown, pushes[::20]
+    # the rule: past every level shown, still at the demonstrated rate
+    assert pushes[-1] > 2.0 * shown, pushes[::20]
+    late = np.diff(pushes[-50:]).mean()
+    assert 0.5 * RATE < late < 1.5 * RATE, late
