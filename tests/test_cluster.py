@@ -285,20 +285,30 @@ def test_to_linkage_above_the_threshold_is_scipys_average_linkage():
 
 
 def test_threshold_auto_scores_every_cut_as_sklearn_does():
-    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.cluster.hierarchy import linkage
     from scipy.spatial.distance import squareform
     from sklearn.metrics import silhouette_score as sk_silhouette
 
     from torchmosaic.cluster import threshold_auto
 
+    def cut(z, n, k):
+        """The first n - k merges of scipy's tree, applied (not ``fcluster``: scipy 1.10's
+        maxclust cut of a tree with tied heights differs from later releases')."""
+        members = {i: [i] for i in range(n)}
+        for step, (a, b) in enumerate(z[: n - k, :2].astype(int)):
+            members[n + step] = members.pop(a) + members.pop(b)
+        labels = np.empty(n, dtype=int)
+        for label, rows in enumerate(members.values()):
+            labels[rows] = label
+        return labels
+
     for d, _ in _random_matrices(seed=12):
         auto = threshold_auto(torch.tensor(d), min_silhouette=0.0)
         z = linkage(squareform(d, checks=False), method="average")
-        expected = {}
-        for k in range(2, len(d)):
-            labels = fcluster(z, k, criterion="maxclust")
-            if len(np.unique(labels)) == k:   # tied heights: no cut into exactly k
-                expected[k] = sk_silhouette(d, labels, metric="precomputed")
+        n, expected = len(d), {}
+        for k in range(2, n):
+            if z[n - k - 1, 2] < z[n - k, 2]:   # tied heights: no cut into exactly k
+                expected[k] = sk_silhouette(d, cut(z, n, k), metric="precomputed")
         assert auto.scores.keys() == expected.keys()
         np.testing.assert_allclose([auto.scores[k] for k in expected], list(expected.values()),
                                    rtol=0, atol=1e-12)
