@@ -2,7 +2,7 @@
 
 ``test_random_kills_lose_nothing`` is the measurement behind README.md's "Reliability"
 section: it kills a small training run (``kill -9``, or SIGTERM every other time) at random
-moments over its stages, at least 20 times, and after each kill checks that every file
+moments over its stages, twice in each stage (12 kills over the two cases), and after each kill checks that every file
 under the run folder parses or loads (each ``.hydra/*.yaml`` whole, the TensorBoard events
 readable up to the last finished stage), that the next run succeeds and cleans up, and that
 no earlier run lost a file.
@@ -385,7 +385,11 @@ def _fingerprint(run: Path) -> dict[str, bytes]:
 
 
 @pytest.mark.slow
-def test_random_kills_lose_nothing(tmp_path):
+@pytest.mark.parametrize("plan", [("cache", "data", "cluster"), ("model", "evaluate", "save")],
+                         ids=["first_stages", "last_stages"])
+def test_random_kills_lose_nothing(tmp_path, plan):
+    """Two kills in each stage of ``plan``, one ``kill -9`` and one SIGTERM (the two halves
+    of the run's stages are two cases, so that pytest-xdist runs them side by side)."""
     outputs, cache = tmp_path / "outputs", tmp_path / "cache"
     rng = random.Random(13)
     # a reference run: fills the cache, and gives the length of each stage
@@ -398,9 +402,8 @@ def test_random_kills_lose_nothing(tmp_path):
     seconds = json.loads((reference / "metrics.json").read_text())["stage_seconds"]
     length = {"cache": 0.05, **seconds}
 
-    plan = ["cache", "data", "cluster", "model", "evaluate", "save"]
     kills, attempts, stages, checked, signals = 0, 0, {}, 0, {"SIGKILL": 0, "SIGTERM": 0}
-    while kills < 12 and attempts < 36:
+    while kills < 2 * len(plan) and attempts < 6 * len(plan):
         stage = plan[attempts % len(plan)]
         attempts += 1
         if stage == "cache":              # kill while the synthetic cache is being written
@@ -452,5 +455,6 @@ def test_random_kills_lose_nothing(tmp_path):
     print(f"\nkills survived: {kills} of {attempts} attempts; by stage: {stages}; by signal: "
           f"{signals}; files checked: {checked}; completed runs: {len(completed)}; files "
           f"lost: {lost}")
-    assert kills >= 12 and lost == 0
+    assert kills >= 2 * len(plan) and lost == 0
+    assert signals["SIGKILL"] == signals["SIGTERM"] == len(plan), signals
     assert set(stages) == set(plan), stages      # every stage was hit
