@@ -474,10 +474,19 @@ def read_dataset(folder, *, on_error: str = "raise", progress: bool = False) -> 
     return handle_errors(recordings, errors + duplicates, on_error, "reading " + str(folder))
 
 
-def _content_digest(folder: Path) -> str:
+def _content_digest(rec: Recording) -> str:
+    """The channel files' bytes (a CSV folder), else the channels' values (a bag's)."""
     digest = hashlib.sha256()
-    for name in ("ft.csv", "mocap.csv", "tactile.csv"):
-        digest.update((folder / name).read_bytes())
+    folder = Path(rec.source)
+    files = [folder / name for name in ("ft.csv", "mocap.csv", "tactile.csv")]
+    if all(f.is_file() for f in files):
+        for path in files:
+            digest.update(path.read_bytes())
+        return digest.hexdigest()
+    for name in ("ft", "mocap", "tactile"):
+        for column, values in getattr(rec, name).items():
+            digest.update(f"{name}.{column}".encode())
+            digest.update(np.ascontiguousarray(values, dtype=np.float64).tobytes())
     return digest.hexdigest()
 
 
@@ -487,12 +496,12 @@ def _drop_duplicates(recordings: list[Recording]) -> tuple[list[Recording], list
     kept, errors = [], []
     by_digest, by_key = {}, {}
     for rec in recordings:
-        digest = _content_digest(Path(rec.source)) if rec.source else None
+        digest = _content_digest(rec) if rec.source else None
         key = (rec.setup, rec.repetition)
         if digest is not None and digest in by_digest:
             errors.append(RecordingError(
-                f"is a copy of {by_digest[digest]} (the same ft.csv, mocap.csv and "
-                "tactile.csv); it would be used twice. Remove the copy",
+                f"is a copy of {by_digest[digest]} (the same ft, mocap and tactile "
+                "channels); it would be used twice. Remove the copy",
                 folder=rec.source, fix=f"remove the folder {rec.source}"))
             continue
         if key in by_key:
