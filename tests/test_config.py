@@ -32,7 +32,7 @@ GROUPS = ["data", "cluster", "model", "mixer", "robot", "bottle", "logger"]
                          [(g, o) for g in GROUPS for o in _options(g)])
 def test_every_group_option_composes_and_instantiates(group, option):
     overrides = [f"{group}={option}"]
-    if (group, option) == ("data", "recorded"):
+    if (group, option) in (("data", "recorded"), ("data", "rosbag")):
         overrides.append("data.folder=/some/recordings")
     cfg = _compose(overrides)
     validate(cfg)

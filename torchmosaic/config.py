@@ -12,6 +12,7 @@ Groups (``conf/<group>/*.yaml``): ``data``, ``cluster``, ``model``, ``mixer``, `
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import math
@@ -21,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchmosaic.data.rosbag import DEFAULT_TOPICS
 from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
 from torchmosaic.mosaic.models import INVERSE_INPUTS
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
@@ -119,6 +121,14 @@ class DataConfig:
     accept_out_of_range : bool
         Use recordings whose readings lie outside their channel's physical range (torque in
         N·mm instead of N·m, say) with a warning instead of failing on them.
+    format : str
+        How the recordings in ``folder`` are stored: ``"csv"`` (``docs/recording-format.md``)
+        or ``"rosbag"`` (one ROS 1 / ROS 2 / MCAP bag and a meta.json per demonstration,
+        ``docs/rosbag.md``; ``pip install "torchmosaic[ros]"``).
+    topics : dict
+        The topic map of ``format="rosbag"``: per sensor (``ft``, ``mocap``, ``hand``,
+        ``tactile``) its ``topic``, message ``type`` and ``fields`` (recording column ->
+        dotted field path); :data:`torchmosaic.data.rosbag.DEFAULT_TOPICS` by default.
     """
 
     source: str = "synthetic"
@@ -134,6 +144,8 @@ class DataConfig:
     cache_dir: str = "outputs/.cache"
     on_error: str = "raise"
     accept_out_of_range: bool = False
+    format: str = "csv"
+    topics: dict[str, Any] = field(default_factory=lambda: copy.deepcopy(DEFAULT_TOPICS))
 
 
 @dataclass
@@ -503,6 +515,11 @@ def validate(cfg: Any) -> Any:
 
     # data
     choice("data.source", ("synthetic", "folder"))
+    choice("data.format", ("csv", "rosbag"))
+    unknown = sorted(set(_get(cfg, "data.topics") or {}) - set(DEFAULT_TOPICS))
+    if unknown:
+        fail("data.topics", f"names unknown sensor(s) {unknown}; the sensors are "
+             f"{sorted(DEFAULT_TOPICS)}", "set data.topics.<sensor>.topic=<topic>")
     if _get(cfg, "data.source") == "folder" and not _get(cfg, "data.folder"):
         fail("data.folder", "is required when data.source=folder",
              "set data.folder=<folder of recordings>")

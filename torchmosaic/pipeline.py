@@ -178,7 +178,13 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
                                    "point data.folder at one or use data.source=synthetic",
                                    key="data.folder",
                                    fix="data.folder=<folder of recordings>")
-        recordings = read_dataset(folder, on_error=data.on_error, progress=progress)
+        if data.format == "rosbag":
+            from torchmosaic.data.rosbag import read_bag_dataset
+
+            recordings = read_bag_dataset(folder, topics=data.topics, on_error=data.on_error,
+                                          progress=progress)
+        else:
+            recordings = read_dataset(folder, on_error=data.on_error, progress=progress)
         source = folder
     else:
         recordings, source = _synthesize_cached(data, progress=progress)

@@ -12,3 +12,5 @@ feature_scale: physical    # clustering features: physical (angle / 2 pi, torque
 cache_dir: outputs/.cache  # synthesized sets, keyed by the hash of this group
 on_error: raise
 accept_out_of_range: false   # true: use readings outside the physical ranges (warns)
+format: csv                  # how data.folder stores the recordings: csv | rosbag (data=rosbag)
+# topics: the rosbag topic map; its default is in conf/data/rosbag.yaml (and the schema)

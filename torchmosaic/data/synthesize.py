@@ -651,21 +651,28 @@ def _progress(iterable, enabled, total):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m torchmosaic.data.synthesize out=DIR seed=N [repetitions=R] [setups=a,b]``."""
-    from .recording import write_dataset
+    """``python -m torchmosaic.data.synthesize out=DIR seed=N [repetitions=R] [setups=a,b]
+    [format=csv|rosbag] [bag_version=ros2|ros2-mcap|ros1]``."""
+    from .recording import RecordingError, write_dataset
 
     argv = sys.argv[1:] if argv is None else argv
-    options = {"out": None, "seed": "0", "repetitions": "3", "setups": ",".join(DEFAULT_SETUPS)}
+    options = {"out": None, "seed": "0", "repetitions": "3", "setups": ",".join(DEFAULT_SETUPS),
+               "format": "csv", "bag_version": "ros2"}
     for arg in argv:
         key, sep, value = arg.partition("=")
         key = key.lstrip("-")
         if not sep or key not in options:
             print(f"synthesize: bad argument {arg!r}; usage: python -m torchmosaic.data.synthesize "
-                  "out=DIR seed=N [repetitions=3] [setups=b1c3,b2c1,...]", file=sys.stderr)
+                  "out=DIR seed=N [repetitions=3] [setups=b1c3,b2c1,...] [format=csv|rosbag] "
+                  "[bag_version=ros2|ros2-mcap|ros1]", file=sys.stderr)
             return 2
         options[key] = value
     if not options["out"]:
         print("synthesize: out=DIR is required", file=sys.stderr)
+        return 2
+    if options["format"] not in ("csv", "rosbag"):
+        print(f"synthesize: format must be csv or rosbag, got {options['format']!r}",
+              file=sys.stderr)
         return 2
     try:
         seed, reps = int(options["seed"]), int(options["repetitions"])
@@ -674,7 +681,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     setups = tuple(s for s in options["setups"].split(",") if s)
     recordings = synthesize(setups, repetitions=reps, seed=seed, progress=True)
-    folders = write_dataset(recordings, options["out"], progress=True)
+    try:
+        if options["format"] == "rosbag":
+            from .rosbag import write_bag_dataset
+
+            folders = write_bag_dataset(recordings, options["out"],
+                                        version=options["bag_version"], progress=True)
+        else:
+            folders = write_dataset(recordings, options["out"], progress=True)
+    except RecordingError as error:
+        print(f"synthesize: {error}", file=sys.stderr)
+        return 2
     print(f"wrote {len(folders)} demonstrations to {options['out']}")
     return 0
 
