@@ -194,6 +194,10 @@ APP_CASES = {  # train(cfg): the runner, the writers, the robot stage's argument
     "logger.progress": False,
     "task.name": "lasa",
 }
+ROSBAG_CASES = {  # load_demonstrations from a folder of bags (pip install "torchmosaic[ros]")
+    "data.format": "rosbag",
+    "data.topics": {"ft": {"topic": "/rig/ft"}},
+}
 LEARN_CASES = {  # learn: the split and the seed
     "data.heldout_repetitions": [1],
     "seed": 1,
@@ -213,6 +217,7 @@ _GROUPS = {
     "test_episode_key": EPISODE_CASES, "test_turn_key": TURN_CASES,
     "test_cycle_key": CYCLE_CASES, "test_evaluation_key": EVALUATION_CASES,
     "test_app_key": APP_CASES, "test_learn_key": LEARN_CASES, "test_lasa_key": LASA_CASES,
+    "test_rosbag_key": ROSBAG_CASES,
 }
 
 #: every leaf key -> the node id of a test that changes it and checks an effect
@@ -351,6 +356,49 @@ def test_data_key(key, folders):
         after = _data_fingerprint(*pipeline.load_demonstrations(changed))
     before = _data_fingerprint(*pipeline.load_demonstrations(base))
     assert _differs(before, after), f"{key}={value!r} changed nothing"
+
+
+@pytest.fixture(scope="module")
+def bag_folders(folders):
+    """The one-recording folder as bags: with the default topic map, and with the F/T
+    wrench on another topic."""
+    pytest.importorskip("rosbags")
+    from torchmosaic.data import read_dataset
+    from torchmosaic.data.rosbag import write_bag_dataset
+
+    recordings = read_dataset(folders["one"])
+    write_bag_dataset(recordings, folders["root"] / "bags")
+    write_bag_dataset(recordings, folders["root"] / "bags_rig_ft",
+                      topics={"ft": {"topic": "/rig/ft"}})
+    return {"default": folders["root"] / "bags", "rig_ft": folders["root"] / "bags_rig_ft"}
+
+
+@pytest.mark.parametrize("key", ROSBAG_CASES)
+def test_rosbag_key(key, folders, bag_folders):
+    """``data.format=rosbag`` reads the bags that the CSV reader refuses (no ft.csv), into
+    the DemoSet of the same recording as CSV; ``data.topics`` finds the wrench on its topic."""
+    from torchmosaic.data import RecordingError
+
+    value = ROSBAG_CASES[key]
+    if key == "data.format":
+        base = dataclasses.replace(folders["data"], source="folder",
+                                   folder=str(bag_folders["default"]))
+        refused = "missing channel file"
+    else:
+        base = dataclasses.replace(folders["data"], source="folder", format="rosbag",
+                                   folder=str(bag_folders["rig_ft"]))
+        value = DataConfig().topics | {"ft": dict(
+            DataConfig().topics["ft"], topic="/rig/ft")}
+        refused = "'/ft_sensor/wrench' is not in the bag; it has the topics /mocap"
+    changed = _set(base, _field(key), value)
+    validate(Config(data=changed))
+    with pytest.raises(RecordingError, match=refused):
+        pipeline.load_demonstrations(base)
+    demos, _ = pipeline.load_demonstrations(changed)
+    as_csv, _ = pipeline.load_demonstrations(dataclasses.replace(
+        folders["data"], source="folder", folder=str(folders["one"])))
+    assert [s.label for s in demos] == [s.label for s in as_csv] and len(demos) > 0
+    assert all(torch.equal(s.torque, u.torque) for s, u in zip(demos, as_csv))
 
 
 # ---- cluster --------------------------------------------------------------------------------
