@@ -257,8 +257,14 @@ def write_recording(rec: Recording, folder) -> Path:
     return folder
 
 
-def write_dataset(recordings, folder, *, progress: bool = False) -> list[Path]:
+def write_dataset(recordings, folder, *, progress: bool = False,
+                  write_one=write_recording) -> list[Path]:
     """Write recordings to ``folder/<setup>_r<repetition>/`` (one folder each).
+
+    Parameters
+    ----------
+    write_one : callable (Recording, folder) -> Path
+        How one recording is written (:func:`write_recording`: CSV files).
 
     Returns
     -------
@@ -271,10 +277,8 @@ def write_dataset(recordings, folder, *, progress: bool = False) -> list[Path]:
     if duplicates:
         raise ValueError(f"write_dataset: several recordings would go to the same folder "
                          f"{duplicates}; give each (setup, repetition) once")
-    out = []
-    for rec, name in _bar(zip(recordings, names), progress, len(names), "write"):
-        out.append(write_recording(rec, folder / name))
-    return out
+    return [write_one(rec, folder / name)
+            for rec, name in _bar(zip(recordings, names), progress, len(names), "write")]
 
 
 # ---- reading ---------------------------------------------------------------------------
@@ -456,6 +460,16 @@ def read_dataset(folder, *, on_error: str = "raise", progress: bool = False) -> 
         ``"raise"`` fails with one :class:`RecordingError` that lists *all* bad recordings;
         ``"skip"`` leaves them out with a warning that names each one.
     """
+    return read_folders(folder, read_recording, on_error=on_error, progress=progress)
+
+
+def read_folders(folder, read_one, *, on_error: str = "raise",
+                 progress: bool = False) -> list[Recording]:
+    """``read_one(subfolder)`` for every subfolder of ``folder`` (sorted), then one error for
+    every bad recording and copy (or a warning each, ``on_error="skip"``).
+
+    A problem that names no folder gets the subfolder's name.
+    """
     _check_on_error(on_error)
     folder = Path(folder)
     if not folder.is_dir():
@@ -467,8 +481,11 @@ def read_dataset(folder, *, on_error: str = "raise", progress: bool = False) -> 
     recordings, errors = [], []
     for sub in _bar(subfolders, progress, len(subfolders), "read"):
         try:
-            recordings.append(read_recording(sub))
+            recordings.append(read_one(sub))
         except RecordingError as exc:
+            if exc.folder is None:
+                exc = RecordingError(exc.detail, folder=sub, file=exc.file, column=exc.column,
+                                     fix=exc.fix)
             errors.append(exc)
     recordings, duplicates = _drop_duplicates(recordings)
     return handle_errors(recordings, errors + duplicates, on_error, "reading " + str(folder))

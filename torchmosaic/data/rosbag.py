@@ -56,14 +56,11 @@ from .recording import (
     TRUTH_COLUMNS,
     Recording,
     RecordingError,
-    _bar,
-    _check_on_error,
-    _drop_duplicates,
     _read_csv,
     _read_meta,
     _write_csv,
-    handle_errors,
-    recording_folder_name,
+    read_folders,
+    write_dataset,
 )
 
 __all__ = ["DEFAULT_TOPICS", "BAG_VERSIONS", "RosbagUnavailableError", "write_bag",
@@ -332,14 +329,8 @@ def write_bag(rec: Recording, folder, *, topics=None, version: str = "ros2") -> 
 def write_bag_dataset(recordings, folder, *, topics=None, version: str = "ros2",
                       progress: bool = False) -> list[Path]:
     """:func:`write_bag` for each recording into ``folder/<setup>_r<repetition>/``."""
-    folder = Path(folder)
-    names = [recording_folder_name(r) for r in recordings]
-    duplicates = sorted({n for n in names if names.count(n) > 1})
-    if duplicates:
-        raise ValueError(f"write_bag_dataset: several recordings would go to the same folder "
-                         f"{duplicates}; give each (setup, repetition) once")
-    return [write_bag(rec, folder / name, topics=topics, version=version)
-            for rec, name in _bar(zip(recordings, names), progress, len(names), "write")]
+    return write_dataset(recordings, folder, progress=progress, write_one=lambda rec, sub:
+                         write_bag(rec, sub, topics=topics, version=version))
 
 
 # ---- reading ---------------------------------------------------------------------------
@@ -538,25 +529,8 @@ def read_bag_dataset(folder, *, topics=None, on_error: str = "raise",
         As :func:`~torchmosaic.data.recording.read_dataset`: fail once listing every bad
         recording, or leave them out with a warning each.
     """
-    _check_on_error(on_error)
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise RecordingError("data set folder does not exist", folder=folder)
-    subfolders = sorted(p for p in folder.iterdir() if p.is_dir() and not p.name.startswith("."))
-    if not subfolders:
-        raise RecordingError("no recording folders inside (one subfolder per demonstration)",
-                             folder=folder)
-    recordings, errors = [], []
-    for sub in _bar(subfolders, progress, len(subfolders), "read"):
-        try:
-            recordings.append(read_bag(sub, topics=topics))
-        except RecordingError as exc:
-            if exc.folder is None:
-                exc = RecordingError(exc.detail, folder=sub, file=exc.file, column=exc.column,
-                                     fix=exc.fix)
-            errors.append(exc)
-    recordings, duplicates = _drop_duplicates(recordings)
-    return handle_errors(recordings, errors + duplicates, on_error, "reading " + str(folder))
+    return read_folders(folder, lambda sub: read_bag(sub, topics=topics), on_error=on_error,
+                        progress=progress)
 
 
 # ---- any task --------------------------------------------------------------------------
