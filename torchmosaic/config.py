@@ -516,10 +516,19 @@ def validate(cfg: Any) -> Any:
     # data
     choice("data.source", ("synthetic", "folder"))
     choice("data.format", ("csv", "rosbag"))
-    unknown = sorted(set(_get(cfg, "data.topics") or {}) - set(DEFAULT_TOPICS))
+    topics = _get(cfg, "data.topics") or {}
+    unknown = sorted(set(topics) - set(DEFAULT_TOPICS))
     if unknown:
         fail("data.topics", f"names unknown sensor(s) {unknown}; the sensors are "
              f"{sorted(DEFAULT_TOPICS)}", "set data.topics.<sensor>.topic=<topic>")
+    for sensor, entry in topics.items():
+        for name in set(entry or {}) - set(DEFAULT_TOPICS[sensor]):
+            close = difflib.get_close_matches(name, list(DEFAULT_TOPICS[sensor]), n=1)
+            key = f"data.topics.{sensor}.{close[0] if close else 'topic'}"
+            raise ConfigError(
+                f"config key 'data.topics.{sensor}.{name}' is unknown: a sensor of the topic "
+                f"map has the keys {sorted(DEFAULT_TOPICS[sensor])}", key=key,
+                fix=f"{key}=<value>")
     if _get(cfg, "data.source") == "folder" and not _get(cfg, "data.folder"):
         fail("data.folder", "is required when data.source=folder",
              "set data.folder=<folder of recordings>")
@@ -754,6 +763,8 @@ def check_override_keys(overrides: list[str], groups: set[str]) -> None:
         Config group names (``data``, ``exp``, ``hydra/launcher``...): choosing one is fine.
     """
     known = set(schema_keys())
+    # a leaf whose value is a free-form mapping (data.topics): its sub-keys are validate()'s
+    mappings = tuple(k + "." for k in known if isinstance(_default(k), dict))
     for arg in overrides:
         if arg.startswith("-") or "=" not in arg and not arg.startswith("~"):
             continue
@@ -761,9 +772,22 @@ def check_override_keys(overrides: list[str], groups: set[str]) -> None:
         if not key or key == "hydra" or key.startswith("hydra.") or key.startswith("hydra/") \
                 or key in groups or "/" in key:
             continue
-        if key not in known:
+        if key not in known and not key.startswith(mappings):
             value = arg.split("=", 1)[1] if "=" in arg else None
             raise _unknown_key_error(key, f"from the command-line argument {arg!r}", value)
+
+
+def _default(key: str) -> Any:
+    """The schema's default of a dotted key (None for a required one)."""
+    schema, value = Config, None
+    for part in key.split("."):
+        if schema is None:
+            return None
+        f = {f.name: f for f in dataclasses.fields(schema)}[part]
+        value = f.default_factory() if f.default_factory is not dataclasses.MISSING else \
+            f.default
+        schema = type(value) if dataclasses.is_dataclass(value) else None
+    return value
 
 
 def to_dataclass(cfg: Any, schema: type = Config) -> Any:

@@ -117,6 +117,9 @@ def _topics(topics) -> dict:
             raise RecordingError(f"the topic map names an unknown sensor {sensor!r}; the "
                                  f"sensors are {sorted(merged)}", column=sensor)
         for key, value in dict(entry or {}).items():
+            if key not in merged[sensor]:
+                raise RecordingError(f"the topic map's sensor {sensor!r} has no key {key!r}; "
+                                     f"its keys are {sorted(merged[sensor])}", column=key)
             merged[sensor][key] = dict(value) if key == "fields" else value
     return merged
 
