@@ -9,7 +9,7 @@ Each CHECKPOINT is a ``python -m torchmosaic.train`` run's ``checkpoint.pt`` (on
 seed). A variant changes the trained MOSAIC mixer without retraining (the EM fits do not
 depend on these options):
 
-- ``inputs=all|state_gate|state``: what every inverse model's command is conditioned on
+- ``inputs=chain|state_gate|state|all``: what every inverse model's command is conditioned on
   (``model.inverse_inputs``; ``all`` is the paper's GMR);
 - ``desired=progress|reference|constant``, ``responsibility=joint|conditional``,
   ``filter_domain=log_likelihood|responsibility``: the mixer's options.

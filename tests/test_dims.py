@@ -98,9 +98,32 @@ def gmr_commands(model: InverseModel, x_in: np.ndarray) -> np.ndarray:
     predict of the increment a_t - a_{t-1} given the states, on the physical GMM of
     (s_t, s*_{t+1}, a_{t-1}, a_t - a_{t-1}). ``"state_gate"``: the weights from scipy's
     densities of the states' marginal, each component's mean on every input by numpy.
+    ``"chain"``: channel by channel on the physical GMM, the first as ``"state_gate"`` on
+    the states and its own a_{t-1} only, each later one by gmr's predict given the states
+    and the channels before it at t.
     """
     w, mu, cov = physical_gmm(model)
     ins, outs = list(model.INPUTS), list(model.OUTPUTS)
+    if model.inputs == "chain":
+        d_s, d_a = model.d_s, model.d_a
+        states, x = list(range(2 * d_s)), x_in
+        first_law = states + [2 * d_s]
+        log_beta = np.stack([np.log(w[k]) + np.atleast_1d(multivariate_normal(
+            mu[k, states], cov[k][np.ix_(states, states)]).logpdf(x[:, states]))
+            for k in range(len(w))], -1)
+        beta = np.exp(log_beta - log_beta.max(-1, keepdims=True))
+        beta /= beta.sum(-1, keepdims=True)
+        first = np.stack([mu[k, outs[0]] + (x[:, first_law] - mu[k, first_law]) @ np.linalg.solve(
+            cov[k][np.ix_(first_law, first_law)], cov[k][first_law, outs[0]])
+            for k in range(len(w))], 1)
+        x = np.concatenate([x, (beta * first).sum(1, keepdims=True)], 1)
+        ref = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
+        for j in range(1, d_a):
+            given = states + outs[:j]
+            rest = [c for c in range(mu.shape[1]) if c not in given]
+            predicted = ref.predict(np.array(given), x[:, states + list(range(len(ins), len(ins) + j))])
+            x = np.concatenate([x, predicted[:, [rest.index(outs[j])]]], 1)
+        return x[:, len(ins):]
     if model.inputs == "all":
         ref = RefGMM(n_components=len(w), priors=w, means=mu, covariances=cov)
         return ref.predict(np.array(ins), x_in)
@@ -276,7 +299,7 @@ def test_compiled_query_against_scipy():
 # models and mixer against the references, any dims
 # ---------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("inputs", ["state", "state_gate", "all"])
+@pytest.mark.parametrize("inputs", ["chain", "state", "state_gate", "all"])
 @pytest.mark.parametrize("d_s, d_a", DIMS)
 def test_models_against_scipy_and_gmr(d_s, d_a, inputs):
     module = random_modules(d_s, d_a, seed=d_s + 7 * d_a, inputs=inputs)[0]
@@ -303,7 +326,8 @@ def test_models_against_scipy_and_gmr(d_s, d_a, inputs):
 
 @pytest.mark.parametrize("d_s, d_a", DIMS)
 @pytest.mark.parametrize("responsibility, inputs", [
-    ("joint", "state"), ("conditional", "state"), ("joint", "state_gate"), ("joint", "all")])
+    ("joint", "state"), ("conditional", "state"), ("joint", "state_gate"), ("joint", "all"),
+    ("joint", "chain"), ("conditional", "chain")])
 def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inputs):
     """With no filter, the blend is eq. 14: sum_j lambda_j E_gmr[a_t | s_t, s*_{t+1}, a_{t-1}]
     with lambda_j the scipy densities of eq. 13 (joint) or their conditionals; the online

@@ -261,8 +261,11 @@ class ModelConfig:
         Model ``s_t - s_{t-1}`` (and ``a_t - a_{t-1}``) instead of ``s_t`` (``a_t``): an exact
         reparametrization with unit Jacobian that keeps the covariances well conditioned.
     inverse_inputs : str
-        What each inverse model's command is conditioned on: ``"state_gate"`` (eq. 12's
-        weights on the states ``s_t, s*_{t+1}``, each Gaussian's law on every input),
+        What each inverse model's command is conditioned on: ``"chain"`` (the action
+        channels in the task's order: the first by ``"state_gate"``'s law on its own previous
+        value, each later one a GMR on the states and the channels already commanded),
+        ``"state_gate"`` (eq. 12's weights on the states ``s_t, s*_{t+1}``, each Gaussian's
+        law on every input),
         ``"state"`` (the action increment on the states, added to ``a_{t-1}``) or ``"all"``
         (every input, the paper's GMR). :class:`torchmosaic.mosaic.InverseModel` says why;
         docs/results.md, "What the inverse model is conditioned on", gives the measurements
@@ -292,7 +295,7 @@ class ModelConfig:
     inverse_reg_per_demo: float = 0.02
     forward_reg_per_demo: float = 0.02
     differences: bool = True
-    inverse_inputs: str = "state_gate"
+    inverse_inputs: str = "chain"
     training: str = "em"
     gradient_steps: int = 100
     gradient_lr: float = 3e-3

@@ -16,7 +16,7 @@ reg_covar: 1.0e-6
 inverse_reg_per_demo: 0.02  # inverse models: reg_covar >= this / n_segments (0: off)
 forward_reg_per_demo: 0.02  # forward models: the same floor
 differences: true
-inverse_inputs: state_gate   # the command's conditioning: state_gate (GMR weights on s_t, s*_t+1) | state (a_t-1 + E[increment | s_t, s*_t+1]) | all (the paper's GMR)
+inverse_inputs: chain   # the command's conditioning: chain (channel by channel: the first as state_gate on its own a_t-1, the later ones on the states and the channels already commanded) | state_gate (GMR weights on s_t, s*_t+1) | state (a_t-1 + E[increment | s_t, s*_t+1]) | all (the paper's GMR)
 training: em            # em | gradient (EM, then joint fine-tuning through the mixer)
 gradient_steps: 100
 gradient_lr: 3.0e-3

@@ -419,7 +419,8 @@ class MosaicMixer(nn.Module):
         """What the online snapshot depends on: every parameter and buffer (identity and
         in-place version) and the option that changes its matrices."""
         tensors = list(chain(self.parameters(), self.buffers()))
-        return (tuple(map(id, tensors)), sum(map(_VERSION, tensors)), self.responsibility)
+        return (tuple(map(id, tensors)), sum(map(_VERSION, tensors)), self.responsibility,
+                tuple(m.inverse_model.inputs for m in self.internal_models))
 
     def _fast_path(self) -> _FastPath:
         """The online snapshot, rebuilt if any parameter or buffer changed since it was taken

@@ -29,7 +29,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchmosaic.gmm import GaussianMixture, mixture_log_prob, select_n_components
+from torchmosaic.gmm import (
+    GaussianMixture,
+    component_log_prob,
+    conditional_terms,
+    mixture_log_prob,
+    select_n_components,
+)
 from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
 
 __all__ = [
@@ -44,7 +50,7 @@ __all__ = [
 ]
 
 #: What an inverse model's command is conditioned on (:class:`InverseModel`).
-INVERSE_INPUTS = ("state_gate", "state", "all")
+INVERSE_INPUTS = ("chain", "state_gate", "state", "all")
 
 #: ``desired="progress"`` counts a cap as moving past this displacement (rad): under load the
 #: wrist twists a few mrad on its finger contacts before the cap turns, and the
@@ -318,10 +324,18 @@ class InverseModel(_LatentGMM):
         Standardization of the latent features.
     d_s : int
         Number of state channels; ``d_a`` is half the rest.
-    inputs : {"state_gate", "state", "all"}
+    inputs : {"chain", "state_gate", "state", "all"}
         What the command is conditioned on. ``"all"`` is the paper's GMR: eq. 12's weights
-        and eq. 8's means on every input ``(s_t, s*_{t+1}, a_{t-1})``. ``"state_gate"`` (the
-        default) computes the weights from the states ``(s_t, s*_{t+1})`` only; each
+        and eq. 8's means on every input ``(s_t, s*_{t+1}, a_{t-1})``. ``"chain"`` (the
+        default) commands the action channels in the task's order, each from a GMR of its own
+        (:meth:`chain_columns`). The first channel is ``"state_gate"``'s law on its own
+        previous value: ``a^0_t`` given ``(s_t, s*_{t+1}, a^0_{t-1})``, the weights on the
+        states. Each later channel is a function of the states and of the channels already
+        commanded at this step: ``a^j_t`` given ``(s_t, s*_{t+1}, a^0_t, ..., a^{j-1}_t)``,
+        weights and means on all of them (the bottle: the grip for the torque being applied,
+        the human's grip-load coupling, instead of a grip that integrates its own
+        increments). ``"state_gate"`` computes the weights from the states ``(s_t,
+        s*_{t+1})`` only; each
         Gaussian's mean (its local linear law) still sees every input. ``"state"`` (needs
         ``differences``) conditions the action increment on the states alone, ``a_t =
         a_{t-1} + E[a_t - a_{t-1} | s_t, s*_{t+1}]`` (the GMR of the increment on the state
@@ -342,14 +356,15 @@ class InverseModel(_LatentGMM):
     OUTPUTS : tuple of int
         Columns of ``a_t``.
     GATE : tuple of int
-        The columns eq. 12's weights see (``INPUTS`` for ``inputs="all"``).
+        The columns eq. 12's weights see (``INPUTS`` for ``inputs="all"``; the first
+        channel's for ``"chain"``).
     LAW : tuple of int
-        The columns eq. 8's conditional means see.
+        The columns eq. 8's conditional means see (the first channel's for ``"chain"``).
     """
 
     def __init__(self, gmm: GaussianMixture, *, differences: bool = True,
                  loc: Tensor | None = None, scale: Tensor | None = None, d_s: int = 1,
-                 inputs: str = "state_gate") -> None:
+                 inputs: str = "chain") -> None:
         d, d_s = _n_features(gmm), int(d_s)
         d_a = (d - 2 * d_s) // 2
         if d_s < 1 or d_a < 1 or 2 * d_s + 2 * d_a != d:
@@ -373,6 +388,77 @@ class InverseModel(_LatentGMM):
         states = tuple(range(2 * d_s))
         self.GATE = self.INPUTS if inputs == "all" else states
         self.LAW = states if inputs == "state" else self.INPUTS
+        if inputs == "chain":
+            self.GATE, self.LAW = (tuple(c) for c in self.chain_columns(0)[:2])
+
+    def chain_columns(self, j: int) -> tuple[list[int], list[int], int]:
+        """The columns of channel ``j``'s GMR under ``inputs="chain"``.
+
+        Columns count as :attr:`INPUTS` do, with ``a^i_t`` (the level, not the increment)
+        at ``2 d_s + d_a + i``: the first channel's weights see the states and its law the
+        states and ``a^0_{t-1}``; channel ``j >= 1``'s weights and law see the states and
+        ``a^0_t .. a^{j-1}_t``.
+
+        Returns
+        -------
+        gate, law : list of int
+        out : int
+            The column of ``a^j_t``.
+        """
+        states = list(range(2 * self.d_s))
+        done = 2 * self.d_s + self.d_a
+        if j == 0:
+            return states, states + [2 * self.d_s], done
+        earlier = states + list(range(done, done + j))
+        return earlier, earlier, done + j
+
+    def level_mixture(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The GMM with each ``a_t`` column as a standardized level (differentiable).
+
+        The latent increment ``z_c`` of ``a^j_t`` becomes ``y_c = (a^j_t - loc_p) / scale_p``,
+        with ``p`` the column of ``a^j_{t-1}`` (its own standardization); every other column
+        is the latent one. The map ``y = T z + c`` is linear, so the mixture stays one of
+        Gaussians: ``(log weights (K,), means (K, D), covariances (K, D, D))``.
+        """
+        d = self.n_features
+        dtype, device = self.loc.dtype, self.loc.device
+        t = torch.eye(d, dtype=dtype, device=device)
+        shift = torch.zeros(d, dtype=dtype, device=device)
+        for c in self.OUTPUTS:
+            p = int(self.base[c])
+            if p >= 0:   # a_t - a_{t-1} = z_c scale_c + loc_c; a_{t-1} = z_p scale_p + loc_p
+                t[c, p] = 1.0
+                t[c, c] = self.scale[c] / self.scale[p]
+                shift[c] = self.loc[c] / self.scale[p]
+        means = self.gmm.means @ t.T + shift
+        cov = t @ self.gmm.covariances @ t.T
+        return self.gmm.log_weights, means, 0.5 * (cov + cov.mT)
+
+    def level_scale(self) -> tuple[Tensor, Tensor]:
+        """``(loc, scale)`` of each column of :meth:`level_mixture` (the ``a_t`` columns
+        take their ``a_{t-1}`` column's)."""
+        loc, scale = self.loc.clone(), self.scale.clone()
+        for c in self.OUTPUTS:
+            p = int(self.base[c])
+            if p >= 0:
+                loc[c], scale[c] = self.loc[p], self.scale[p]
+        return loc, scale
+
+    def _chain_command(self, x_in: Tensor) -> Tensor:
+        log_w, means, cov = self.level_mixture()
+        loc, scale = self.level_scale()
+        n_in = len(self.INPUTS)
+        y = self.latent(x_in, self.INPUTS)          # the inputs' columns are the latent ones
+        for j in range(self.d_a):
+            gate, law, out = self.chain_columns(j)
+            chol = torch.linalg.cholesky(cov[:, gate][:, :, gate])
+            beta = torch.softmax(component_log_prob(y[..., gate], means[:, gate], chol)
+                                 + log_w, -1)                                  # eq. 12
+            gain = conditional_terms(cov, law, [out])[2][:, 0]                 # (K, |law|)
+            local = means[:, out] + ((y[..., None, law] - means[:, law]) * gain).sum(-1)
+            y = torch.cat([y, (beta * local).sum(-1, keepdim=True)], -1)       # eqs. 8, 10
+        out = list(self.OUTPUTS)
+        return y[..., n_in:] * scale[out] + loc[out]
 
     def command(self, s_t: Tensor, s_next_desired: Tensor, a_prev: Tensor) -> Tensor:
         """The command ``E[a_t | s_t, s*_{t+1}, a_{t-1}]`` (eq. 14's expectation, by GMR).
@@ -391,6 +477,8 @@ class InverseModel(_LatentGMM):
         s_t = as_states(s_t, self.d_s, batch, "s_t")[0]
         s_next_desired = as_states(s_next_desired, self.d_s, batch, "s_next_desired")[0]
         x_in = torch.cat([s_t, s_next_desired, a_prev], dim=-1)
+        if self.inputs == "chain":
+            return self._chain_command(x_in)
         if self.inputs == "state":   # a_{t-1} + E[increment | states]
             law = list(self.LAW)
             z_in = self.latent(x_in[..., law], law)
@@ -593,7 +681,7 @@ def fit_inverse_model(data: Tensor, candidates: Sequence[int], *, differences: b
                       reg_covar: float = 1e-6, max_iter: int = 100, tol: float = 1e-4,
                       n_init: int = 1, seed: int = 0, progress: bool = False,
                       selection: str = "bic", groups=None, folds=None, d_s: int = 1,
-                      inputs: str = "state_gate", n_folds: int = N_FOLDS,
+                      inputs: str = "chain", n_folds: int = N_FOLDS,
                       patience: int | None = PATIENCE) -> tuple[InverseModel, dict[int, float]]:
     """As :func:`fit_forward_model` for rows ``[s_t, s_{t+1}, a_{t-1}, a_t]``
     (:meth:`torchmosaic.task.Task.inverse_rows`), data : Tensor, shape (M, 2 d_s + 2 d_a);
@@ -611,7 +699,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
                        inverse_reg_covar: float | None = None,
                        forward_reg_covar: float | None = None,
                        forward_groups=None, inverse_groups=None, forward_folds=None,
-                       inverse_folds=None, d_s: int = 1, inverse_inputs: str = "state_gate",
+                       inverse_folds=None, d_s: int = 1, inverse_inputs: str = "chain",
                        **fit_kwargs) -> tuple[InternalModel, dict[str, dict[int, float]]]:
     """Fit one module's forward and inverse models by EM and a selection criterion.
 
@@ -629,7 +717,7 @@ def fit_internal_model(forward_data: Tensor, inverse_data: Tensor, *,
         Segment and held-out fold of each row (see :func:`fit_forward_model`).
     d_s : int
         Number of state channels.
-    inverse_inputs : {"state_gate", "state", "all"}
+    inverse_inputs : {"chain", "state_gate", "state", "all"}
         What the inverse model's command is conditioned on (:class:`InverseModel`).
     **fit_kwargs
         ``selection``, ``reg_covar``, ``max_iter``, ... of :func:`fit_forward_model`.

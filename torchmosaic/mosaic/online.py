@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from torchmosaic.gmm import GaussianMixture
 from torchmosaic.gmm.quadratic import (
     CompiledQuery,
     QuadraticFeatures,
@@ -27,7 +28,7 @@ from torchmosaic.gmm.quadratic import (
     mixture_columns,
 )
 
-__all__ = ["forward_columns", "inverse_columns"]
+__all__ = ["forward_columns", "inverse_columns", "chain_columns"]
 
 
 def forward_columns(model) -> tuple[QueryColumns, QueryColumns]:
@@ -80,6 +81,45 @@ def inverse_columns(model) -> QueryColumns:
     return columns
 
 
+def chain_columns(model, j: int) -> QueryColumns:
+    """Channel ``j``'s GMR under ``inputs="chain"`` (:meth:`InverseModel.chain_columns`):
+    eq. 12's log numerators and each component's physical ``a^j_t`` against ``phi(x)``,
+    ``x = (s_t, s_next, a_prev, a^0_t, ..., a^{j-1}_t)``.
+
+    Parameters
+    ----------
+    model : InverseModel
+    j : int
+    """
+    gate, law, out = model.chain_columns(j)
+    log_w, means, cov = (v.detach().double().cpu() for v in model.level_mixture())
+    level = GaussianMixture.from_parameters(log_w.exp() / log_w.exp().sum(), means, cov)
+    columns, center = level.condition(law, [out], gate_idx=gate).query_columns()
+    # y = a x + b: the inputs' latent map, then each level a^i_t standardized by (loc, scale)
+    loc, scale = (v.detach().double().cpu().numpy() for v in model.level_scale())
+    n_in = len(model.INPUTS)
+    n = n_in + j
+    a_lat, b_lat = model.affine_parameters()
+    a = np.zeros((n_in + model.d_a, n))
+    a[:n_in, :n_in] = a_lat[:n_in, :n_in]
+    b = np.concatenate([b_lat[:n_in], -loc[n_in:] / scale[n_in:]])
+    for i in range(j):
+        a[n_in + i, n_in + i] = 1.0 / scale[n_in + i]
+    columns = columns.reexpress(a[law], b[law] - center)
+    columns.values *= scale[out]
+    columns.values[0] += loc[out]
+    return columns
+
+
+def _padded(columns: QueryColumns, m: int) -> QueryColumns:
+    """``columns`` (one value per component) with ``m - 1`` zero values after it."""
+    k = columns.n_components
+    values = np.zeros((columns.values.shape[0], k, m))
+    values[:, :, 0] = columns.values
+    return QueryColumns(columns.log_terms, columns.peaks, values.reshape(-1, k * m), m,
+                        columns.exact)
+
+
 class _FastPath:
     """Float64 numpy snapshot of a mixer's models for :meth:`MosaicMixer.step`.
 
@@ -102,8 +142,17 @@ class _FastPath:
         pairs = [forward_columns(m.forward_model) for m in modules]
         groups = [p[0] for p in pairs] + ([p[1] for p in pairs] if self.conditional else [])
         self.forward = CompiledQuery(groups, features)
-        self.inverse = CompiledQuery([inverse_columns(m.inverse_model) for m in modules],
-                                     features)
+        inverses = [m.inverse_model for m in modules]
+        #: a module with inputs="chain" has its channel 0 in ``inverse`` (its other values
+        #: zero) and its channel j >= 1 in ``chain[i][j - 1]``, a query over (x, a^0_t, ...,
+        #: a^{j-1}_t) of that module; None for the other modules, or when none chains
+        chained = [m.inputs == "chain" for m in inverses]
+        self.chain = ([[CompiledQuery([chain_columns(m, j)]) for j in range(1, self.d_a)]
+                       if c else None for m, c in zip(inverses, chained)]
+                      if any(chained) else None)
+        self.inverse = CompiledQuery([_padded(chain_columns(m, 0), self.d_a) if c
+                                      else inverse_columns(m)
+                                      for m, c in zip(inverses, chained)], features)
         self.x = features.x
         self.s_t, self.middle, self.a_prev = self.x[:ds], self.x[ds:2 * ds], self.x[2 * ds:]
         self.s_next = np.zeros(ds)                             # a given s_next_desired
@@ -146,13 +195,25 @@ class _FastPath:
         ----------
         responsibilities : ndarray, shape (K,)
         """
+        if self.chain is not None:
+            return np.dot(responsibilities, self.commands())
         self.inverse.evaluate()
         return self.inverse.blend(responsibilities)
 
     def commands(self) -> np.ndarray:
         """Each inverse model's GMR command (K, d_a) at the inverse query in :attr:`x`."""
         self.inverse.evaluate()
-        return self.inverse.group_means()
+        if self.chain is None:
+            return self.inverse.group_means()
+        out = self.inverse.group_means()
+        n_in = self.x.shape[0]
+        for i, queries in enumerate(self.chain):
+            for j, query in enumerate(queries or (), start=1):
+                query.x[:n_in] = self.x
+                query.x[n_in:] = out[i, :j]
+                query.evaluate()
+                out[i, j] = query.group_means()[0, 0]
+        return out
 
     def command_at(self, x: np.ndarray) -> np.ndarray:
         """:meth:`commands` for the inverse query ``x = (s_t, s_next, a_prev)``, shape (n,)."""
