@@ -22,7 +22,7 @@ turn_timeout: 4.0
 episode_timeout: 90.0
 ramp_rate: 3.0
 ramp_grip_ratio: 72.37    # N per N·m: 1.1 x the slip limit of c3 (mu 0.8, r 19 mm); benchmarks/tune_ramp.py
-ramp_max_torque: 3.4      # tuned on b1 + b4 (benchmarks/tune_ramp.py): the lowest plateau opening both in >= 95 % of 10 episodes, seed 1000
+ramp_max_torque: 3.3      # tuned on b1 + b4 (benchmarks/tune_ramp.py): the lowest plateau opening both in >= 95 % of 10 episodes, seed 1000, the demonstrator's spread
 previous_action: measured  # a_{t-1}: measured (F/T + fingertips, Alg. 2 line 4) | commanded (a departure)
 compensation: true        # Alg. 2 line 16: the wrist adds joint 7's own inertia and damping
 rendered_inertia: 0.001   # kg·m², the light hand the wrist renders while the cap turns (a person's hand)

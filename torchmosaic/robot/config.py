@@ -152,7 +152,7 @@ class RobotConfig:
     episode_timeout: float = 90.0
     ramp_rate: float = 3.0
     ramp_grip_ratio: float = 72.37
-    ramp_max_torque: float = 3.4
+    ramp_max_torque: float = 3.3
     previous_action: str = "measured"
     compensation: bool = True
     rendered_inertia: float = 1.0e-3
