@@ -2,7 +2,8 @@
 
 1. Online ``MosaicMixer.step`` with 3 modules of 25, 40 and 15 Gaussians (the paper's
    sizes; forward models over 4 features, inverse models over 6): 3 forward likelihoods,
-   3 inverse GMRs, the filter and the mix. Peer, in the same run and interleaved with it
+   3 inverse GMRs (``inputs="chain"``, the default: per module the first action channel,
+   then the second given it), the filter and the mix. Peer, in the same run and interleaved with it
    (rounds that time each in turn; medians, so that both see the same machine load): one
    single-point ``predict`` of the ``gmr`` package on the 40-Gaussian inverse model
    (4 inputs -> 2 outputs). Target (issue 19): a full step >= 300x faster than that call.
@@ -45,14 +46,14 @@ def random_gmm(k: int, d: int, rng: np.random.Generator) -> GaussianMixture:
                                            torch.from_numpy(cov))
 
 
-def build_mixer(rng, d_s: int = 1, d_a: int = 2) -> MosaicMixer:
+def build_mixer(rng, d_s: int = 1, d_a: int = 2, inputs: str = "chain") -> MosaicMixer:
     modules = []
     nf, ni = 2 * d_s + d_a, 2 * d_s + 2 * d_a
     for k in SIZES:
         fwd = ForwardModel(random_gmm(k, nf, rng), loc=torch.zeros(nf), scale=torch.ones(nf),
                            d_s=d_s)
         inv = InverseModel(random_gmm(k, ni, rng), loc=torch.zeros(ni), scale=torch.ones(ni),
-                           d_s=d_s)
+                           d_s=d_s, inputs=inputs)
         reference = torch.from_numpy(np.cumsum(rng.random((200, d_s + d_a)) * 0.01, 0))
         modules.append(InternalModel(fwd, inv, reference))
     # the app's default filter (conf/mixer/default.yaml)
@@ -108,6 +109,15 @@ def bench_step() -> list[tuple[str, float]]:
         q = queries[i]
         progress.step(q[0], q[1], (q[2], q[3]))
 
+    # the same models under inputs="state_gate" (one inverse query, no chain)
+    gated = build_mixer(np.random.default_rng(0), inputs="state_gate")
+    gated.reset()
+
+    def one_step_state_gate():
+        i = state["i"] = (state["i"] + 1) % 1000
+        q = queries[i]
+        gated.step(q[0], q[1], (q[2], q[3]))
+
     # the batched torch path for a single time step, for comparison
     s = torch.zeros(1, 1, dtype=torch.float64)
     a = torch.zeros(1, 1, 2, dtype=torch.float64)
@@ -124,12 +134,16 @@ def bench_step() -> list[tuple[str, float]]:
     x_in = queries[:1]
     times = interleaved({"step": (one_step, 2000), "tensor": (one_step_tensor_inputs, 2000),
                          "paper": (one_step_paper_filter, 2000),
-                         "progress": (one_step_progress, 2000), "batched": (torch_forward, 20),
+                         "progress": (one_step_progress, 2000),
+                         "state_gate": (one_step_state_gate, 2000),
+                         "batched": (torch_forward, 20),
                          "gmr": (lambda: ref.predict(np.arange(4), x_in), 20)})
-    step, step_tensor, step_paper, step_progress, batched, gmr_time = (
-        times[k] for k in ("step", "tensor", "paper", "progress", "batched", "gmr"))
+    step, step_tensor, step_paper, step_progress, step_gated, batched, gmr_time = (
+        times[k] for k in ("step", "tensor", "paper", "progress", "state_gate", "batched",
+                           "gmr"))
     rows = [
         ("step() floats in (3 modules: 25/40/15 Gaussians)", step),
+        ("step() floats in, inverse_inputs=state_gate (no chain)", step_gated),
         ("step() tensor inputs", step_tensor),
         ("step() floats in, filter on the responsibilities", step_paper),
         ("step() floats in, desired=progress (the app's default)", step_progress),
