@@ -28,7 +28,7 @@ from torchmosaic.gmm.quadratic import (
     mixture_columns,
 )
 
-__all__ = ["forward_columns", "inverse_columns", "chain_columns"]
+__all__ = ["forward_columns", "inverse_columns", "chain_query_columns"]
 
 
 def forward_columns(model) -> tuple[QueryColumns, QueryColumns]:
@@ -81,7 +81,7 @@ def inverse_columns(model) -> QueryColumns:
     return columns
 
 
-def chain_columns(model, j: int) -> QueryColumns:
+def chain_query_columns(model, j: int) -> QueryColumns:
     """Channel ``j``'s GMR under ``inputs="chain"`` (:meth:`InverseModel.chain_columns`):
     eq. 12's log numerators and each component's physical ``a^j_t`` against ``phi(x)``,
     ``x = (s_t, s_next, a_prev, a^0_t, ..., a^{j-1}_t)``.
@@ -92,8 +92,9 @@ def chain_columns(model, j: int) -> QueryColumns:
     j : int
     """
     gate, law, out = model.chain_columns(j)
-    log_w, means, cov = (v.detach().double().cpu() for v in model.level_mixture())
-    level = GaussianMixture.from_parameters(log_w.exp() / log_w.exp().sum(), means, cov)
+    _, means, cov = (v.detach().double().cpu() for v in model.level_mixture())
+    level = GaussianMixture.from_parameters(model.gmm.weights.detach().double().cpu(), means,
+                                            cov)
     columns, center = level.condition(law, [out], gate_idx=gate).query_columns()
     # y = a x + b: the inputs' latent map, then each level a^i_t standardized by (loc, scale)
     loc, scale = (v.detach().double().cpu().numpy() for v in model.level_scale())
@@ -147,10 +148,10 @@ class _FastPath:
         #: zero) and its channel j >= 1 in ``chain[i][j - 1]``, a query over (x, a^0_t, ...,
         #: a^{j-1}_t) of that module; None for the other modules, or when none chains
         chained = [m.inputs == "chain" for m in inverses]
-        self.chain = ([[CompiledQuery([chain_columns(m, j)]) for j in range(1, self.d_a)]
+        self.chain = ([[CompiledQuery([chain_query_columns(m, j)]) for j in range(1, self.d_a)]
                        if c else None for m, c in zip(inverses, chained)]
                       if any(chained) else None)
-        self.inverse = CompiledQuery([_padded(chain_columns(m, 0), self.d_a) if c
+        self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a) if c
                                       else inverse_columns(m)
                                       for m, c in zip(inverses, chained)], features)
         self.x = features.x
