@@ -220,6 +220,12 @@ def print_profile(result, wall: float, seconds: dict, calls: dict) -> None:
     for part, value in sorted(seconds.items(), key=lambda item: -item[1]):
         print(f"{part:>52} | {value:7.3f} | {value / wall:6.1%} | {value / steps * 1e6:7.1f}")
     print(f"{'total':>52} | {wall:7.3f} | {1:6.0%} | {wall / steps * 1e6:7.1f}")
+    # what the physics alone allows: the bound on the real-time factor with no Python at all
+    physics = sum(v for k, v in seconds.items() if k.startswith("MuJoCo mj_step"))
+    budget = result.sim_time / 50.0 / steps - physics / steps
+    print(f"MuJoCo's mj_step alone runs this episode at {result.sim_time / physics:.1f}x real "
+          f"time; a real-time factor of 50x leaves {budget * 1e6:.1f} us per physics step for "
+          f"everything else (now {(wall - physics) / steps * 1e6:.1f} us)")
 
 
 def pool_speedup(spec_bottle: str, source, cfg: RobotConfig, cycle_angle: float,
