@@ -188,21 +188,31 @@ class QuadraticFeatures:
     ----------
     n : int
         Number of variables.
+    rows : int, optional
+        That many queries side by side (one per group of a :class:`CompiledQuery`: group j
+        reads row j); :attr:`x` is then (rows, n). None: one query, :attr:`x` (n,).
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, rows: int | None = None) -> None:
         self.n = int(n)
-        self.rows, self.cols = np.triu_indices(self.n)
-        self.phi = np.zeros(n_quadratic_features(self.n))
-        self.phi[0] = 1.0
-        self.x = self.phi[1:1 + self.n]                 # a view: write the query here
-        self._quad = self.phi[1 + self.n:]
+        self.n_rows = None if rows is None else int(rows)
+        f = n_quadratic_features(self.n)
+        self.phi = np.zeros(f if rows is None else (self.n_rows, f))
+        self.phi[..., 0] = 1.0
+        self.x = self.phi[..., 1:1 + self.n]            # a view: write the query here
+        self._quad = self.phi[..., 1 + self.n:]
+        self._flat = self.phi.reshape(-1)               # what the product reads
+        # the pairs i <= j as indices into the flat buffer, (P,) or (rows, P): one 1-d
+        # gather each (half the cost of indexing a 2-d view)
+        start = 1 + (0 if rows is None else np.arange(self.n_rows)[:, None] * f)
+        i, j = np.triu_indices(self.n)
+        self.rows, self.cols = start + i, start + j
 
     def __call__(self) -> np.ndarray:
-        """``phi`` of the query in :attr:`x` (the returned buffer is reused)."""
-        x = self.x
-        np.multiply(x[self.rows], x[self.cols], out=self._quad)
-        return self.phi
+        """``phi`` of the query in :attr:`x`, flat (``rows * F``; the buffer is reused)."""
+        flat = self._flat
+        np.multiply(flat[self.rows], flat[self.cols], out=self._quad)
+        return flat
 
 
 class CompiledQuery:
@@ -219,12 +229,15 @@ class CompiledQuery:
         Over the same ``n`` variables and ``m`` values.
     features : QuadraticFeatures, optional
         The feature buffer to read (shared between queries on the same variables); a new
-        one if None.
+        one if None. With one row per group (``QuadraticFeatures(n, rows=len(groups))``)
+        each group is evaluated at its own query, still by one product (over a
+        block-diagonal matrix).
 
     Attributes
     ----------
-    x : ndarray, shape (n,)
-        Write the query here (a view into the features).
+    x : ndarray, shape (n,) or (G, n)
+        Write the query here (a view into the features); one row per group for features
+        with rows.
     terms : ndarray, shape (K,)
         ``exp(log term - its group's peak)`` at the last :meth:`evaluate`.
     """
@@ -256,8 +269,18 @@ class CompiledQuery:
             values[:, :, :m] = np.concatenate([g.values for g in groups], axis=1).reshape(
                 n_features, k, m)
             values[0, :, m] = 1.0
-        self.matrix = np.ascontiguousarray(np.concatenate(
-            [log_terms, values.reshape(n_features, -1)], axis=1))
+        matrix = np.concatenate([log_terms, values.reshape(n_features, -1)], axis=1)
+        component_group = np.repeat(np.arange(self.n_groups), sizes)   # (K,)
+        stacked = self.features.n_rows is not None
+        if stacked:   # group j's columns read row j's features only
+            if self.features.n_rows != self.n_groups:
+                raise ValueError(f"features with {self.features.n_rows} rows for "
+                                 f"{self.n_groups} groups")
+            column_group = np.concatenate([component_group,
+                                           np.repeat(component_group, values.shape[-1])])
+            matrix = np.concatenate([matrix * (column_group == j)
+                                     for j in range(self.n_groups)])
+        self.matrix = np.ascontiguousarray(matrix)
         self.indicator = np.zeros((k, self.n_groups))                 # component -> group
         for j in range(self.n_groups):
             self.indicator[self.offsets[j]:self.offsets[j + 1], j] = 1.0
@@ -269,7 +292,9 @@ class CompiledQuery:
             whiten = np.concatenate([e[1] for e, _ in exact])        # (R, g, n), one g
             shift_r = np.concatenate([e[2] for e, _ in exact])
             peaks = np.concatenate([g.peaks for g in groups])[index] - shift[index]
-            self._exact = (index, whiten, shift_r, peaks)
+            # the query each exact component reads: x, or its group's row of x
+            self._exact = (index, whiten, shift_r, peaks,
+                           component_group[index] if stacked else None)
         # buffers, and views into them made once (a view costs as much as a small op)
         self._out = np.empty(self.matrix.shape[1])
         self._log = self._out[:k]
@@ -294,8 +319,9 @@ class CompiledQuery:
         """
         np.dot(self.features(), self.matrix, out=self._out)
         if self._exact is not None:
-            index, whiten, shift, peaks = self._exact
-            z = np.einsum("rgn,n->rg", whiten, self.x) + shift
+            index, whiten, shift, peaks, rows = self._exact
+            z = (np.einsum("rgn,n->rg", whiten, self.x) if rows is None
+                 else np.einsum("rgn,rn->rg", whiten, self.x[rows])) + shift
             self._log[index] = peaks - 0.5 * (z * z).sum(-1)
         np.exp(self._log, out=self.terms)
         return self._values

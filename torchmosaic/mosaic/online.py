@@ -145,15 +145,18 @@ class _FastPath:
         self.forward = CompiledQuery(groups, features)
         inverses = [m.inverse_model for m in modules]
         #: a module with inputs="chain" has its channel 0 in ``inverse`` (its other values
-        #: zero) and its channel j >= 1 in ``chain[i][j - 1]``, a query over (x, a^0_t, ...,
-        #: a^{j-1}_t) of that module; None for the other modules, or when none chains
-        chained = [m.inputs == "chain" for m in inverses]
-        self.chain = ([[CompiledQuery([chain_query_columns(m, j)]) for j in range(1, self.d_a)]
-                       if c else None for m, c in zip(inverses, chained)]
-                      if any(chained) else None)
-        self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a) if c
-                                      else inverse_columns(m)
-                                      for m, c in zip(inverses, chained)], features)
+        #: zero) and its channel j >= 1 in ``chain[j - 1]``: one query per channel for all
+        #: the chaining modules (``chained``, group i: the i-th of them), each at its own
+        #: (x, a^0_t, ..., a^{j-1}_t); None when no module chains
+        chained = [i for i, m in enumerate(inverses) if m.inputs == "chain"]
+        self.chained = slice(None) if len(chained) == self.n_modules else np.array(chained)
+        n = 2 * self.d_s + self.d_a
+        self.chain = ([CompiledQuery([chain_query_columns(inverses[i], j) for i in chained],
+                                     QuadraticFeatures(n + j, rows=len(chained)))
+                       for j in range(1, self.d_a)] if chained and self.d_a > 1 else None)
+        self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a)
+                                      if m.inputs == "chain" else inverse_columns(m)
+                                      for m in inverses], features)
         self.x = features.x
         self.s_t, self.middle, self.a_prev = self.x[:ds], self.x[ds:2 * ds], self.x[2 * ds:]
         self.s_next = np.zeros(ds)                             # a given s_next_desired
@@ -208,12 +211,12 @@ class _FastPath:
             return self.inverse.group_means()
         out = self.inverse.group_means()
         n_in = self.x.shape[0]
-        for i, queries in enumerate(self.chain):
-            for j, query in enumerate(queries or (), start=1):
-                query.x[:n_in] = self.x
-                query.x[n_in:] = out[i, :j]
-                query.evaluate()
-                out[i, j] = query.group_means()[0, 0]
+        rows = self.chained
+        for j, query in enumerate(self.chain, start=1):
+            query.x[:, :n_in] = self.x
+            query.x[:, n_in:] = out[rows, :j]
+            query.evaluate()
+            out[rows, j] = query.group_means()[:, 0]
         return out
 
     def command_at(self, x: np.ndarray) -> np.ndarray:
