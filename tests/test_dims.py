@@ -64,8 +64,10 @@ def random_gmm(k: int, d: int, g: torch.Generator) -> GaussianMixture:
 
 
 def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3)),
-                   differences: bool = True, inputs: str = "state_gate") -> list[InternalModel]:
+                   differences: bool = True, inputs="state_gate") -> list[InternalModel]:
+    """``inputs``: the inverse models' conditioning, one for all or one per module."""
     g = torch.Generator().manual_seed(seed)
+    inputs = [inputs] * len(sizes) if isinstance(inputs, str) else list(inputs)
     modules = []
     nf, ni = 2 * d_s + d_a, 2 * d_s + 2 * d_a
     for j, (kf, ki) in enumerate(sizes):
@@ -74,7 +76,7 @@ def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3))
                            scale=torch.rand(nf, generator=g) + 0.5)
         inv = InverseModel(random_gmm(ki, ni, g), differences=differences, d_s=d_s,
                            loc=torch.randn(ni, generator=g) * 0.1,
-                           scale=torch.rand(ni, generator=g) + 0.5, inputs=inputs)
+                           scale=torch.rand(ni, generator=g) + 0.5, inputs=inputs[j])
         reference = torch.randn(12 + 4 * j, d_s + d_a, generator=g).cumsum(0) * 0.1
         modules.append(InternalModel(fwd, inv, reference, name=f"m{j}"))
     return modules
@@ -245,11 +247,13 @@ def test_feature_map_and_quadratic_features():
     np.testing.assert_allclose(features(), quadratic_features(x[3]), rtol=0, atol=0)
 
 
-def test_compiled_query_against_scipy():
+@pytest.mark.parametrize("stacked", [False, True])
+def test_compiled_query_against_scipy(stacked):
     """Mixture log-densities in coordinates z = a x + b, compiled and re-expressed in x, for
     several mixtures at once (one narrow component far out on the exact route, and a query
     where one mixture's sum underflows), against scipy; with affine values per component,
-    the blend of each mixture's posterior mean of them."""
+    the blend of each mixture's posterior mean of them. ``stacked``: each mixture at its own
+    query (features with one row per group, the online step's chained channels)."""
     from dataclasses import replace
 
     from scipy.special import logsumexp
@@ -266,6 +270,11 @@ def test_compiled_query_against_scipy():
         mixtures.append([np.log(rng.dirichlet(np.ones(k))), means, cov, slope, bias])
     mixtures[0][1][0] = [300.0, -200.0, 100.0]          # far and narrow: the exact route
     mixtures[0][2][0] = np.diag([1e-4, 2e-4, 1e-3])
+    # stacked: the far mixture second (its exact component reads row 1), each mixture at
+    # its own query
+    order = [1, 0] if stacked else [0, 1]
+    far, underflowing = order.index(0), order.index(1)
+    mixtures = [mixtures[i] for i in order]
     groups = []
     for log_w, means, cov, slope, bias in mixtures:
         columns, center = mixture_columns(*(torch.from_numpy(v) for v in (log_w, means, cov)))
@@ -273,26 +282,34 @@ def test_compiled_query_against_scipy():
         values[0], values[1:1 + n] = bias, slope.transpose(1, 0, 2)   # x @ slope_k + bias_k
         groups.append(replace(columns.reexpress(a, b - center),
                               values=values.reshape(-1, len(log_w) * m), n_values=m))
-    assert groups[0].exact is not None and groups[0].exact[0].tolist() == [0]
-    query = CompiledQuery(groups)
-    x = np.concatenate([rng.normal(size=(6, n)),
-                        np.linalg.lstsq(a, mixtures[0][1][0] - b, rcond=None)[0][None]])
+    assert groups[far].exact is not None and groups[far].exact[0].tolist() == [0]
+    query = CompiledQuery(groups, QuadraticFeatures(n, rows=2) if stacked else None)
+    x = np.zeros((7, 2, n))            # the query of each mixture, (near, far) in that order
+    x[:, 1] = np.concatenate([rng.normal(size=(6, n)),
+                              np.linalg.lstsq(a, mixtures[far][1][0] - b, rcond=None)[0][None]])
+    x[:, 0] = x[:, 1] + (rng.normal(size=(7, n)) * 0.5 if stacked else 0.0)
     weights = np.array([0.3, 0.7])
-    for row in x:
-        query.x[:] = row
+    for rows in x:
+        rows = rows if far else rows[::-1]                             # (G, n) in group order
+        if stacked:
+            query.x[:] = rows
+        else:
+            query.x[:] = rows[0]
         query.evaluate()
         raw_sums = np.dot(query.terms, query.indicator)
-        z = a @ row + b
-        logs = [np.array([log_w[j] + multivariate_normal(means[j], cov[j]).logpdf(z)
-                          for j in range(len(log_w))]) for log_w, means, cov, _, _ in mixtures]
+        logs = [np.array([log_w[j] + multivariate_normal(means[j], cov[j]).logpdf(a @ at + b)
+                          for j in range(len(log_w))])
+                for (log_w, means, cov, _, _), at in zip(mixtures, rows)]
         ref = [logsumexp(v) for v in logs]
         np.testing.assert_allclose(query.log_sums(), ref, rtol=1e-11, atol=1e-9)
-        means_ref = np.stack([np.exp(v - r) @ (np.einsum("i,kio->ko", row, slope) + bias)
-                              for v, r, (_, _, _, slope, bias) in zip(logs, ref, mixtures)])
+        means_ref = np.stack([np.exp(v - r) @ (np.einsum("i,kio->ko", at, slope) + bias)
+                              for v, r, at, (*_, slope, bias) in zip(logs, ref, rows, mixtures)])
         np.testing.assert_allclose(query.group_means(), means_ref, rtol=1e-9, atol=1e-10)
         np.testing.assert_allclose(query.blend(weights), weights @ means_ref, rtol=1e-9,
                                    atol=1e-10)
-    assert raw_sums[1] == 0.0         # the last query: group 1's sum underflowed, redone
+    # the last query: the near mixture's sum underflowed, redone; the far one's exact
+    # component is the one that counts
+    assert raw_sums[underflowing] == 0.0
 
 
 # ---------------------------------------------------------------------------------------
@@ -327,11 +344,15 @@ def test_models_against_scipy_and_gmr(d_s, d_a, inputs):
 @pytest.mark.parametrize("d_s, d_a", DIMS)
 @pytest.mark.parametrize("responsibility, inputs", [
     ("joint", "state"), ("conditional", "state"), ("joint", "state_gate"), ("joint", "all"),
-    ("joint", "chain"), ("conditional", "chain")])
+    ("joint", "chain"), ("conditional", "chain"),
+    # modules conditioned differently: two chain (the step's chained query has two groups,
+    # modules 1 and 2), or one
+    pytest.param("joint", ("state_gate", "chain", "chain"), id="joint-mixed_two_chain"),
+    pytest.param("conditional", ("chain", "all", "state"), id="conditional-mixed_one_chain")])
 def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inputs):
     """With no filter, the blend is eq. 14: sum_j lambda_j E_gmr[a_t | s_t, s*_{t+1}, a_{t-1}]
     with lambda_j the scipy densities of eq. 13 (joint) or their conditionals; the online
-    step gives the same numbers (for each inverse conditioning)."""
+    step gives the same numbers (for each inverse conditioning, also mixed)."""
     modules = random_modules(d_s, d_a, seed=3 * d_s + d_a, inputs=inputs)
     mixer = MosaicMixer(modules, smoothing=0.0, responsibility=responsibility,
                         compensation_torque=0.2)
