@@ -3,7 +3,8 @@
 1. Online ``MosaicMixer.step`` with 3 modules of 25, 40 and 15 Gaussians (the paper's
    sizes; forward models over 4 features, inverse models over 6): 3 forward likelihoods,
    3 inverse GMRs (``inputs="chain"``, the default: per module the first action channel,
-   then the second given it), the filter and the mix. Peer, in the same run and interleaved with it
+   then the second given it; the second channel of all 3 modules in one query), the filter
+   and the mix. Peer, in the same run and interleaved with it
    (rounds that time each in turn; medians, so that both see the same machine load): one
    single-point ``predict`` of the ``gmr`` package on the 40-Gaussian inverse model
    (4 inputs -> 2 outputs). Target (issue 19): a full step >= 300x faster than that call.

@@ -7,7 +7,10 @@ a_{t-1})``: ``n = 2 d_s + d_a`` numbers either way, so both share one buffer, wh
 block holds ``s_{t-1}`` for the first product and ``s*_{t+1}`` (which depends on the
 responsibilities the first gives) for the second. All modules' components are stacked in
 each query's matrix, so a step is two products and a few reductions, with no loop over
-modules or components.
+modules or components. Under ``inputs="chain"`` each later action channel ``j`` adds one
+query for all the chaining modules at once: each module reads its own
+``(x, a^0_t, ..., a^{j-1}_t)`` (one row of stacked features), and the product is over a
+block-diagonal matrix, so a step costs ``1 + d_a`` products whatever the number of modules.
 
 The coefficients are not derived here: the forward columns come from
 :func:`~torchmosaic.gmm.quadratic.mixture_columns` (the mixture's quadratic form, from
