@@ -36,6 +36,7 @@ from torchmosaic.mosaic import (
     action_rmse,
     rollout,
 )
+from torchmosaic.mosaic.online import interp_float
 from torchmosaic.pipeline import fit_task_modules, make_task_mixer
 from torchmosaic.task import BOTTLE, Task
 
@@ -310,6 +311,21 @@ def test_compiled_query_against_scipy(stacked):
     # the last query: the near mixture's sum underflowed, redone; the far one's exact
     # component is the one that counts
     assert raw_sums[underflowing] == 0.0
+
+
+def test_interp_float_is_numpy_interp():
+    """The step's desired=progress lookup (d_s = 1) gives numpy.interp's float exactly: at
+    random points, at every knot, outside the table, and on one-knot tables."""
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        n = int(rng.integers(1, 12))
+        xp = np.cumsum(rng.random(n) + 1e-3) - 3.0 * rng.random()
+        fp = rng.normal(size=n) * 10.0 ** rng.uniform(-4, 4)
+        points = np.concatenate([rng.uniform(xp[0] - 1.0, xp[-1] + 1.0, 10), xp])
+        got = [interp_float(float(x), xp.tolist(), fp.tolist()) for x in points]
+        np.testing.assert_array_equal(got, [np.interp(x, xp, fp) for x in points])
+    with pytest.raises(ValueError, match="xp is empty"):
+        interp_float(0.0, [], [])
 
 
 # ---------------------------------------------------------------------------------------

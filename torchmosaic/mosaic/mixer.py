@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from torchmosaic.mosaic.models import InternalModel, as_states
-from torchmosaic.mosaic.online import _FastPath
+from torchmosaic.mosaic.online import _FastPath, interp_float
 from torchmosaic.task import BOTTLE, Task
 
 __all__ = ["MosaicMixer", "MixerOutput", "fine_tune", "LOG_LIKELIHOOD_FLOOR",
@@ -530,9 +530,13 @@ class MosaicMixer(nn.Module):
             np.copyto(fast.middle, fast.s_next)
         elif self.desired == "constant":
             np.add(fast.s_t, self.desired_velocity * self.dt, out=fast.middle)
-        elif self.desired == "reference" and fast.d_s == 1:
+        elif fast.d_s == 1 and self.desired == "reference":
             column = fast.increment_lists[min(memory.n, len(fast.increment_lists) - 1)]
             fast.middle[0] = fast.s_t[0] + sum(map(operator.mul, used, column))
+        elif fast.d_s == 1:                                     # progress, in floats
+            s = float(fast.s_t[0])
+            column = [interp_float(s, angles, inc) for angles, inc in fast.progress]
+            fast.middle[0] = s + sum(map(operator.mul, used, column))
         else:
             column = (fast.increments[min(memory.n, fast.increments.shape[0] - 1)]
                       if self.desired == "reference" else self._progress_column(fast))
@@ -567,10 +571,9 @@ class MosaicMixer(nn.Module):
 
     @staticmethod
     def _progress_column(fast: _FastPath) -> np.ndarray:
-        """(K, d_s) reference increments where ``s_t`` has got to (``desired="progress"``)."""
+        """(K, d_s) reference increments where ``s_t`` has got to (``desired="progress"``,
+        ``d_s > 1``: the increment at the nearest reference sample)."""
         s_t = fast.s_t
-        if fast.d_s == 1:
-            return np.array([[np.interp(s_t[0], x, y)] for x, y in fast.progress])
         columns = []
         for states, inc in fast.progress:
             if inc.shape[0] == 0:

@@ -21,6 +21,8 @@ in physical units by the models' affine maps.
 
 from __future__ import annotations
 
+from bisect import bisect_right
+
 import numpy as np
 
 from torchmosaic.gmm import GaussianMixture
@@ -31,7 +33,38 @@ from torchmosaic.gmm.quadratic import (
     mixture_columns,
 )
 
-__all__ = ["forward_columns", "inverse_columns", "chain_query_columns"]
+__all__ = ["forward_columns", "inverse_columns", "chain_query_columns", "interp_float"]
+
+
+def interp_float(x: float, xp: list[float], fp: list[float]) -> float:
+    """``numpy.interp(x, xp, fp)`` for one float on Python lists, with numpy's arithmetic
+    (the same float for the same inputs): piecewise linear, held at the ends.
+
+    Parameters
+    ----------
+    x : float
+    xp : list of float
+        Increasing abscissae, at least one.
+    fp : list of float
+        Their values.
+    """
+    n = len(xp)
+    if n == 0:
+        raise ValueError("interp_float: xp is empty (a module without a reference)")
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect_right(xp, x) - 1                       # xp[j] <= x < xp[j + 1]
+    if j >= n - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if value != value:                                 # numpy's fallbacks for a NaN
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if value != value and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
 
 
 def forward_columns(model) -> tuple[QueryColumns, QueryColumns]:
@@ -176,8 +209,8 @@ class _FastPath:
         self.increments = increments
         #: for d_s = 1: step n's increments as Python floats (K of them)
         self.increment_lists = increments[:, :, 0].tolist() if ds == 1 else None
-        if ds == 1:
-            self.progress = [tuple(v.detach().double().cpu().numpy() for v in m.progress_table)
+        if ds == 1:   # (angles, increments) as Python lists, for interp_float
+            self.progress = [tuple(v.detach().double().cpu().tolist() for v in m.progress_table)
                              for m in modules]
         else:   # nearest reference sample: its states (M, d_s) and increments (M, d_s)
             self.progress = [(m.reference[:, :ds].detach().double().cpu().numpy(),
