@@ -248,13 +248,14 @@ def test_feature_map_and_quadratic_features():
     np.testing.assert_allclose(features(), quadratic_features(x[3]), rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("stacked", [False, True])
-def test_compiled_query_against_scipy(stacked):
+@pytest.mark.parametrize("stacked, shared", [(False, 0), (True, 0), (True, 2)])
+def test_compiled_query_against_scipy(stacked, shared):
     """Mixture log-densities in coordinates z = a x + b, compiled and re-expressed in x, for
     several mixtures at once (one narrow component far out on the exact route, and a query
     where one mixture's sum underflows), against scipy; with affine values per component,
     the blend of each mixture's posterior mean of them. ``stacked``: each mixture at its own
-    query (features with one row per group, the online step's chained channels)."""
+    query (features with one row per group, the online step's chained channels), the first
+    ``shared`` variables the same in both."""
     from dataclasses import replace
 
     from scipy.special import logsumexp
@@ -284,16 +285,20 @@ def test_compiled_query_against_scipy(stacked):
         groups.append(replace(columns.reexpress(a, b - center),
                               values=values.reshape(-1, len(log_w) * m), n_values=m))
     assert groups[far].exact is not None and groups[far].exact[0].tolist() == [0]
-    query = CompiledQuery(groups, QuadraticFeatures(n, rows=2) if stacked else None)
+    query = CompiledQuery(groups, QuadraticFeatures(n, rows=2, shared=shared) if stacked
+                          else None)
     x = np.zeros((7, 2, n))            # the query of each mixture, (near, far) in that order
     x[:, 1] = np.concatenate([rng.normal(size=(6, n)),
                               np.linalg.lstsq(a, mixtures[far][1][0] - b, rcond=None)[0][None]])
-    x[:, 0] = x[:, 1] + (rng.normal(size=(7, n)) * 0.5 if stacked else 0.0)
+    x[:, 0] = x[:, 1]
+    if stacked:
+        x[:, 0, shared:] += rng.normal(size=(7, n - shared)) * 0.5
     weights = np.array([0.3, 0.7])
     for rows in x:
         rows = rows if far else rows[::-1]                             # (G, n) in group order
         if stacked:
-            query.x[:] = rows
+            query.features.shared_x[:] = rows[0, :shared]
+            query.x[:] = rows[:, shared:]
         else:
             query.x[:] = rows[0]
         query.evaluate()

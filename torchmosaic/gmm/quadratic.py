@@ -189,27 +189,67 @@ class QuadraticFeatures:
     n : int
         Number of variables.
     rows : int, optional
-        That many queries side by side (one per group of a :class:`CompiledQuery`: group j
-        reads row j); :attr:`x` is then (rows, n). None: one query, :attr:`x` (n,).
+        That many queries side by side, one per group of a :class:`CompiledQuery` (group g
+        reads query g). None: one query.
+    shared : int
+        With ``rows``: the first ``shared`` variables are the same in every query and held
+        once, so ``phi`` is ``phi`` of all the variables without the products of two
+        queries' own variables (``1 + s + R r`` numbers and then the products, for ``r = n -
+        s`` own variables per query); :meth:`positions` says where each query's ``phi``
+        lies in it.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n,) or (rows, n - shared)
+        Write the query here (a view into the buffer): the variables, or each query's own.
+    shared_x : ndarray, shape (shared,)
+        With ``rows``: the shared variables.
     """
 
-    def __init__(self, n: int, rows: int | None = None) -> None:
+    def __init__(self, n: int, rows: int | None = None, shared: int = 0) -> None:
         self.n = int(n)
         self.n_rows = None if rows is None else int(rows)
-        f = n_quadratic_features(self.n)
-        self.phi = np.zeros(f if rows is None else (self.n_rows, f))
-        self.phi[..., 0] = 1.0
-        self.x = self.phi[..., 1:1 + self.n]            # a view: write the query here
-        self._quad = self.phi[..., 1 + self.n:]
-        self._flat = self.phi.reshape(-1)               # what the product reads
-        # the pairs i <= j as indices into the flat buffer, (P,) or (rows, P): one 1-d
-        # gather each (half the cost of indexing a 2-d view)
-        start = 1 + (0 if rows is None else np.arange(self.n_rows)[:, None] * f)
+        if rows is None:
+            f = n_quadratic_features(self.n)
+            self.phi = np.zeros(f)
+            self.phi[0] = 1.0
+            self.x = self.phi[1:1 + self.n]             # a view: write the query here
+            i, j = np.triu_indices(self.n)
+            self.rows, self.cols = 1 + i, 1 + j          # the pairs i <= j in the buffer
+            self._quad = self.phi[1 + self.n:]
+            self._flat = self.phi
+            return
+        if not 0 <= shared <= self.n:
+            raise ValueError(f"shared={shared} must be in 0..n={self.n}")
+        own = self.n - shared
+        # each query's variables as positions in the buffer: shared first, then its own
+        self.variables = np.concatenate(
+            [np.broadcast_to(1 + np.arange(shared), (self.n_rows, shared)),
+             1 + shared + np.arange(self.n_rows * own).reshape(self.n_rows, own)], axis=1)
+        n_linear = 1 + shared + self.n_rows * own
+        pairs = {}                                      # (position, position) -> its slot
+        for variables in self.variables:
+            for i, j in zip(*np.triu_indices(self.n)):
+                pairs.setdefault((variables[i], variables[j]), n_linear + len(pairs))
+        self._pairs = pairs
+        self.phi = np.zeros(n_linear + len(pairs))
+        self.phi[0] = 1.0
+        self.shared_x = self.phi[1:1 + shared]
+        self.x = self.phi[1 + shared:n_linear].reshape(self.n_rows, own)
+        self.rows, self.cols = (np.array([p[k] for p in pairs]) for k in (0, 1))
+        self._quad = self.phi[n_linear:]
+        self._flat = self.phi
+
+    def positions(self, row: int) -> np.ndarray:
+        """Where query ``row``'s ``phi`` (1 + n + n (n + 1) / 2 numbers, in
+        :func:`quadratic_features`' order) lies in the buffer, shape (F,)."""
+        variables = self.variables[row]
         i, j = np.triu_indices(self.n)
-        self.rows, self.cols = start + i, start + j
+        return np.concatenate([[0], variables, [self._pairs[(variables[a], variables[b])]
+                                                 for a, b in zip(i, j)]]).astype(np.intp)
 
     def __call__(self) -> np.ndarray:
-        """``phi`` of the query in :attr:`x`, flat (``rows * F``; the buffer is reused)."""
+        """``phi`` of the query in :attr:`x`, flat (the buffer is reused)."""
         flat = self._flat
         np.multiply(flat[self.rows], flat[self.cols], out=self._quad)
         return flat
@@ -229,15 +269,15 @@ class CompiledQuery:
         Over the same ``n`` variables and ``m`` values.
     features : QuadraticFeatures, optional
         The feature buffer to read (shared between queries on the same variables); a new
-        one if None. With one row per group (``QuadraticFeatures(n, rows=len(groups))``)
-        each group is evaluated at its own query, still by one product (over a
-        block-diagonal matrix).
+        one if None. With one row per group (``QuadraticFeatures(n, rows=len(groups),
+        shared=s)``) each group is evaluated at its own query, still by one product: the
+        rows of the variables all share are held once, each group's own in its block.
 
     Attributes
     ----------
-    x : ndarray, shape (n,) or (G, n)
-        Write the query here (a view into the features); one row per group for features
-        with rows.
+    x : ndarray, shape (n,) or (G, n - shared)
+        Write the query here (a view into the features); with rows, each group's own
+        variables (the shared ones in ``features.shared_x``).
     terms : ndarray, shape (K,)
         ``exp(log term - its group's peak)`` at the last :meth:`evaluate`.
     """
@@ -272,14 +312,17 @@ class CompiledQuery:
         matrix = np.concatenate([log_terms, values.reshape(n_features, -1)], axis=1)
         component_group = np.repeat(np.arange(self.n_groups), sizes)   # (K,)
         stacked = self.features.n_rows is not None
-        if stacked:   # group j's columns read row j's features only
+        if stacked:   # group g's columns read query g's phi, where it lies in the buffer
             if self.features.n_rows != self.n_groups:
                 raise ValueError(f"features with {self.features.n_rows} rows for "
                                  f"{self.n_groups} groups")
             column_group = np.concatenate([component_group,
                                            np.repeat(component_group, values.shape[-1])])
-            matrix = np.concatenate([matrix * (column_group == j)
-                                     for j in range(self.n_groups)])
+            placed = np.zeros((self.features.phi.shape[0], matrix.shape[1]))
+            for g in range(self.n_groups):
+                columns = column_group == g
+                placed[np.ix_(self.features.positions(g), columns)] = matrix[:, columns]
+            matrix = placed
         self.matrix = np.ascontiguousarray(matrix)
         self.indicator = np.zeros((k, self.n_groups))                 # component -> group
         for j in range(self.n_groups):
@@ -294,7 +337,8 @@ class CompiledQuery:
             peaks = np.concatenate([g.peaks for g in groups])[index] - shift[index]
             # the query each exact component reads: x, or its group's row of x
             self._exact = (index, whiten, shift_r, peaks,
-                           component_group[index] if stacked else None)
+                           self.features.variables[component_group[index]] if stacked
+                           else None)
         # buffers, and views into them made once (a view costs as much as a small op)
         self._out = np.empty(self.matrix.shape[1])
         self._log = self._out[:k]
@@ -319,9 +363,9 @@ class CompiledQuery:
         """
         np.dot(self.features(), self.matrix, out=self._out)
         if self._exact is not None:
-            index, whiten, shift, peaks, rows = self._exact
-            z = (np.einsum("rgn,n->rg", whiten, self.x) if rows is None
-                 else np.einsum("rgn,rn->rg", whiten, self.x[rows])) + shift
+            index, whiten, shift, peaks, variables = self._exact
+            z = (np.einsum("rgn,n->rg", whiten, self.x) if variables is None   # (R, g)
+                 else np.einsum("rgn,rn->rg", whiten, self.features.phi[variables])) + shift
             self._log[index] = peaks - 0.5 * (z * z).sum(-1)
         np.exp(self._log, out=self.terms)
         return self._values

@@ -9,8 +9,9 @@ responsibilities the first gives) for the second. All modules' components are st
 each query's matrix, so a step is two products and a few reductions, with no loop over
 modules or components. Under ``inputs="chain"`` each later action channel ``j`` adds one
 query for all the chaining modules at once: each module reads its own
-``(x, a^0_t, ..., a^{j-1}_t)`` (one row of stacked features), and the product is over a
-block-diagonal matrix, so a step costs ``1 + d_a`` products whatever the number of modules.
+``(x, a^0_t, ..., a^{j-1}_t)``; the features of ``x`` are held once and each module's
+``a^i_t`` and their products in its own block, so a step costs ``1 + d_a`` products
+whatever the number of modules.
 
 The coefficients are not derived here: the forward columns come from
 :func:`~torchmosaic.gmm.quadratic.mixture_columns` (the mixture's quadratic form, from
@@ -188,7 +189,7 @@ class _FastPath:
         self.chained = slice(None) if len(chained) == self.n_modules else np.array(chained)
         n = 2 * self.d_s + self.d_a
         self.chain = ([CompiledQuery([chain_query_columns(inverses[i], j) for i in chained],
-                                     QuadraticFeatures(n + j, rows=len(chained)))
+                                     QuadraticFeatures(n + j, rows=len(chained), shared=n))
                        for j in range(1, self.d_a)] if chained and self.d_a > 1 else None)
         self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a)
                                       if m.inputs == "chain" else inverse_columns(m)
@@ -246,11 +247,10 @@ class _FastPath:
         if self.chain is None:
             return self.inverse.group_means()
         out = self.inverse.group_means()
-        n_in = self.x.shape[0]
         rows = self.chained
         for j, query in enumerate(self.chain, start=1):
-            query.x[:, :n_in] = self.x
-            query.x[:, n_in:] = out[rows, :j]
+            query.features.shared_x[:] = self.x
+            query.x[:] = out[rows, :j]
             query.evaluate()
             out[rows, j] = query.group_means()[:, 0]
         return out
