@@ -217,7 +217,6 @@ class QuadraticFeatures:
             i, j = np.triu_indices(self.n)
             self.rows, self.cols = 1 + i, 1 + j          # the pairs i <= j in the buffer
             self._quad = self.phi[1 + self.n:]
-            self._flat = self.phi
             return
         if not 0 <= shared <= self.n:
             raise ValueError(f"shared={shared} must be in 0..n={self.n}")
@@ -238,7 +237,6 @@ class QuadraticFeatures:
         self.x = self.phi[1 + shared:n_linear].reshape(self.n_rows, own)
         self.rows, self.cols = (np.array([p[k] for p in pairs]) for k in (0, 1))
         self._quad = self.phi[n_linear:]
-        self._flat = self.phi
 
     def positions(self, row: int) -> np.ndarray:
         """Where query ``row``'s ``phi`` (1 + n + n (n + 1) / 2 numbers, in
@@ -250,9 +248,9 @@ class QuadraticFeatures:
 
     def __call__(self) -> np.ndarray:
         """``phi`` of the query in :attr:`x`, flat (the buffer is reused)."""
-        flat = self._flat
-        np.multiply(flat[self.rows], flat[self.cols], out=self._quad)
-        return flat
+        phi = self.phi
+        np.multiply(phi[self.rows], phi[self.cols], out=self._quad)
+        return phi
 
 
 class CompiledQuery:
@@ -335,7 +333,7 @@ class CompiledQuery:
             whiten = np.concatenate([e[1] for e, _ in exact])        # (R, g, n), one g
             shift_r = np.concatenate([e[2] for e, _ in exact])
             peaks = np.concatenate([g.peaks for g in groups])[index] - shift[index]
-            # the query each exact component reads: x, or its group's row of x
+            # what each exact component reads: x, or where its group's variables lie
             self._exact = (index, whiten, shift_r, peaks,
                            self.features.variables[component_group[index]] if stacked
                            else None)
@@ -351,6 +349,7 @@ class CompiledQuery:
         self._group_totals = np.empty((self.n_groups, values.shape[-1]))
         self._group_values = self._group_totals[:, :m]    # sum of terms * values per group
         self._group_sums = self._group_totals[:, m] if m else None  # sum of terms per group
+        self._group_sums_column = self._group_totals[:, m:m + 1]    # the same, (G, 1)
 
     def evaluate(self) -> np.ndarray:
         """Evaluate every column at the query in :attr:`x`; the methods below read the result.
@@ -432,5 +431,5 @@ class CompiledQuery:
     def group_means(self) -> np.ndarray:
         """Each group's mean of its values (eq. 10 per mixture) at the last :meth:`evaluate`,
         a new array (G, m)."""
-        totals, sums = self._sum_groups()
-        return totals / sums[:, None]
+        totals, _ = self._sum_groups()
+        return totals / self._group_sums_column
