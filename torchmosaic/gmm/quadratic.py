@@ -188,21 +188,69 @@ class QuadraticFeatures:
     ----------
     n : int
         Number of variables.
+    rows : int, optional
+        That many queries side by side, one per group of a :class:`CompiledQuery` (group g
+        reads query g). None: one query.
+    shared : int
+        With ``rows``: the first ``shared`` variables are the same in every query and held
+        once, so ``phi`` is ``phi`` of all the variables without the products of two
+        queries' own variables (``1 + s + R r`` numbers and then the products, for ``r = n -
+        s`` own variables per query); :meth:`positions` says where each query's ``phi``
+        lies in it.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n,) or (rows, n - shared)
+        Write the query here (a view into the buffer): the variables, or each query's own.
+    shared_x : ndarray, shape (shared,)
+        With ``rows``: the shared variables.
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, rows: int | None = None, shared: int = 0) -> None:
         self.n = int(n)
-        self.rows, self.cols = np.triu_indices(self.n)
-        self.phi = np.zeros(n_quadratic_features(self.n))
+        self.n_rows = None if rows is None else int(rows)
+        if rows is None:
+            f = n_quadratic_features(self.n)
+            self.phi = np.zeros(f)
+            self.phi[0] = 1.0
+            self.x = self.phi[1:1 + self.n]             # a view: write the query here
+            i, j = np.triu_indices(self.n)
+            self.rows, self.cols = 1 + i, 1 + j          # the pairs i <= j in the buffer
+            self._quad = self.phi[1 + self.n:]
+            return
+        if not 0 <= shared <= self.n:
+            raise ValueError(f"shared={shared} must be in 0..n={self.n}")
+        own = self.n - shared
+        # each query's variables as positions in the buffer: shared first, then its own
+        self.variables = np.concatenate(
+            [np.broadcast_to(1 + np.arange(shared), (self.n_rows, shared)),
+             1 + shared + np.arange(self.n_rows * own).reshape(self.n_rows, own)], axis=1)
+        n_linear = 1 + shared + self.n_rows * own
+        pairs = {}                                      # (position, position) -> its slot
+        for variables in self.variables:
+            for i, j in zip(*np.triu_indices(self.n)):
+                pairs.setdefault((variables[i], variables[j]), n_linear + len(pairs))
+        self._pairs = pairs
+        self.phi = np.zeros(n_linear + len(pairs))
         self.phi[0] = 1.0
-        self.x = self.phi[1:1 + self.n]                 # a view: write the query here
-        self._quad = self.phi[1 + self.n:]
+        self.shared_x = self.phi[1:1 + shared]
+        self.x = self.phi[1 + shared:n_linear].reshape(self.n_rows, own)
+        self.rows, self.cols = (np.array([p[k] for p in pairs]) for k in (0, 1))
+        self._quad = self.phi[n_linear:]
+
+    def positions(self, row: int) -> np.ndarray:
+        """Where query ``row``'s ``phi`` (1 + n + n (n + 1) / 2 numbers, in
+        :func:`quadratic_features`' order) lies in the buffer, shape (F,)."""
+        variables = self.variables[row]
+        i, j = np.triu_indices(self.n)
+        return np.concatenate([[0], variables, [self._pairs[(variables[a], variables[b])]
+                                                 for a, b in zip(i, j)]]).astype(np.intp)
 
     def __call__(self) -> np.ndarray:
-        """``phi`` of the query in :attr:`x` (the returned buffer is reused)."""
-        x = self.x
-        np.multiply(x[self.rows], x[self.cols], out=self._quad)
-        return self.phi
+        """``phi`` of the query in :attr:`x`, flat (the buffer is reused)."""
+        phi = self.phi
+        np.multiply(phi[self.rows], phi[self.cols], out=self._quad)
+        return phi
 
 
 class CompiledQuery:
@@ -219,12 +267,15 @@ class CompiledQuery:
         Over the same ``n`` variables and ``m`` values.
     features : QuadraticFeatures, optional
         The feature buffer to read (shared between queries on the same variables); a new
-        one if None.
+        one if None. With one row per group (``QuadraticFeatures(n, rows=len(groups),
+        shared=s)``) each group is evaluated at its own query, still by one product: the
+        rows of the variables all share are held once, each group's own in its block.
 
     Attributes
     ----------
-    x : ndarray, shape (n,)
-        Write the query here (a view into the features).
+    x : ndarray, shape (n,) or (G, n - shared)
+        Write the query here (a view into the features); with rows, each group's own
+        variables (the shared ones in ``features.shared_x``).
     terms : ndarray, shape (K,)
         ``exp(log term - its group's peak)`` at the last :meth:`evaluate`.
     """
@@ -256,8 +307,21 @@ class CompiledQuery:
             values[:, :, :m] = np.concatenate([g.values for g in groups], axis=1).reshape(
                 n_features, k, m)
             values[0, :, m] = 1.0
-        self.matrix = np.ascontiguousarray(np.concatenate(
-            [log_terms, values.reshape(n_features, -1)], axis=1))
+        matrix = np.concatenate([log_terms, values.reshape(n_features, -1)], axis=1)
+        component_group = np.repeat(np.arange(self.n_groups), sizes)   # (K,)
+        stacked = self.features.n_rows is not None
+        if stacked:   # group g's columns read query g's phi, where it lies in the buffer
+            if self.features.n_rows != self.n_groups:
+                raise ValueError(f"features with {self.features.n_rows} rows for "
+                                 f"{self.n_groups} groups")
+            column_group = np.concatenate([component_group,
+                                           np.repeat(component_group, values.shape[-1])])
+            placed = np.zeros((self.features.phi.shape[0], matrix.shape[1]))
+            for g in range(self.n_groups):
+                columns = column_group == g
+                placed[np.ix_(self.features.positions(g), columns)] = matrix[:, columns]
+            matrix = placed
+        self.matrix = np.ascontiguousarray(matrix)
         self.indicator = np.zeros((k, self.n_groups))                 # component -> group
         for j in range(self.n_groups):
             self.indicator[self.offsets[j]:self.offsets[j + 1], j] = 1.0
@@ -269,7 +333,10 @@ class CompiledQuery:
             whiten = np.concatenate([e[1] for e, _ in exact])        # (R, g, n), one g
             shift_r = np.concatenate([e[2] for e, _ in exact])
             peaks = np.concatenate([g.peaks for g in groups])[index] - shift[index]
-            self._exact = (index, whiten, shift_r, peaks)
+            # what each exact component reads: x, or where its group's variables lie
+            self._exact = (index, whiten, shift_r, peaks,
+                           self.features.variables[component_group[index]] if stacked
+                           else None)
         # buffers, and views into them made once (a view costs as much as a small op)
         self._out = np.empty(self.matrix.shape[1])
         self._log = self._out[:k]
@@ -282,6 +349,7 @@ class CompiledQuery:
         self._group_totals = np.empty((self.n_groups, values.shape[-1]))
         self._group_values = self._group_totals[:, :m]    # sum of terms * values per group
         self._group_sums = self._group_totals[:, m] if m else None  # sum of terms per group
+        self._group_sums_column = self._group_totals[:, m:m + 1]    # the same, (G, 1)
 
     def evaluate(self) -> np.ndarray:
         """Evaluate every column at the query in :attr:`x`; the methods below read the result.
@@ -294,8 +362,9 @@ class CompiledQuery:
         """
         np.dot(self.features(), self.matrix, out=self._out)
         if self._exact is not None:
-            index, whiten, shift, peaks = self._exact
-            z = np.einsum("rgn,n->rg", whiten, self.x) + shift
+            index, whiten, shift, peaks, variables = self._exact
+            z = (np.einsum("rgn,n->rg", whiten, self.x) if variables is None   # (R, g)
+                 else np.einsum("rgn,rn->rg", whiten, self.features.phi[variables])) + shift
             self._log[index] = peaks - 0.5 * (z * z).sum(-1)
         np.exp(self._log, out=self.terms)
         return self._values
@@ -362,5 +431,5 @@ class CompiledQuery:
     def group_means(self) -> np.ndarray:
         """Each group's mean of its values (eq. 10 per mixture) at the last :meth:`evaluate`,
         a new array (G, m)."""
-        totals, sums = self._sum_groups()
-        return totals / sums[:, None]
+        totals, _ = self._sum_groups()
+        return totals / self._group_sums_column

@@ -7,7 +7,11 @@ a_{t-1})``: ``n = 2 d_s + d_a`` numbers either way, so both share one buffer, wh
 block holds ``s_{t-1}`` for the first product and ``s*_{t+1}`` (which depends on the
 responsibilities the first gives) for the second. All modules' components are stacked in
 each query's matrix, so a step is two products and a few reductions, with no loop over
-modules or components.
+modules or components. Under ``inputs="chain"`` each later action channel ``j`` adds one
+query for all the chaining modules at once: each module reads its own
+``(x, a^0_t, ..., a^{j-1}_t)``; the features of ``x`` are held once and each module's
+``a^i_t`` and their products in its own block, so a step costs ``1 + d_a`` products
+whatever the number of modules.
 
 The coefficients are not derived here: the forward columns come from
 :func:`~torchmosaic.gmm.quadratic.mixture_columns` (the mixture's quadratic form, from
@@ -17,6 +21,8 @@ in physical units by the models' affine maps.
 """
 
 from __future__ import annotations
+
+from bisect import bisect_right
 
 import numpy as np
 
@@ -28,7 +34,38 @@ from torchmosaic.gmm.quadratic import (
     mixture_columns,
 )
 
-__all__ = ["forward_columns", "inverse_columns", "chain_query_columns"]
+__all__ = ["forward_columns", "inverse_columns", "chain_query_columns", "interp_float"]
+
+
+def interp_float(x: float, xp: list[float], fp: list[float]) -> float:
+    """``numpy.interp(x, xp, fp)`` for one float on Python lists, with numpy's arithmetic
+    (the same float for the same inputs): piecewise linear, held at the ends.
+
+    Parameters
+    ----------
+    x : float
+    xp : list of float
+        Increasing abscissae, at least one.
+    fp : list of float
+        Their values.
+    """
+    n = len(xp)
+    if n == 0:
+        raise ValueError("interp_float: xp is empty (a module without a reference)")
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect_right(xp, x) - 1                       # xp[j] <= x < xp[j + 1]
+    if j >= n - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    value = slope * (x - xp[j]) + fp[j]
+    if value != value:                                 # numpy's fallbacks for a NaN
+        value = slope * (x - xp[j + 1]) + fp[j + 1]
+        if value != value and fp[j] == fp[j + 1]:
+            value = fp[j]
+    return value
 
 
 def forward_columns(model) -> tuple[QueryColumns, QueryColumns]:
@@ -145,15 +182,18 @@ class _FastPath:
         self.forward = CompiledQuery(groups, features)
         inverses = [m.inverse_model for m in modules]
         #: a module with inputs="chain" has its channel 0 in ``inverse`` (its other values
-        #: zero) and its channel j >= 1 in ``chain[i][j - 1]``, a query over (x, a^0_t, ...,
-        #: a^{j-1}_t) of that module; None for the other modules, or when none chains
-        chained = [m.inputs == "chain" for m in inverses]
-        self.chain = ([[CompiledQuery([chain_query_columns(m, j)]) for j in range(1, self.d_a)]
-                       if c else None for m, c in zip(inverses, chained)]
-                      if any(chained) else None)
-        self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a) if c
-                                      else inverse_columns(m)
-                                      for m, c in zip(inverses, chained)], features)
+        #: zero) and its channel j >= 1 in ``chain[j - 1]``: one query per channel for all
+        #: the chaining modules (``chained``, group i: the i-th of them), each at its own
+        #: (x, a^0_t, ..., a^{j-1}_t); None when no module chains
+        chained = [i for i, m in enumerate(inverses) if m.inputs == "chain"]
+        self.chained = slice(None) if len(chained) == self.n_modules else np.array(chained)
+        n = 2 * self.d_s + self.d_a
+        self.chain = ([CompiledQuery([chain_query_columns(inverses[i], j) for i in chained],
+                                     QuadraticFeatures(n + j, rows=len(chained), shared=n))
+                       for j in range(1, self.d_a)] if chained and self.d_a > 1 else None)
+        self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a)
+                                      if m.inputs == "chain" else inverse_columns(m)
+                                      for m in inverses], features)
         self.x = features.x
         self.s_t, self.middle, self.a_prev = self.x[:ds], self.x[ds:2 * ds], self.x[2 * ds:]
         self.s_next = np.zeros(ds)                             # a given s_next_desired
@@ -170,8 +210,8 @@ class _FastPath:
         self.increments = increments
         #: for d_s = 1: step n's increments as Python floats (K of them)
         self.increment_lists = increments[:, :, 0].tolist() if ds == 1 else None
-        if ds == 1:
-            self.progress = [tuple(v.detach().double().cpu().numpy() for v in m.progress_table)
+        if ds == 1:   # (angles, increments) as Python lists, for interp_float
+            self.progress = [tuple(v.detach().double().cpu().tolist() for v in m.progress_table)
                              for m in modules]
         else:   # nearest reference sample: its states (M, d_s) and increments (M, d_s)
             self.progress = [(m.reference[:, :ds].detach().double().cpu().numpy(),
@@ -207,13 +247,12 @@ class _FastPath:
         if self.chain is None:
             return self.inverse.group_means()
         out = self.inverse.group_means()
-        n_in = self.x.shape[0]
-        for i, queries in enumerate(self.chain):
-            for j, query in enumerate(queries or (), start=1):
-                query.x[:n_in] = self.x
-                query.x[n_in:] = out[i, :j]
-                query.evaluate()
-                out[i, j] = query.group_means()[0, 0]
+        rows = self.chained
+        for j, query in enumerate(self.chain, start=1):
+            query.features.shared_x[:] = self.x
+            query.x[:] = out[rows, :j]
+            query.evaluate()
+            out[rows, j] = query.group_means()[:, 0]
         return out
 
     def command_at(self, x: np.ndarray) -> np.ndarray:
