@@ -13,6 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from tests import _forkserver
+
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
          "logger.progress=false", "logger.tensorboard=false", "data.setups=[b1c3,b4c3]",
@@ -22,11 +24,12 @@ SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evalua
 
 
 def run_cli(app: str, args, cwd: Path, timeout: int = 300, **env) -> subprocess.CompletedProcess:
-    """``python -m torchmosaic.<app> ARGS`` in ``cwd`` with this checkout on the path."""
+    """``python -m torchmosaic.<app> ARGS`` in ``cwd`` with this checkout on the path (a
+    fork of the tests' server, which has the imports done: tests/_forkserver.py)."""
     environ = {**os.environ, "PYTHONPATH": str(ROOT), **env}
     environ.pop("HYDRA_FULL_ERROR", None)
-    return subprocess.run([sys.executable, "-m", f"torchmosaic.{app}", *args], cwd=cwd,
-                          env=environ, capture_output=True, text=True, timeout=timeout)
+    return _forkserver.run([sys.executable, "-m", f"torchmosaic.{app}", *args], cwd=cwd,
+                           env=environ, timeout=timeout)
 
 
 def assert_clean_error(proc, *expected: str) -> str:
@@ -194,9 +197,8 @@ def test_a_bug_still_shows_its_traceback(tmp_path):
             "pipeline.learn = broken\n"
             f"sys.argv = ['train', 'logger=quiet', 'data.cache_dir={tmp_path / 'c'}']\n"
             "runpy.run_module('torchmosaic.train', run_name='__main__', alter_sys=True)\n")
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                          text=True, timeout=300,
-                          env={**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"})
+    proc = _forkserver.run([sys.executable, "-c", code], cwd=tmp_path, timeout=300,
+                           env={**os.environ, "PYTHONPATH": str(ROOT), "HYDRA_FULL_ERROR": "1"})
     assert proc.returncode == 1
     assert "Traceback" in proc.stderr and "ZeroDivisionError: a real bug" in proc.stderr
 
@@ -236,10 +238,9 @@ def test_two_runs_started_in_the_same_second_keep_their_own_folders(tmp_path):
     assert first.returncode == 0, first.stderr[-3000:]   # fills the cache and the build
     shutil.rmtree(tmp_path / "outputs")
     environ = {**os.environ, "PYTHONPATH": str(ROOT)}
-    procs = [subprocess.Popen([sys.executable, "-m", "torchmosaic.train", *SMALL,
-                               "logger=quiet", f"data.cache_dir={cache}", f"seed={seed}"],
-                              cwd=tmp_path, env=environ, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.PIPE, text=True) for seed in (0, 1)]
+    procs = [_forkserver.popen([sys.executable, "-m", "torchmosaic.train", *SMALL,
+                                "logger=quiet", f"data.cache_dir={cache}", f"seed={seed}"],
+                               cwd=tmp_path, env=environ) for seed in (0, 1)]
     for proc in procs:
         _, err = proc.communicate(timeout=600)
         assert proc.returncode == 0, err[-3000:]

@@ -16,7 +16,6 @@ import random
 import re
 import shutil
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests import _forkserver
 from torchmosaic._io import (
     MIN_STALE_AGE,
     atomic_open,
@@ -117,8 +117,8 @@ def test_a_run_never_takes_over_another_runs_folder(tmp_path):
         # another run started into the same folder while the first is still running
         code = ("import sys; from torchmosaic.train import prepare_run_dir\n"
                 f"prepare_run_dir({str(run)!r})\n")
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
+        proc = _forkserver.run([sys.executable, "-c", code], timeout=120,
+                               env={**os.environ, "PYTHONPATH": str(ROOT)})
         assert proc.returncode == 1 and "is in use by another run" in proc.stderr
     finally:
         release_run_dir(run)
@@ -345,14 +345,13 @@ def _run_folders(outputs: Path) -> set[Path]:
     return {p.parent for p in outputs.rglob(".hydra")} if outputs.is_dir() else set()
 
 
-def _start(cwd: Path, cache: Path, *extra: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "torchmosaic.train", *SMALL, *extra,
-                             f"data.cache_dir={cache}"], cwd=cwd,
-                            env={**os.environ, "PYTHONPATH": str(ROOT)},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+def _start(cwd: Path, cache: Path, *extra: str):
+    return _forkserver.popen([sys.executable, "-m", "torchmosaic.train", *SMALL, *extra,
+                              f"data.cache_dir={cache}"], cwd=cwd,
+                             env={**os.environ, "PYTHONPATH": str(ROOT)})
 
 
-def _finish(proc: subprocess.Popen) -> None:
+def _finish(proc) -> None:
     _, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err[-3000:]
 

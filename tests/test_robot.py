@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
+from tests import _forkserver
 from torchmosaic.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
@@ -286,10 +287,10 @@ def test_grip_and_cap_torque_clamps_are_counted():
 
 def test_evaluation_cli_writes_metrics(tmp_path):
     run_dir = tmp_path / "run"
-    subprocess.run([sys.executable, "-m", "torchmosaic.evaluate", "+exp=b1", "episodes=2",
-                    "robot.controllers=[ramp]", "robot.workers=1", "logger.progress=false",
-                    "bottle.seal_torque=0.35", f"hydra.run.dir={run_dir}"],
-                   check=True, cwd=ROOT, capture_output=True, timeout=300)
+    _forkserver.run([sys.executable, "-m", "torchmosaic.evaluate", "+exp=b1", "episodes=2",
+                     "robot.controllers=[ramp]", "robot.workers=1", "logger.progress=false",
+                     "bottle.seal_torque=0.35", f"hydra.run.dir={run_dir}"],
+                    check=True, cwd=ROOT, timeout=300)
     metrics = json.loads((run_dir / "metrics.json").read_text())
     robot = metrics["robot"]
     assert robot["bottle"] == "b1" and robot["episodes"] == 2
@@ -332,8 +333,8 @@ def test_training_app_runs_the_robot_evaluation_at_its_end(tmp_path):
             "robot.controllers=[mosaic,single,hard_switch,ramp]", "robot.workers=1",
             "robot.max_cycles=5", f"data.cache_dir={tmp_path / 'cache'}",
             f"hydra.run.dir={run_dir}"]
-    subprocess.run([sys.executable, "-m", "torchmosaic.train", *args], check=True, cwd=ROOT,
-                   capture_output=True, timeout=900)
+    _forkserver.run([sys.executable, "-m", "torchmosaic.train", *args], check=True, cwd=ROOT,
+                    timeout=900)
     robot = json.loads((run_dir / "metrics.json").read_text())["robot"]
     assert set(robot["controllers"]) == {"mosaic", "single", "hard_switch", "ramp"}
     assert robot["episodes"] == 1 and robot["cycle_angle"] > 0

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 
+from tests import _forkserver
 from torchmosaic.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.robot.errors import EpisodeError, RobotModelError, RobotStackError
@@ -31,8 +32,7 @@ API_BREAK = ("mj_step(): incompatible function arguments. The following argument
 def _run(code: str, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("HYDRA_FULL_ERROR", None)
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return _forkserver.run([sys.executable, "-c", code], cwd=cwd, env=env, timeout=timeout)
 
 
 def _patched_app(app: str, args: list[str], after: float) -> str:
@@ -143,9 +143,9 @@ def test_an_arm_file_without_the_grasp_site_and_a_pad_sensor_is_named_part_by_pa
 def test_an_incomplete_arm_file_is_a_clean_error_of_evaluate(tmp_path):
     arm = _arm_without(tmp_path, r'<touch name="pad_right"[^>]*/>')
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-m", "torchmosaic.evaluate", "+exp=b1",
-                           "episodes=1", f"robot.model_path={arm}"], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=120)
+    proc = _forkserver.run([sys.executable, "-m", "torchmosaic.evaluate", "+exp=b1",
+                            "episodes=1", f"robot.model_path={arm}"], cwd=tmp_path, env=env,
+                           timeout=120)
     err = proc.stderr
     assert proc.returncode == 2, err
     assert "Traceback" not in err and "stopped by a robot model error" in err, err

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import torch
 import yaml
 from hydra import compose, initialize_config_dir
 
+from tests import _forkserver
 from torchmosaic.checkpoint import load_checkpoint, load_controllers
 from torchmosaic.train import train
 
@@ -123,8 +123,8 @@ def test_mosaic_heldout_rmse_below_single(tmp_path, cache_dir):
 
 def _run_app(args, tmp_path, timeout=600):
     env = {**os.environ, "HYDRA_FULL_ERROR": "1", "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([sys.executable, "-m", "torchmosaic.train", *args], cwd=tmp_path,
-                          env=env, capture_output=True, text=True, timeout=timeout)
+    proc = _forkserver.run([sys.executable, "-m", "torchmosaic.train", *args], cwd=tmp_path,
+                           env=env, timeout=timeout)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     return proc
 
@@ -151,9 +151,8 @@ def _run_failing_sweep(args, tmp_path, timeout=600):
     """A sweep with a failed point: exit status 2, the summary, and no traceback."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("HYDRA_FULL_ERROR", None)
-    proc = subprocess.run([sys.executable, "-m", "torchmosaic.train", "-m", *args],
-                          cwd=tmp_path, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    proc = _forkserver.run([sys.executable, "-m", "torchmosaic.train", "-m", *args],
+                           cwd=tmp_path, env=env, timeout=timeout)
     assert proc.returncode == 2, proc.stdout[-3000:] + proc.stderr[-5000:]
     assert "Traceback" not in proc.stderr and "Error executing job" not in proc.stderr
     return proc
@@ -262,8 +261,7 @@ def test_heldout_study_script(tmp_path, cache_dir):
     args = [sys.executable, str(ROOT / "benchmarks" / "heldout_study.py"), "--seeds", "0,1",
             "--data-seeds", "", "--json", str(out), "--overrides", *SMALL,
             f"data.cache_dir={cache_dir}"]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    done = _forkserver.run(args, timeout=600, env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert done.returncode == 0, done.stderr[-2000:]
     study = json.loads(out.read_text())
     runs = study["runs"]
