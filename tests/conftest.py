@@ -3,7 +3,16 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+import contextlib  # noqa: E402
+import fcntl  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
 import pytest  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 class ExplodingPolicy:
@@ -21,3 +30,94 @@ class ExplodingPolicy:
 @pytest.fixture
 def exploding_policy():
     return ExplodingPolicy()
+
+
+# ---- what the whole session shares, across pytest-xdist's workers -------------------------
+
+@pytest.fixture(scope="session")
+def shared_folder(tmp_path_factory) -> Path:
+    """A folder every worker of this session sees (pytest-xdist gives each worker its own
+    base temp folder, under one parent; without xdist: the base temp folder)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+@contextlib.contextmanager
+def _locked(handle):
+    fcntl.flock(handle, fcntl.LOCK_EX)
+    try:
+        yield
+    finally:
+        fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def made_once(shared_folder: Path, name: str, make) -> Path:
+    """``shared_folder / name``, made by ``make(folder)`` in one worker only (the others
+    wait on a file lock: pytest-xdist's "Making session-scoped fixtures execute only
+    once"). A failure is recorded, so every worker that needs the folder fails with it."""
+    folder = shared_folder / name
+    done, failed = folder / ".done", shared_folder / f"{name}.failed"
+    with open(shared_folder / f"{name}.lock", "a") as lock, _locked(lock):
+        if failed.exists():
+            pytest.fail(f"{name} failed in another worker:\n{failed.read_text()}")
+        if not done.exists():
+            try:
+                make(folder)
+            except BaseException as error:
+                failed.write_text(f"{type(error).__name__}: {error}")
+                raise
+            done.touch()
+    return folder
+
+
+@pytest.fixture(scope="session")
+def shared_cache(shared_folder) -> Path:
+    """One ``data.cache_dir`` for the session: each synthesized data set is made once (the
+    cache is safe for concurrent runs: torchmosaic.pipeline._synthesize_cached)."""
+    cache = shared_folder / "cache"
+    cache.mkdir(exist_ok=True)
+    return cache
+
+
+#: The shared trained run: a small bottle model trained through the command line, with the
+#: robot evaluation at its end (one episode of each controller on b1).
+TRAINED_RUN_ARGS = [
+    "+exp=b1", "model=fast", "cluster.barycenter_max_iter=2", "logger=quiet",
+    "data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
+    "data.n_cycles=2", "model.forward_candidates=[2,3]", "model.inverse_candidates=[2,3]",
+    "model.single_candidates=[2,3]", "episodes=1",
+    "robot.controllers=[mosaic,single,hard_switch,ramp]", "robot.workers=1",
+    "robot.max_cycles=5"]
+
+
+@dataclass(frozen=True)
+class TrainedRun:
+    run: Path                  # the run folder (read it; never write into it)
+    checkpoint: Path
+    cache: Path                # its data.cache_dir, with the synthesized data set
+    args: tuple[str, ...]      # the command line it was trained with
+
+    @property
+    def metrics(self) -> dict:
+        return json.loads((self.run / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="session")
+def trained_run(shared_folder, shared_cache) -> TrainedRun:
+    """``python -m torchmosaic.train`` once per session (TRAINED_RUN_ARGS), for the tests
+    that only read a trained run. A test whose subject is training keeps its own run."""
+    from tests import _forkserver
+
+    args = [*TRAINED_RUN_ARGS, f"data.cache_dir={shared_cache}"]
+
+    def make(folder: Path):
+        env = {**os.environ, "PYTHONPATH": str(ROOT)}
+        env.pop("HYDRA_FULL_ERROR", None)
+        proc = _forkserver.run([sys.executable, "-m", "torchmosaic.train", *args,
+                                f"hydra.run.dir={folder / 'run'}"], cwd=shared_folder,
+                               env=env, timeout=900)
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+
+    folder = made_once(shared_folder, "trained_run", make)
+    return TrainedRun(run=folder / "run", checkpoint=folder / "run" / "checkpoint.pt",
+                      cache=shared_cache, args=tuple(args))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,8 +18,9 @@ ROOT = Path(__file__).resolve().parent.parent
 SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
          "logger.progress=false", "logger.tensorboard=false", "data.setups=[b1c3,b4c3]",
          "data.repetitions=2", "data.heldout_repetitions=[2]", "data.n_cycles=2",
-         "model.forward_candidates=[2,3]", "model.inverse_candidates=[2,3]",
-         "model.single_candidates=[2,3]", "cluster.reference=medoid"]
+         "model.selection=bic", "model.forward_candidates=[2,3]",
+         "model.inverse_candidates=[2,3]", "model.single_candidates=[2,3]",
+         "cluster.reference=medoid"]
 
 
 def run_cli(app: str, args, cwd: Path, timeout: int = 300, **env) -> subprocess.CompletedProcess:
@@ -232,11 +232,10 @@ def test_evaluate_records_the_effective_bottle(tmp_path):
 
 
 @pytest.mark.slow
-def test_two_runs_started_in_the_same_second_keep_their_own_folders(tmp_path):
-    cache = tmp_path / "cache"
-    first = run_cli("train", [*SMALL, "logger=quiet", f"data.cache_dir={cache}"], tmp_path)
-    assert first.returncode == 0, first.stderr[-3000:]   # fills the cache and the build
-    shutil.rmtree(tmp_path / "outputs")
+def test_two_runs_started_in_the_same_second_keep_their_own_folders(tmp_path, trained_run):
+    cache = trained_run.cache     # the shared run filled the cache (SMALL's data) and the build
+    assert [a for a in SMALL if a.startswith("data.")] == [
+        a for a in trained_run.args if a.startswith("data.") and "cache_dir" not in a]
     environ = {**os.environ, "PYTHONPATH": str(ROOT)}
     procs = [_forkserver.popen([sys.executable, "-m", "torchmosaic.train", *SMALL,
                                 "logger=quiet", f"data.cache_dir={cache}", f"seed={seed}"],

@@ -33,11 +33,14 @@ from torchmosaic._io import (
 )
 
 ROOT = Path(__file__).resolve().parent.parent
+# a small run (BIC: one fit per candidate, not one per held-out fold); logger.figures is set
+# per run (below)
 SMALL = ["+exp=b4", "model=fast", "cluster.barycenter_max_iter=5", "robot.evaluate=false",
-         "logger.progress=false", "logger.tensorboard=true", "logger.figures=true",
+         "logger.progress=false", "logger.tensorboard=true",
          "data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
-         "data.n_cycles=2", "model.forward_candidates=[2,3]", "model.inverse_candidates=[2,3]",
-         "model.single_candidates=[2,3]", "cluster.reference=medoid"]
+         "data.n_cycles=2", "model.selection=bic", "model.forward_candidates=[2,3]",
+         "model.inverse_candidates=[2,3]", "model.single_candidates=[2,3]",
+         "cluster.reference=medoid"]
 STAGES = ("data", "cluster", "model", "evaluate")
 
 
@@ -285,7 +288,7 @@ def _check_file(path: Path) -> None:
 def _check_hydra_copies(run: Path, reference: Path, same_overrides: bool) -> None:
     """Each ``.hydra`` copy the run left is whole (a kill may come before they are written:
     Hydra opens the log first). A run started as the reference run was has its config and
-    overrides; any run has every top-level key of the reference's."""
+    overrides; any run has every top-level key of the reference's, and as many overrides."""
     for name in ("config.yaml", "overrides.yaml", "hydra.yaml"):
         path = run / ".hydra" / name
         if not path.exists():
@@ -298,8 +301,7 @@ def _check_hydra_copies(run: Path, reference: Path, same_overrides: bool) -> Non
         elif same_overrides:
             assert got == want, path
         else:
-            assert isinstance(got, type(want)) and len(got) == len(want) + (
-                name == "overrides.yaml"), path
+            assert isinstance(got, type(want)) and len(got) == len(want), path
 
 
 def _finished_stages(run: Path) -> set[str]:
@@ -388,11 +390,15 @@ def _fingerprint(run: Path) -> dict[str, bytes]:
                          ids=["first_stages", "last_stages"])
 def test_random_kills_lose_nothing(tmp_path, plan):
     """Two kills in each stage of ``plan``, one ``kill -9`` and one SIGTERM (the two halves
-    of the run's stages are two cases, so that pytest-xdist runs them side by side)."""
+    of the run's stages are two cases, so that pytest-xdist runs them side by side).
+
+    The runs killed write the figures where a kill can come while they are written (the
+    save stage); the first stages come before any figure, so that case draws none."""
     outputs, cache = tmp_path / "outputs", tmp_path / "cache"
     rng = random.Random(13)
+    figures = f"logger.figures={str('save' in plan).lower()}"
     # a reference run: fills the cache, and gives the length of each stage
-    proc = _start(tmp_path, cache)
+    proc = _start(tmp_path, cache, figures)
     _finish(proc)
     completed = {run: _fingerprint(run) for run in _run_folders(outputs)}
     (reference,) = completed
@@ -408,7 +414,7 @@ def test_random_kills_lose_nothing(tmp_path, plan):
         if stage == "cache":              # kill while the synthetic cache is being written
             shutil.rmtree(cache, ignore_errors=True)
         before = _run_folders(outputs)
-        proc = _start(tmp_path, cache)
+        proc = _start(tmp_path, cache, figures)
         run = _wait_for_stage(proc, stage, outputs, cache, before)
         time.sleep(rng.uniform(0.0, length[stage]))   # a random moment inside the stage
         if proc.poll() is not None:       # it finished first: not a kill

@@ -323,18 +323,11 @@ def test_robot_evaluation_from_plain_arguments(tmp_path):
 
 
 @pytest.mark.slow
-def test_training_app_runs_the_robot_evaluation_at_its_end(tmp_path):
-    """The training hook: a tiny training run, then run_robot_evaluation into metrics.json."""
-    run_dir = tmp_path / "run"
-    args = ["+exp=b1", "model=fast", "cluster.barycenter_max_iter=2", "logger=quiet",
-            "data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_repetitions=[2]",
-            "data.n_cycles=2", "model.forward_candidates=[2,3]",
-            "model.inverse_candidates=[2,3]", "model.single_candidates=[2,3]", "episodes=1",
-            "robot.controllers=[mosaic,single,hard_switch,ramp]", "robot.workers=1",
-            "robot.max_cycles=5", f"data.cache_dir={tmp_path / 'cache'}",
-            f"hydra.run.dir={run_dir}"]
-    _forkserver.run([sys.executable, "-m", "torchmosaic.train", *args], check=True, cwd=ROOT,
-                    timeout=900)
+def test_training_app_runs_the_robot_evaluation_at_its_end(trained_run, tmp_path):
+    """The training hook: a tiny training run through the command line (the session's
+    shared one, tests/conftest.py), then run_robot_evaluation into metrics.json."""
+    run_dir = trained_run.run
+    assert "robot.controllers=[mosaic,single,hard_switch,ramp]" in trained_run.args
     robot = json.loads((run_dir / "metrics.json").read_text())["robot"]
     assert set(robot["controllers"]) == {"mosaic", "single", "hard_switch", "ramp"}
     assert robot["episodes"] == 1 and robot["cycle_angle"] > 0

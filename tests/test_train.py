@@ -26,13 +26,15 @@ SMALL = FAST + ["data.setups=[b1c3,b4c3]", "data.repetitions=2", "data.heldout_r
                 "data.n_cycles=2", "model.forward_candidates=[2,3]",
                 "model.inverse_candidates=[2,3]", "model.single_candidates=[2,3]",
                 "cluster.reference=medoid", "logger=quiet"]
+# the sweeps' points: BIC (one fit per candidate instead of one per held-out fold)
+SWEEP = SMALL + ["model.selection=bic"]
 
 METRIC_KEYS = {"n_modules", "clusters", "n_components", "heldout_rmse", "stage_seconds", "robot"}
 
 
 @pytest.fixture(scope="session")
-def cache_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("cache")
+def cache_dir(shared_cache):
+    return shared_cache
 
 
 def _compose(overrides):
@@ -136,7 +138,7 @@ def _sweep_metrics(sweep_dir: Path) -> list[dict]:
 @pytest.mark.slow
 def test_small_multirun(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"
-    _run_app(["-m", "+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+    _run_app(["-m", "+exp=b4", *SWEEP, f"data.cache_dir={cache_dir}",
               f"hydra.sweep.dir={sweep}", "mixer.smoothing=0.5,0.8"], tmp_path)
     metrics = _sweep_metrics(sweep)
     assert len(metrics) == 2
@@ -163,7 +165,7 @@ def test_a_sweep_goes_on_past_a_point_with_bad_input(tmp_path, cache_dir):
     """Point 0 has a value that only the run rejects (mixer.smoothing=1.5, a range check);
     point 1 still runs, and the sweep ends with the list of failed points and exit 2."""
     sweep = tmp_path / "sweep"
-    proc = _run_failing_sweep(["+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+    proc = _run_failing_sweep(["+exp=b4", *SWEEP, f"data.cache_dir={cache_dir}",
                                f"hydra.sweep.dir={sweep}", "mixer.smoothing=1.5,0.5"],
                               tmp_path)
     metrics = _sweep_metrics(sweep)
@@ -186,7 +188,7 @@ def test_a_parallel_sweep_lists_every_failed_point(tmp_path, cache_dir):
     """joblib runs the points in parallel processes: each records its own failure, and the
     sweep's end merges them (both points fail fast here, before any learning)."""
     sweep = tmp_path / "sweep"
-    proc = _run_failing_sweep(["+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+    proc = _run_failing_sweep(["+exp=b4", *SWEEP, f"data.cache_dir={cache_dir}",
                                f"hydra.sweep.dir={sweep}", "hydra/launcher=parallel",
                                "mixer.smoothing=1.5,2.0"], tmp_path)
     listing = json.loads((sweep / "failed.json").read_text())
@@ -198,7 +200,7 @@ def test_a_parallel_sweep_lists_every_failed_point(tmp_path, cache_dir):
 @pytest.mark.slow
 def test_joblib_launcher(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"
-    _run_app(["-m", "+exp=b1", *SMALL, f"data.cache_dir={cache_dir}",
+    _run_app(["-m", "+exp=b1", *SWEEP, f"data.cache_dir={cache_dir}",
               f"hydra.sweep.dir={sweep}", "hydra/launcher=parallel",
               "mixer.responsibility=joint,conditional"], tmp_path)
     assert len(_sweep_metrics(sweep)) == 2
@@ -207,7 +209,7 @@ def test_joblib_launcher(tmp_path, cache_dir):
 @pytest.mark.slow
 def test_submitit_local_launcher(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"
-    _run_app(["-m", "+exp=b4", *SMALL, f"data.cache_dir={cache_dir}",
+    _run_app(["-m", "+exp=b4", *SWEEP, f"data.cache_dir={cache_dir}",
               f"hydra.sweep.dir={sweep}", "hydra/launcher=local",
               "hydra.launcher.timeout_min=10", "mixer.smoothing=0.3"], tmp_path)
     assert len(_sweep_metrics(sweep)) == 1
@@ -217,7 +219,7 @@ def test_submitit_local_launcher(tmp_path, cache_dir):
 @pytest.mark.slow
 def test_optuna_search(tmp_path, cache_dir):
     sweep = tmp_path / "sweep"
-    _run_app(["+exp=b4", *SMALL, f"data.cache_dir={cache_dir}", "hparams_search=mosaic_optuna",
+    _run_app(["+exp=b4", *SWEEP, f"data.cache_dir={cache_dir}", "hparams_search=mosaic_optuna",
               f"hydra.sweep.dir={sweep}", "hydra.sweeper.n_trials=2",
               "hydra.sweeper.sampler.n_startup_trials=2"], tmp_path)
     metrics = _sweep_metrics(sweep)
@@ -232,7 +234,7 @@ def test_gradient_training_on_a_recorded_folder(tmp_path, cache_dir):
     """model.training=gradient reports whether fine-tuning improved the held-out error;
     data=recorded reads a folder of recordings (here the synthetic cache, written by
     write_dataset in the documented format)."""
-    tiny = [o for o in SMALL if not o.startswith("logger")] + [
+    tiny = [o for o in SWEEP if not o.startswith("logger")] + [
         "logger.tensorboard=true", "logger.figures=false", "logger.progress=false"]
     first = tmp_path / "first"
     train(_compose(["+exp=b4", *tiny, f"data.cache_dir={tmp_path / 'cache'}"]), run_dir=first)
