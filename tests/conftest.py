@@ -121,3 +121,37 @@ def trained_run(shared_folder, shared_cache) -> TrainedRun:
     folder = made_once(shared_folder, "trained_run", make)
     return TrainedRun(run=folder / "run", checkpoint=folder / "run" / "checkpoint.pt",
                       cache=shared_cache, args=tuple(args))
+
+
+# ---- the order: balance pytest-xdist's workers ----------------------------------------------
+
+def pytest_collection_modifyitems(config, items):
+    """Start the slow tests first, spread over the workers.
+
+    ``--dist worksteal`` first hands each of the N workers one contiguous 1/N of the
+    collection, then moves tests from the tail of the longest queue to an idle worker. So
+    the order here is N chunks of that size, each starting with its share of the slow tests
+    (``@pytest.mark.slow(first=True)`` before the others, the tests on the shared trained run
+    in one chunk, since the others would wait for it), then its share of the rest in their
+    collected order. One worker (no xdist): the collected order.
+    """
+    workers = int(getattr(config, "workerinput", {}).get("workercount", 1))
+    if workers < 2 or len(items) < workers:
+        return
+    slow = [item for item in items if item.get_closest_marker("slow")]
+    rest = [item for item in items if not item.get_closest_marker("slow")]
+    slow.sort(key=lambda item: not item.get_closest_marker("slow").kwargs.get("first", False))
+    chunks: list[list] = [[] for _ in range(workers)]
+    shared = [item for item in slow if "trained_run" in getattr(item, "fixturenames", ())]
+    for n, item in enumerate(item for item in slow if item not in shared):
+        chunks[n % workers].append(item)
+    min(chunks, key=len).extend(shared)
+    # the sizes worksteal's first round sends: len(pending) // nodes_remaining
+    sizes, left = [], len(items)
+    for n in range(workers):
+        sizes.append(left // (workers - n))
+        left -= sizes[-1]
+    for chunk, size in zip(chunks, sizes):
+        while len(chunk) < size and rest:
+            chunk.append(rest.pop(0))
+    items[:] = [item for chunk in chunks for item in chunk] + rest

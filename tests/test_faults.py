@@ -385,7 +385,7 @@ def _fingerprint(run: Path) -> dict[str, bytes]:
             if p.is_file() and p.name != ".lock" and not p.name.endswith(".tmp")}
 
 
-@pytest.mark.slow
+@pytest.mark.slow(first=True)          # the longest tests: they bound the suite's wall time
 @pytest.mark.parametrize("plan", [("cache", "data", "cluster"), ("model", "evaluate", "save")],
                          ids=["first_stages", "last_stages"])
 def test_random_kills_lose_nothing(tmp_path, plan):
