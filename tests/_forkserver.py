@@ -266,10 +266,10 @@ class ForkedProcess:
 
 
 def popen(cmd, cwd=None, env=None):
-    """``subprocess.Popen(cmd, cwd=cwd, env=env, stdout=PIPE, stderr=PIPE, text=True)``
-    for a ``python -m`` / ``-c`` / script command."""
+    """``subprocess.Popen(cmd, cwd=cwd, env=env, stdout=DEVNULL, stderr=PIPE, text=True)``
+    for a ``python -m`` / ``-c`` / script command (read stderr once it has ended)."""
     if not enabled():
-        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.PIPE,
+        return subprocess.Popen(cmd, cwd=cwd, env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True)
     return ForkedProcess(cmd, cwd=cwd, env=env)
 
