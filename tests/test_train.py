@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 import yaml
@@ -93,6 +94,15 @@ def test_end_to_end_default_data(default_run, cache_dir):
     logged = EventAccumulator(str(run / "tensorboard"), size_guidance={"images": 0}).Reload()
     assert {"figures/bic", "figures/dendrogram", "figures/demonstration"} \
         <= set(logged.Tags()["images"])
+    # TensorBoard shows the saved PNG's own pixels (decoded by Pillow here), not a redraw
+    import io
+
+    from PIL import Image
+    for name in ("bic", "dendrogram"):
+        shown = Image.open(io.BytesIO(logged.Images(f"figures/{name}")[-1].encoded_image_string))
+        saved = Image.open(run / f"{name}.png")
+        assert shown.size == saved.size
+        assert np.array_equal(np.asarray(shown.convert("RGB")), np.asarray(saved.convert("RGB")))
     # the checkpoint round-trips into the three controllers
     checkpoint = load_checkpoint(run / "checkpoint.pt")
     assert checkpoint["config"]["bottle"]["name"] == "b4"

@@ -83,6 +83,39 @@ def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iter
         raise
 
 
+def write_png(fig, path: str | os.PathLike, *, writer=None, tag: str | None = None,
+              **savefig: Any) -> None:
+    """Render a matplotlib figure once as a PNG, write it atomically, log it to TensorBoard.
+
+    The image logged under ``tag`` (when ``writer``, a ``SummaryWriter``, is given) is the
+    PNG's own pixels, decoded, rather than a second rendering of the figure.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+    path : path-like
+    writer : torch.utils.tensorboard.SummaryWriter, optional
+    tag : str, optional
+        The TensorBoard tag (required with ``writer``).
+    **savefig
+        Passed to ``Figure.savefig`` (``dpi``, ``bbox_inches``).
+    """
+    import io
+
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", **savefig)
+    data = buffer.getvalue()
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)
+    if writer is not None:
+        import numpy as np
+        from PIL import Image  # matplotlib's own PNG reader and writer
+
+        with Image.open(io.BytesIO(data)) as image:
+            pixels = np.asarray(image.convert("RGB"))          # (H, W, 3) uint8
+        writer.add_image(tag, pixels, dataformats="HWC")
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically (UTF-8)."""
     with atomic_open(path, "w", encoding="utf-8") as handle:

@@ -41,12 +41,11 @@ def _np(x) -> np.ndarray:
     return np.asarray(x)
 
 
-def save_figure(fig: Figure, path) -> None:
-    """Save ``fig`` as a PNG atomically."""
-    from torchmosaic._io import atomic_open
+def save_figure(fig: Figure, path, *, writer=None, tag: str | None = None) -> None:
+    """Save ``fig`` as a PNG atomically; with ``writer``, log the same pixels as ``tag``."""
+    from torchmosaic._io import write_png
 
-    with atomic_open(path, "wb") as handle:
-        fig.savefig(handle, format="png", dpi=110, bbox_inches="tight")
+    write_png(fig, path, writer=writer, tag=tag, dpi=110, bbox_inches="tight")
 
 
 def write_figures(makers: dict, run_dir, writer=None) -> list[str]:
@@ -70,9 +69,7 @@ def write_figures(makers: dict, run_dir, writer=None) -> list[str]:
     written = []
     for name, make in makers.items():
         fig = make()
-        save_figure(fig, Path(run_dir) / f"{name}.png")
-        if writer is not None:
-            writer.add_figure(f"figures/{name}", fig, close=False)
+        save_figure(fig, Path(run_dir) / f"{name}.png", writer=writer, tag=f"figures/{name}")
         written.append(f"{name}.png")
     return written
 

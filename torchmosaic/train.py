@@ -32,7 +32,6 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchmosaic import figures
 from torchmosaic._hydra import (
     CONFIG_NAME,
     CONFIG_PATH,
@@ -129,6 +128,8 @@ def _figure7_recording(demos):
 
 def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
     """PNG figures and table2.md; the same figures go to TensorBoard."""
+    from torchmosaic import figures  # here: matplotlib's import costs every start-up
+
     demos = result.demos
     labels = result.clustering.labels
     groups = figures.series_groups(demos.segments)

@@ -31,8 +31,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.signal import butter, filtfilt
-from scipy.spatial.transform import Rotation
 
 from torchmosaic.progress import progress as _progress
 from torchmosaic.task import BOTTLE
@@ -366,6 +364,8 @@ def _refine_peak(time, y, k) -> float:
 
 def _cap_angle(mocap: dict, rest_mask: np.ndarray) -> np.ndarray:
     """Accumulated rotation (rad) of the cap about the bottle axis, per mocap frame."""
+    from scipy.spatial.transform import Rotation  # here: scipy's import costs every start-up
+
     mats = np.stack([mocap[f"r{i}{j}"] for i in range(3) for j in range(3)], -1).reshape(-1, 3, 3)
     rot = Rotation.from_matrix(mats)
     rel = rot[0].inv() * rot  # relative to the first frame
@@ -389,6 +389,8 @@ def _cap_angle(mocap: dict, rest_mask: np.ndarray) -> np.ndarray:
 
 def _lowpass_resample(time, values, grid, cutoff_hz):
     """Resample an irregular channel to ``grid`` with a zero-phase low-pass filter."""
+    from scipy.signal import butter, filtfilt  # here: scipy.signal's import takes about 1 s
+
     dt = float(np.median(np.diff(time)))
     uniform = np.arange(time[0], time[-1], dt)
     x = np.interp(uniform, time, values)

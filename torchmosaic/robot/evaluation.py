@@ -28,7 +28,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")      # offscreen rendering (render=tru
 
 import numpy as np  # noqa: E402
 
-from torchmosaic._io import atomic_open, atomic_write_json  # noqa: E402
+from torchmosaic._io import atomic_write_json, write_png  # noqa: E402
 from torchmosaic.bottle import Bottle, load_bottle  # noqa: E402
 from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig  # noqa: E402
@@ -282,10 +282,10 @@ def bottle_record(bottle) -> dict:
     return {"parameters": parameters, "overrides": overrides, "description": bottle.description}
 
 
-def _save_png(fig, path) -> None:
-    """Save a figure atomically (a kill never leaves a 0-byte PNG under its final name)."""
-    with atomic_open(path, "wb") as handle:
-        fig.savefig(handle, format="png", dpi=90)
+def _save_png(fig, path, writer=None, tag: str | None = None) -> None:
+    """Save a figure atomically (a kill never leaves a 0-byte PNG under its final name); with
+    ``writer``, log the same pixels to TensorBoard as ``tag``."""
+    write_png(fig, path, writer=writer, tag=tag, dpi=90)
 
 
 def _trace_figure(result, title: str, expected: dict | None = None):
@@ -564,10 +564,8 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
             fig = _trace_figure(r, f"{name} on {bottle.name}, episode {index}",
                                 expected if name in ("mosaic", "hard_switch") else None)
             path = out / f"trace_{name}_{index}.png"
-            _save_png(fig, path)
+            _save_png(fig, path, writer, f"robot/trace_{name}_{index}")
             figures.append(str(path))
-            if writer is not None:
-                writer.add_figure(f"robot/trace_{name}_{index}", fig)
             plt.close(fig)
     if writer is not None:
         for name, entry in summary.items():
@@ -579,10 +577,8 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
                 if isinstance(values.get(key), (int, float)):
                     writer.add_scalar(f"robot/{name}/{key}", values[key])
     fig = _comparison_figure(summary, bottle.name)
-    _save_png(fig, out / "comparison.png")
+    _save_png(fig, out / "comparison.png", writer, "robot/comparison")
     figures.append(str(out / "comparison.png"))
-    if writer is not None:
-        writer.add_figure("robot/comparison", fig)
     plt.close(fig)
     metrics["figures"] = figures
     for name, entry in summary.items():
