@@ -249,3 +249,35 @@ def test_the_thread_running_out_is_felt_and_ends_the_episode_early():
     result = run_episode(spec, ramp_policy_source(cfg), cfg, cycle_angle=1.75, record=False)
     assert result.success and result.detected, result.reason
     assert result.cycles < 8
+
+
+def test_distance_to_human_is_the_mean_of_same_cycle_divergences():
+    """profile_distance against its definition, pair by pair (soft_dtw_divergence), with runs
+    of unequal cycle counts: an episode with no cycle, one with fewer, a shorter human run."""
+    import torch
+
+    from torchmosaic.dtw import soft_dtw_divergence
+    from torchmosaic.robot.metrics import profile_distance
+
+    rng = np.random.default_rng(3)
+    run = lambda n: [rng.normal(size=(int(rng.integers(20, 40)), 3)).cumsum(0) for _ in range(n)]
+    robot = [run(5), run(2), [], run(4)]
+    human = [run(4), run(3), run(5)]
+    scale = np.array([1.0, 2.0, 50.0])
+
+    def reference(robot, human, exclude_self):
+        out = []
+        for r, cycles in enumerate(robot):
+            values = [float(soft_dtw_divergence(
+                torch.as_tensor(x / scale)[None], torch.as_tensor(h[c] / scale)[None], gamma=0.1,
+                normalize="path"))
+                for c, x in enumerate(cycles[:4]) for k, h in enumerate(human)
+                if c < len(h) and not (exclude_self and k == r)]
+            out.append(np.mean(values) if values else np.nan)
+        return np.array(out)
+
+    ours = np.array(profile_distance(robot, human, scale))
+    np.testing.assert_allclose(ours, reference(robot, human, False), rtol=1e-12, atol=1e-14)
+    assert np.isnan(ours[2])
+    ours = np.array(profile_distance(human, human, scale, exclude_self=True))
+    np.testing.assert_allclose(ours, reference(human, human, True), rtol=1e-12, atol=1e-14)

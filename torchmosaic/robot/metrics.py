@@ -118,26 +118,28 @@ def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequ
     from torchmosaic.dtw import pairwise
 
     scale = np.asarray(feature_scale, dtype=float)
-    series, owner = [], []
-    for side, runs in ((0, robot), (1, human)):
-        for r, cycles in enumerate(runs):
-            for c, profile in enumerate(cycles[:n_cycles]):
-                if len(profile) >= 2:
-                    series.append(torch.as_tensor(profile / scale, dtype=torch.float64))
-                    owner.append((side, r, c))
-    if not series:
-        return [math.nan] * len(robot)
-    matrix = pairwise(series, method=method, gamma=gamma, normalize=normalize).numpy()
+    # one matrix per cycle, over that cycle's robot and human profiles only: the distances
+    # compared are those of the same cycle, and each pair's value is pairwise's own
+    values: list[list[float]] = [[] for _ in robot]
+    for c in range(n_cycles):
+        series, owner = [], []
+        for side, runs in ((0, robot), (1, human)):
+            for r, cycles in enumerate(runs):
+                if c < len(cycles[:n_cycles]) and len(cycles[c]) >= 2:
+                    series.append(torch.as_tensor(cycles[c] / scale, dtype=torch.float64))
+                    owner.append((side, r))
+        if not any(side == 0 for side, _ in owner) or not any(side == 1 for side, _ in owner):
+            continue
+        matrix = pairwise(series, method=method, gamma=gamma, normalize=normalize).numpy()
+        for i, (side_i, r_i) in enumerate(owner):
+            if side_i != 0:
+                continue
+            for j, (side_j, r_j) in enumerate(owner):
+                if side_j == 1 and not (exclude_self and r_j == r_i):
+                    values[r_i].append(matrix[i, j])
     out = []
     for r in range(len(robot)):
-        values = []
-        for i, (side_i, r_i, c_i) in enumerate(owner):
-            if side_i != 0 or r_i != r:
-                continue
-            for j, (side_j, r_j, c_j) in enumerate(owner):
-                if side_j == 1 and c_j == c_i and not (exclude_self and r_j == r):
-                    values.append(matrix[i, j])
-        out.append(float(np.mean(values)) if values else math.nan)
+        out.append(float(np.mean(values[r])) if values[r] else math.nan)
     return out
 
 
