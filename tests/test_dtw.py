@@ -346,6 +346,32 @@ def test_cpp_float32_close_to_float64():
     np.testing.assert_allclose(t32.double().numpy(), ref.numpy(), rtol=1e-4)
 
 
+@pytest.mark.skipif(not tdtw.kernel_available(), reason="C++ kernel not built")
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_cpp_inline_exp_log_accuracy(dtype):
+    """The kernel's own exp (arguments in [exp_floor, 0]), log (arguments in [1, 3]) and the
+    1/x it takes from the log's division, against numpy in float64: a few ulp."""
+    ext = tdtw._extension()
+    eps = torch.finfo(dtype).eps
+    gen = torch.Generator().manual_seed(0)
+    floor = tdtw._exp_floor(dtype)
+    x = torch.cat([torch.linspace(floor, 0.0, 400_001, dtype=torch.float64),
+                   floor * torch.rand(200_000, generator=gen, dtype=torch.float64)]).to(dtype)
+    ref = np.exp(x.double().numpy())
+    got = ext.cell_math(x.contiguous(), "exp").double().numpy()
+    assert np.max(np.abs(got - ref) / ref) < 4 * eps
+    y = torch.cat([torch.linspace(1.0, 3.0, 400_001, dtype=torch.float64),
+                   1 + 2 * torch.rand(200_000, generator=gen, dtype=torch.float64)]).to(dtype)
+    y64 = y.double().numpy()
+    ref = np.log(y64)
+    got = ext.cell_math(y.contiguous(), "log").double().numpy()
+    keep = ref > 0
+    assert np.max(np.abs(got - ref)) < 4 * eps
+    assert np.max(np.abs(got - ref)[keep] / ref[keep]) < 4 * eps
+    got = ext.cell_math(y.contiguous(), "inv").double().numpy()
+    assert np.max(np.abs(got * y64 - 1)) < 4 * eps
+
+
 # ----------------------------------------------------------------- barycenter
 
 

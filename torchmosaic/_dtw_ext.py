@@ -7,7 +7,8 @@ torch version and the Python ABI. A built kernel found there is imported as it i
 torch's ninja step, so the build runs once per CPU type, kernel source and torch version
 (about 30 s, announced on stderr), not once per checkout or per virtual environment: torch's
 own build file names the checkout's source path and the environment's torch headers, and a
-change of either rebuilt it. Compiled with ``-O3 -march=native -ffast-math``; ``-ffast-math`` is not
+change of either rebuilt it. Compiled with ``-O3 -march=native -ffast-math
+-fno-associative-math`` (the kernel's own exp and log need the latter); ``-ffast-math`` is not
 passed to the linker, so the process's floating-point mode (denormals) is left untouched. Set ``TORCHMOSAIC_NO_EXT=1`` to skip it entirely.
 """
 
@@ -23,8 +24,10 @@ import time
 from pathlib import Path
 
 _SOURCE = Path(__file__).parent / "csrc" / "dtw_kernel.cpp"
-_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math", "-fopenmp"]
-_LDFLAGS = ["-fopenmp", "-lmvec"]
+# -fno-associative-math after -ffast-math: the kernel's inline exp rounds with (t + c) - c
+_FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math",
+          "-fno-associative-math", "-fopenmp"]
+_LDFLAGS = ["-fopenmp"]
 _LDFLAGS_TEXT = " ".join(_LDFLAGS)
 
 

@@ -1,12 +1,15 @@
 // Soft-DTW / DTW CPU kernel for torchmosaic: pairs in SIMD lanes.
 //
 // A group of pairs (see FWD_LANES / BWD_LANES) is computed together; every DP cell is a
-// short loop over the lanes with a compile-time trip count, so
-// the compiler vectorises it, including exp/log through glibc's libmvec (-O3 -ffast-math).
-// The feature loop has a compile-time bound for D = 1..4 (generic fallback otherwise).
-// Groups are formed from pairs sorted by length, so lanes do little padded work, and run in
-// parallel with at::parallel_for.
+// short loop over the lanes with a compile-time trip count, so the compiler vectorises it
+// (`#pragma omp simd`), exp and log included: they are inline C++ (exp_nonpositive,
+// log_1_to_3) for the ranges the cells use, accurate to a few ulp (tests/test_dtw.py checks
+// them through cell_math). The feature loop has a compile-time bound for D = 1..4 (generic
+// fallback otherwise). Groups are formed from pairs sorted by length, so lanes do little
+// padded work, and run in parallel with at::parallel_for.
 //
+// Built with -O3 -march=native -ffast-math -fno-associative-math (torchmosaic/_dtw_ext.py):
+// the exp's round-to-nearest shift, (t + shift) - shift, must not be folded away.
 // -ffast-math safety: no infinities are used. The DP boundary is a large finite sentinel
 // (BIG); softmin(a, b, c) = m - g log(1 + exp((m - u)/g) + exp((m - v)/g)) with m the
 // smallest and u, v the two others (2 exps per cell), so every exp argument is <= 0 and the
@@ -22,33 +25,52 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <numeric>
+#include <type_traits>
 #include <vector>
 
 #ifndef EXP_FLOOR_D
 #define EXP_FLOOR_D -60.0
 #endif
-// Lanes per group, tuned on this project's 2-core AVX-512 machine: forward passes are
-// latency-bound along a row (cell j needs cell j-1), so they run several independent
-// 512-bit registers per cell (32 pairs; 16 was 2-5x slower, 64 2x slower). The backward
-// was fastest with one register (8 / 16 pairs); 16 and 32 lanes were measured slower.
+// Lanes per group (pairs computed together; -D overrides each). A forward row is a
+// dependency chain (cell j needs cell j-1), so a group runs several independent registers
+// per cell. Measured on this project's machines (one thread, 40 series of 150-250 samples):
+// * AVX-512 (Intel, with libmvec's exp/log, before the inline exp/log below): 32 pairs per
+//   forward (16 was 2-5x slower, 64 2x slower), one register (8 / 16) for the backward. Not
+//   re-measured with the inline exp/log.
+// * otherwise (tuned on AMD Zen 3, AVX2, with the inline exp/log): double: 8 pairs per
+//   forward, with or without path length (16 and 32 were 4-70 % slower, 4 was 1.6x slower),
+//   4 for the backward (8 and 16 were 9-15 % slower); float: 16 (8 was 1.5x slower).
+#if defined(__AVX512F__)
+#define TM_LANES_FWD_D 32
+#define TM_LANES_FWD_F 32
+#define TM_LANES_BWD_D 8
+#define TM_LANES_BWD_F 16
+#else
+#define TM_LANES_FWD_D 8
+#define TM_LANES_FWD_F 16
+#define TM_LANES_BWD_D 4
+#define TM_LANES_BWD_F 8
+#endif
 #ifndef FWD_LANES_D
-#define FWD_LANES_D 32
+#define FWD_LANES_D TM_LANES_FWD_D
 #endif
 #ifndef FWD_LANES_F
-#define FWD_LANES_F 32
+#define FWD_LANES_F TM_LANES_FWD_F
 #endif
 #ifndef LEN_LANES_D
-#define LEN_LANES_D 32
+#define LEN_LANES_D TM_LANES_FWD_D
 #endif
 #ifndef LEN_LANES_F
-#define LEN_LANES_F 32
+#define LEN_LANES_F TM_LANES_FWD_F
 #endif
 #ifndef BWD_LANES_D
-#define BWD_LANES_D 8
+#define BWD_LANES_D TM_LANES_BWD_D
 #endif
 #ifndef BWD_LANES_F
-#define BWD_LANES_F 16
+#define BWD_LANES_F TM_LANES_BWD_F
 #endif
 
 namespace {
@@ -56,8 +78,7 @@ namespace {
 template <typename S> struct Lanes;
 // big: finite stand-in for +inf. exp_floor: exp arguments are clamped from below here, where
 // exp() is below the type's rounding next to 1 (e^-60 ~ 1e-26, e^-30 ~ 1e-13), so values
-// are unchanged at working precision while libmvec stays on its fast path (it falls back to
-// scalar code for lanes whose argument underflows).
+// are unchanged at working precision and exp_nonpositive's 2^k stays a normal number.
 template <> struct Lanes<double> {
   static constexpr int fwd = FWD_LANES_D;
   static constexpr int len = LEN_LANES_D;
@@ -72,6 +93,104 @@ template <> struct Lanes<float> {
   static constexpr float big = 1e30f;
   static constexpr float exp_floor = -30.0f;
 };
+
+// Inline exp and log for the ranges the cells use, in plain C++ (no intrinsics) so that they
+// vectorise inside the `#pragma omp simd` loops for any -march; they replace libmvec's
+// vector exp/log calls (one call per cell, which spilled the registers of the other lanes).
+// Bit manipulation goes through memcpy to an unsigned integer of the same width, which the
+// vectoriser turns into register moves.
+template <typename S> struct Uint;
+template <> struct Uint<double> { using type = uint64_t; static constexpr int mant = 52, bias = 1023; };
+template <> struct Uint<float> { using type = uint32_t; static constexpr int mant = 23, bias = 127; };
+
+template <typename To, typename From>
+__attribute__((always_inline)) inline To bits_as(From v) {
+  static_assert(sizeof(To) == sizeof(From), "same width");
+  To out;
+  std::memcpy(&out, &v, sizeof(To));
+  return out;
+}
+
+// exp(x) for x in [Lanes<S>::exp_floor, 0]: x = k ln2 + r with k = round(x / ln2) (the
+// 1.5 * 2^mant shift rounds to nearest and leaves k + bias in the low bits), |r| <= ln2 / 2,
+// exp(r) by its Taylor polynomial (degree 13 for double, 7 for float: truncation below
+// 1e-17 and 5e-9 relative), and 2^k put into the exponent bits. No range checks: the
+// callers clamp x to [exp_floor, 0], where 2^k stays a normal number. The shifted value is
+// rounded on its own (the kernel is built with -fno-associative-math, else (t + c) - c
+// would fold to t). Estrin's scheme keeps the dependency chain short (the recursion is
+// latency-bound along a row).
+template <typename S>
+__attribute__((always_inline)) inline S exp_nonpositive(S x) {
+  using U = typename Uint<S>::type;
+  constexpr S log2e = (S)1.4426950408889634074;
+  constexpr S ln2_hi = std::is_same<S, double>::value ? (S)6.93147180369123816490e-01
+                                                      : (S)0.693145751953125f;
+  constexpr S ln2_lo = std::is_same<S, double>::value ? (S)1.90821492927058770002e-10
+                                                      : (S)1.428606765330187045e-06f;
+  constexpr S shift = (S)(3LL << (Uint<S>::mant - 1));  // 1.5 * 2^mant
+  const S t = x * log2e + shift;
+  const S k = t - shift;
+  const S r = (x - k * ln2_hi) - k * ln2_lo;
+  const S r2 = r * r, r4 = r2 * r2;
+  S p;
+  if (std::is_same<S, double>::value) {
+    const S r8 = r4 * r4;
+    const S c01 = (S)1 + r, c23 = (S)(1.0 / 2) + r * (S)(1.0 / 6);
+    const S c45 = (S)(1.0 / 24) + r * (S)(1.0 / 120);
+    const S c67 = (S)(1.0 / 720) + r * (S)(1.0 / 5040);
+    const S c89 = (S)(1.0 / 40320) + r * (S)(1.0 / 362880);
+    const S c1011 = (S)(1.0 / 3628800) + r * (S)(1.0 / 39916800);
+    const S c1213 = (S)(1.0 / 479001600) + r * (S)(1.0 / 6227020800.0);
+    const S c0_3 = c01 + r2 * c23, c4_7 = c45 + r2 * c67, c8_11 = c89 + r2 * c1011;
+    p = (c0_3 + r4 * c4_7) + r8 * (c8_11 + r4 * c1213);
+  } else {
+    const S c01 = (S)1 + r, c23 = (S)(1.0 / 2) + r * (S)(1.0 / 6);
+    const S c45 = (S)(1.0 / 24) + r * (S)(1.0 / 120);
+    const S c67 = (S)(1.0 / 720) + r * (S)(1.0 / 5040);
+    p = (c01 + r2 * c23) + r4 * (c45 + r2 * c67);
+  }
+  const U scale_bits = (bits_as<U>(t) + (U)Uint<S>::bias) << Uint<S>::mant;
+  return p * bits_as<S>(scale_bits);
+}
+
+// log(x) for x in [1, 3] (the softmin's 1 + exp + exp): x = 2^k m with k in {0, 1, 2}
+// chosen by compares (no integer conversion) so that m is in [sqrt(2)/2, sqrt(2)), then
+// fdlibm's log(1 + f) = f - f^2/2 + s (f^2/2 + R(s^2)), s = f / (2 + f), with its minimax
+// R (error below 2^-58 for double; musl's logf coefficients for float). inv_x returns 1/x,
+// taken from the same division as s.
+template <typename S>
+__attribute__((always_inline)) inline S log_1_to_3(S x, S& inv_x) {
+  constexpr S sqrt2 = (S)1.41421356237309504880;
+  constexpr S ln2_hi = std::is_same<S, double>::value ? (S)6.93147180369123816490e-01
+                                                      : (S)6.9313812256e-01f;
+  constexpr S ln2_lo = std::is_same<S, double>::value ? (S)1.90821492927058770002e-10
+                                                      : (S)9.0580006145e-06f;
+  const bool ge1 = x >= sqrt2, ge2 = x >= (S)2 * sqrt2;
+  const S k = (ge1 ? (S)1 : (S)0) + (ge2 ? (S)1 : (S)0);
+  const S m = x * (ge2 ? (S)0.25 : (ge1 ? (S)0.5 : (S)1));
+  const S f = m - (S)1;
+  // one division for s = f / (2 + f) and 1 / x: r = 1 / ((2 + f) x)
+  const S two_f = (S)2 + f;
+  const S r = (S)1 / (two_f * x);
+  inv_x = two_f * r;
+  const S s = f * x * r;
+  const S hfsq = (S)0.5 * f * f;
+  const S z = s * s, w = z * z;
+  S R;
+  if (std::is_same<S, double>::value) {
+    const S t1 = w * ((S)3.999999999940941908e-01 +
+                      w * ((S)2.222219843214978396e-01 + w * (S)1.531383769920937332e-01));
+    const S t2 = z * ((S)6.666666666666735130e-01 +
+                      w * ((S)2.857142874366239149e-01 +
+                           w * ((S)1.818357216161805012e-01 + w * (S)1.479819860511658591e-01)));
+    R = t2 + t1;
+  } else {
+    const S t1 = w * ((S)0.40000972152f + w * (S)0.24279078841f);
+    const S t2 = z * ((S)0.66666662693f + w * (S)0.28498786688f);
+    R = t2 + t1;
+  }
+  return s * (hfsq + R) + k * ln2_lo - hfsq + f + k * ln2_hi;
+}
 
 struct Pair {
   int64_t p, x, y, n, m;
@@ -177,9 +296,10 @@ __attribute__((always_inline)) inline void soft_cell(const S* __restrict pd, con
     const S a = pd[l], b = pu[l], c = pl[l];
     const S m1 = std::min(a, b), M1 = std::max(a, b);
     const S mn = std::min(m1, c), u = std::max(m1, c);
-    const S tot = (S)1 + std::exp(std::max(FLOOR, (mn - u) * inv_g)) +
-                  std::exp(std::max(FLOOR, (mn - M1) * inv_g));
-    const S v = mn - gamma * std::log(tot) + cost[l];
+    const S tot = (S)1 + exp_nonpositive(std::max(FLOOR, (mn - u) * inv_g)) +
+                  exp_nonpositive(std::max(FLOOR, (mn - M1) * inv_g));
+    S inv_tot;
+    const S v = mn - gamma * log_1_to_3(tot, inv_tot) + cost[l];
     const bool in = (off >= lo[l]) & (off <= hi[l]);
     out[l] = in ? std::min(v, BIG) : BIG;
   }
@@ -204,13 +324,14 @@ __attribute__((always_inline)) inline void soft_cell_len(const S* __restrict pd,
     const bool cm = c < m1;
     const S mn = cm ? c : m1, u = cm ? m1 : c;
     const S lmn = cm ? ll[l] : lm1, lu2 = cm ? lm1 : ll[l];
-    const S eu = std::exp(std::max(FLOOR, (mn - u) * inv_g));
-    const S ev = std::exp(std::max(FLOOR, (mn - M1) * inv_g));
+    const S eu = exp_nonpositive(std::max(FLOOR, (mn - u) * inv_g));
+    const S ev = exp_nonpositive(std::max(FLOOR, (mn - M1) * inv_g));
     const S tot = (S)1 + eu + ev;
-    const S v = mn - gamma * std::log(tot) + cost[l];
+    S inv_tot;
+    const S v = mn - gamma * log_1_to_3(tot, inv_tot) + cost[l];
     const bool in = (off >= lo[l]) & (off <= hi[l]);
     out[l] = in ? std::min(v, BIG) : BIG;
-    lout[l] = (S)1 + (lmn + eu * lu2 + ev * lM1) / tot;
+    lout[l] = (S)1 + (lmn + eu * lu2 + ev * lM1) * inv_tot;
   }
 }
 
@@ -329,14 +450,14 @@ __attribute__((always_inline)) inline void soft_cell_prob(
     const S m1 = ab ? a : b, M1 = ab ? b : a;
     const bool cm = c < m1;
     const S mn = cm ? c : m1, u = cm ? m1 : c;
-    const S eu = std::exp(std::max(FLOOR, (mn - u) * inv_g));
-    const S ev = std::exp(std::max(FLOOR, (mn - M1) * inv_g));
+    const S eu = exp_nonpositive(std::max(FLOOR, (mn - u) * inv_g));
+    const S ev = exp_nonpositive(std::max(FLOOR, (mn - M1) * inv_g));
     const S tot = (S)1 + eu + ev;
-    const S v = mn - gamma * std::log(tot) + cost[l];
+    S inv_tot;
+    const S v = mn - gamma * log_1_to_3(tot, inv_tot) + cost[l];
     const bool in = (off >= lo[l]) & (off <= hi[l]);
     out[l] = in ? std::min(v, BIG) : BIG;
     const S w_m1 = cm ? eu : (S)1;  // weight of the smaller of (diag, up)
-    const S inv_tot = (S)1 / tot;
     pd_out[l] = (ab ? w_m1 : ev) * inv_tot;
     pu_out[l] = (ab ? ev : w_m1) * inv_tot;
   }
@@ -675,10 +796,41 @@ std::vector<torch::Tensor> hard_forward(torch::Tensor X, torch::Tensor Y, torch:
   return hard_forward_impl<float>(X, Y, xl, yl, ix, iy, band);
 }
 
+// The cells' exp and log on a tensor, for the accuracy test (tests/test_dtw.py): "exp" takes
+// x in [exp_floor, 0] (clamped into it, as the cells do), "log" x in [1, 3], "inv" the 1/x
+// that log_1_to_3 returns beside the log.
+template <typename S>
+void cell_math_impl(const S* __restrict x, S* __restrict out, int64_t n, int which) {
+  constexpr S FLOOR = Lanes<S>::exp_floor;
+#pragma omp simd
+  for (int64_t i = 0; i < n; ++i) {
+    S inv;
+    const S lg = log_1_to_3(x[i], inv);
+    out[i] = which == 0 ? exp_nonpositive(std::min((S)0, std::max(FLOOR, x[i])))
+                        : (which == 1 ? lg : inv);
+  }
+}
+
+torch::Tensor cell_math(torch::Tensor x, const std::string& which) {
+  TORCH_CHECK(x.device().is_cpu() && x.is_contiguous(), "contiguous CPU tensor expected");
+  TORCH_CHECK(which == "exp" || which == "log" || which == "inv",
+              "which must be 'exp', 'log' or 'inv'");
+  const int w = which == "exp" ? 0 : (which == "log" ? 1 : 2);
+  auto out = torch::empty_like(x);
+  if (x.scalar_type() == torch::kDouble) {
+    cell_math_impl<double>(x.data_ptr<double>(), out.data_ptr<double>(), x.numel(), w);
+  } else {
+    TORCH_CHECK(x.scalar_type() == torch::kFloat, "float32 or float64 expected");
+    cell_math_impl<float>(x.data_ptr<float>(), out.data_ptr<float>(), x.numel(), w);
+  }
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("soft_forward", &soft_forward, "soft-DTW values (and soft path lengths) of pairs");
   m.def("soft_backward", &soft_backward, "gradients of sum_p gout_p * sdtw_p in X and Y");
   m.def("hard_forward", &hard_forward, "squared DTW costs and optimal path lengths of pairs");
+  m.def("cell_math", &cell_math, "the cells' inline exp / log / 1/x on a tensor (for tests)");
 }
