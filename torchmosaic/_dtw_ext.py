@@ -27,7 +27,7 @@ _SOURCE = Path(__file__).parent / "csrc" / "dtw_kernel.cpp"
 # -fno-associative-math after -ffast-math: the kernel's inline exp rounds with (t + c) - c
 _FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-ffast-math",
           "-fno-associative-math", "-fopenmp"]
-_LDFLAGS = ["-fopenmp"]
+_LDFLAGS = ["-fopenmp", "-lmvec"]
 _LDFLAGS_TEXT = " ".join(_LDFLAGS)
 
 

@@ -2,9 +2,10 @@
 //
 // A group of pairs (see FWD_LANES / BWD_LANES) is computed together; every DP cell is a
 // short loop over the lanes with a compile-time trip count, so the compiler vectorises it
-// (`#pragma omp simd`), exp and log included: they are inline C++ (exp_nonpositive,
+// (`#pragma omp simd`), exp and log included: in double they are inline C++ (exp_nonpositive,
 // log_1_to_3) for the ranges the cells use, accurate to a few ulp (tests/test_dtw.py checks
-// them through cell_math). The feature loop has a compile-time bound for D = 1..4 (generic
+// them through cell_math); float keeps glibc's libmvec, which measured faster there
+// (INLINE_MATH_D / INLINE_MATH_F). The feature loop has a compile-time bound for D = 1..4 (generic
 // fallback otherwise). Groups are formed from pairs sorted by length, so lanes do little
 // padded work, and run in parallel with at::parallel_for.
 //
@@ -36,13 +37,15 @@
 #endif
 // Lanes per group (pairs computed together; -D overrides each). A forward row is a
 // dependency chain (cell j needs cell j-1), so a group runs several independent registers
-// per cell. Measured on this project's machines (one thread, 40 series of 150-250 samples):
+// per cell. Measured on this project's machines:
 // * AVX-512 (Intel, with libmvec's exp/log, before the inline exp/log below): 32 pairs per
 //   forward (16 was 2-5x slower, 64 2x slower), one register (8 / 16) for the backward. Not
 //   re-measured with the inline exp/log.
-// * otherwise (tuned on AMD Zen 3, AVX2, with the inline exp/log): double: 8 pairs per
+// * otherwise (tuned on AMD Zen 3, AVX2, one thread, 40 series of 150-250 samples, CPU
+//   time on a loaded machine; double with the inline exp/log): double: 8 pairs per
 //   forward, with or without path length (16 and 32 were 4-70 % slower, 4 was 1.6x slower),
-//   4 for the backward (8 and 16 were 9-15 % slower); float: 16 (8 was 1.5x slower).
+//   4 for the backward (8 and 16 were 9-15 % slower); float (libmvec's exp/log): 16 per
+//   forward (32 was 2.3x slower), 8 for the backward (16: 2 % slower).
 #if defined(__AVX512F__)
 #define TM_LANES_FWD_D 32
 #define TM_LANES_FWD_F 32
@@ -53,6 +56,16 @@
 #define TM_LANES_FWD_F 16
 #define TM_LANES_BWD_D 4
 #define TM_LANES_BWD_F 8
+#endif
+// Which exp/log the cells use: the inline ones below (1) or libmvec's (0). Measured on
+// AMD Zen 3 (AVX2, one thread): double's default path (divergence with path lengths) 1.5x
+// faster inline, its backward 8 % slower; float 16 % (forward) and 11 % (backward) slower
+// inline, so float keeps libmvec.
+#ifndef INLINE_MATH_D
+#define INLINE_MATH_D 1
+#endif
+#ifndef INLINE_MATH_F
+#define INLINE_MATH_F 0
 #endif
 #ifndef FWD_LANES_D
 #define FWD_LANES_D TM_LANES_FWD_D
@@ -85,6 +98,7 @@ template <> struct Lanes<double> {
   static constexpr int bwd = BWD_LANES_D;
   static constexpr double big = 1e300;
   static constexpr double exp_floor = EXP_FLOOR_D;
+  static constexpr bool inline_math = INLINE_MATH_D;
 };
 template <> struct Lanes<float> {
   static constexpr int fwd = FWD_LANES_F;
@@ -92,6 +106,7 @@ template <> struct Lanes<float> {
   static constexpr int bwd = BWD_LANES_F;
   static constexpr float big = 1e30f;
   static constexpr float exp_floor = -30.0f;
+  static constexpr bool inline_math = INLINE_MATH_F;
 };
 
 // Inline exp and log for the ranges the cells use, in plain C++ (no intrinsics) so that they
@@ -190,6 +205,19 @@ __attribute__((always_inline)) inline S log_1_to_3(S x, S& inv_x) {
     R = t2 + t1;
   }
   return s * (hfsq + R) + k * ln2_lo - hfsq + f + k * ln2_hi;
+}
+
+// The cells' exp (x in [exp_floor, 0]) and log (x in [1, 3], with 1/x): inline or libmvec's
+// (vectorised by -ffast-math), as Lanes<S>::inline_math says.
+template <typename S>
+__attribute__((always_inline)) inline S cell_exp(S x) {
+  return Lanes<S>::inline_math ? exp_nonpositive(x) : std::exp(x);
+}
+template <typename S>
+__attribute__((always_inline)) inline S cell_log(S x, S& inv_x) {
+  if (Lanes<S>::inline_math) return log_1_to_3(x, inv_x);
+  inv_x = (S)1 / x;
+  return std::log(x);
 }
 
 struct Pair {
@@ -296,10 +324,10 @@ __attribute__((always_inline)) inline void soft_cell(const S* __restrict pd, con
     const S a = pd[l], b = pu[l], c = pl[l];
     const S m1 = std::min(a, b), M1 = std::max(a, b);
     const S mn = std::min(m1, c), u = std::max(m1, c);
-    const S tot = (S)1 + exp_nonpositive(std::max(FLOOR, (mn - u) * inv_g)) +
-                  exp_nonpositive(std::max(FLOOR, (mn - M1) * inv_g));
+    const S tot = (S)1 + cell_exp(std::max(FLOOR, (mn - u) * inv_g)) +
+                  cell_exp(std::max(FLOOR, (mn - M1) * inv_g));
     S inv_tot;
-    const S v = mn - gamma * log_1_to_3(tot, inv_tot) + cost[l];
+    const S v = mn - gamma * cell_log(tot, inv_tot) + cost[l];
     const bool in = (off >= lo[l]) & (off <= hi[l]);
     out[l] = in ? std::min(v, BIG) : BIG;
   }
@@ -324,11 +352,11 @@ __attribute__((always_inline)) inline void soft_cell_len(const S* __restrict pd,
     const bool cm = c < m1;
     const S mn = cm ? c : m1, u = cm ? m1 : c;
     const S lmn = cm ? ll[l] : lm1, lu2 = cm ? lm1 : ll[l];
-    const S eu = exp_nonpositive(std::max(FLOOR, (mn - u) * inv_g));
-    const S ev = exp_nonpositive(std::max(FLOOR, (mn - M1) * inv_g));
+    const S eu = cell_exp(std::max(FLOOR, (mn - u) * inv_g));
+    const S ev = cell_exp(std::max(FLOOR, (mn - M1) * inv_g));
     const S tot = (S)1 + eu + ev;
     S inv_tot;
-    const S v = mn - gamma * log_1_to_3(tot, inv_tot) + cost[l];
+    const S v = mn - gamma * cell_log(tot, inv_tot) + cost[l];
     const bool in = (off >= lo[l]) & (off <= hi[l]);
     out[l] = in ? std::min(v, BIG) : BIG;
     lout[l] = (S)1 + (lmn + eu * lu2 + ev * lM1) * inv_tot;
@@ -450,11 +478,11 @@ __attribute__((always_inline)) inline void soft_cell_prob(
     const S m1 = ab ? a : b, M1 = ab ? b : a;
     const bool cm = c < m1;
     const S mn = cm ? c : m1, u = cm ? m1 : c;
-    const S eu = exp_nonpositive(std::max(FLOOR, (mn - u) * inv_g));
-    const S ev = exp_nonpositive(std::max(FLOOR, (mn - M1) * inv_g));
+    const S eu = cell_exp(std::max(FLOOR, (mn - u) * inv_g));
+    const S ev = cell_exp(std::max(FLOOR, (mn - M1) * inv_g));
     const S tot = (S)1 + eu + ev;
     S inv_tot;
-    const S v = mn - gamma * log_1_to_3(tot, inv_tot) + cost[l];
+    const S v = mn - gamma * cell_log(tot, inv_tot) + cost[l];
     const bool in = (off >= lo[l]) & (off <= hi[l]);
     out[l] = in ? std::min(v, BIG) : BIG;
     const S w_m1 = cm ? eu : (S)1;  // weight of the smaller of (diag, up)
@@ -798,7 +826,8 @@ std::vector<torch::Tensor> hard_forward(torch::Tensor X, torch::Tensor Y, torch:
 
 // The cells' exp and log on a tensor, for the accuracy test (tests/test_dtw.py): "exp" takes
 // x in [exp_floor, 0] (clamped into it, as the cells do), "log" x in [1, 3], "inv" the 1/x
-// that log_1_to_3 returns beside the log.
+// that log_1_to_3 returns beside the log. Both types: the float versions are what
+// INLINE_MATH_F=1 selects.
 template <typename S>
 void cell_math_impl(const S* __restrict x, S* __restrict out, int64_t n, int which) {
   constexpr S FLOOR = Lanes<S>::exp_floor;
