@@ -210,7 +210,7 @@ def bench_learning() -> None:
 
     import torchmosaic.train  # noqa: F401  (schemas)
     from torchmosaic.config import Config, validate
-    from torchmosaic.pipeline import learn
+    from torchmosaic.tasks import learn_from_config as learn
 
     conf = str(Path(__file__).resolve().parent.parent / "conf")
     with initialize_config_dir(config_dir=conf, version_base="1.3"):

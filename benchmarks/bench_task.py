@@ -4,7 +4,7 @@ README's "Using it from Python" fits a task with 3 state channels and 6 action c
 (``Task("push", ("x", "y", "z"), ("fx", "fy", "fz", "mx", "my", "mz"))``) with the default
 ``ModelConfig()``. This script builds such a data set, 20 episodes of 90 steps from two
 strategies on one plant (10 episodes each, the labels known), and times exactly README's
-calls: ``fit_task_modules(episodes, labels, task, ModelConfig())`` for the modules, and the
+calls: ``fit_modules(episodes, labels, task, ModelConfig())`` for the modules, and the
 same call with ``single=True`` for the single-GMM baseline. It prints the seconds of each,
 the number of Gaussians chosen and the held-out fits per model, and, with ``--profile``,
 the functions where the time goes.
@@ -31,7 +31,7 @@ import torch
 
 from torchmosaic import Task
 from torchmosaic.config import ModelConfig
-from torchmosaic.pipeline import fit_task_modules
+from torchmosaic.pipeline import fit_modules
 
 TASK = Task("push", ("x", "y", "z"), ("fx", "fy", "fz", "mx", "my", "mz"))
 
@@ -89,7 +89,7 @@ def main(argv=None) -> dict:
         if profiler is not None:
             profiler.enable()
         start = time.perf_counter()
-        _, fits[name] = fit_task_modules(episodes, labels, TASK, model, single=single,
+        _, fits[name] = fit_modules(episodes, labels, TASK, model, single=single,
                                          progress=args.progress)
         seconds[name] = time.perf_counter() - start
         if profiler is not None:

@@ -48,7 +48,7 @@ def run_once(overrides: list[str]) -> dict:
 
     from torchmosaic._hydra import register_configs
     from torchmosaic.config import Config, validate
-    from torchmosaic.pipeline import learn
+    from torchmosaic.tasks import learn_from_config as learn
 
     register_configs()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):

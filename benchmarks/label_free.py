@@ -3,7 +3,7 @@
 ``cluster.threshold=auto`` (:func:`torchmosaic.cluster.threshold_auto`) and its 0.70 bar were
 chosen on the bottle data and the LASA pools of docs/lasa.md. This benchmark draws pools of 6
 of the 26 single-shape LASA files (42 demonstrations each) from fixed seeds, clusters each
-pool as the pipeline does (``pipeline.discover_task_modules`` on the LASA task with
+pool as the pipeline does (``pipeline.discover_modules`` on the LASA task with
 ``ClusterConfig``'s defaults: soft-DTW divergence, gamma 0.1, path-normalized, on
 ``[x, y, vx, vy] / 10``, then Algorithm 1), and scores the clusters against the shape labels
 with scikit-learn's adjusted Rand index. Methods, all on the same distance matrix:
@@ -42,7 +42,7 @@ from sklearn.metrics import adjusted_rand_score, silhouette_score
 from torchmosaic.cluster import agglomerative, threshold_from_groups
 from torchmosaic.config import ClusterConfig
 from torchmosaic.data.lasa import LASA, MULTI_MODELS_PATTERNS, load_shapes, shape_names
-from torchmosaic.pipeline import discover_task_modules
+from torchmosaic.pipeline import discover_modules
 
 EVALUATION_SEEDS = tuple(range(1000, 1020))
 DEVELOPMENT_SEEDS = tuple(range(0, 200))
@@ -87,7 +87,7 @@ def evaluate_pool(files: list[str]) -> dict:
     episodes = [(d.states, d.actions) for d in demos]
     truth = np.array([files.index(d.shape) for d in demos])
     cluster = ClusterConfig(threshold="auto")
-    distances, _, auto = discover_task_modules(episodes, LASA, cluster)
+    distances, _, auto = discover_modules(episodes, LASA, cluster)
     # the paper's rule as pipeline._discover applies it, on the same distances
     paper = agglomerative(distances, threshold_from_groups(distances, torch.as_tensor(truth),
                                                            margin=cluster.margin),

@@ -115,12 +115,15 @@ def run_chain(bottles: dict, feature_scale: str, seed: int) -> dict:
     from torchmosaic.cluster import adjusted_rand_index
     from torchmosaic.config import ClusterConfig
     from torchmosaic.data import preprocess, synthesize
-    from torchmosaic.pipeline import discover_modules, zscore_feature_scale
+    from torchmosaic.pipeline import discover_modules
+    from torchmosaic.tasks.bottle.demonstrations import zscore_feature_scale
 
     demos = preprocess(synthesize(seed=seed, bottles=bottles))
     if feature_scale == "zscore":
         demos.feature_scale = zscore_feature_scale(demos)
-    _, threshold, clustering = discover_modules(demos, ClusterConfig())
+    _, threshold, clustering = discover_modules(demos.episodes(), demos.task, ClusterConfig(),
+                                                groups=demos.groups(),
+                                                scale=demos.feature_scale)
     ari = adjusted_rand_index(clustering.labels, table2_labels(demos))
     sizes = sorted(torch.bincount(clustering.labels).tolist(), reverse=True)
     return {"ari": ari, "n_clusters": clustering.n_clusters, "sizes": sizes,

@@ -19,7 +19,7 @@ from torchmosaic.mosaic import MosaicMixer
 
 def _mixers():
     mosaic = MosaicMixer(random_models(7), smoothing=0.6, responsibility="conditional",
-                         compensation_torque=0.05, action_scale=torch.tensor([0.5, 12.0]))
+                         action_offset=[0.05, 1.5], action_scale=torch.tensor([0.5, 12.0]))
     single = MosaicMixer(random_models(8, sizes=((4, 3),)), smoothing=0.6)
     return mosaic, single
 

@@ -18,6 +18,7 @@ from test_mosaic import physical_gmm
 
 from torchmosaic.checkpoint import CheckpointError, load_controllers, save_checkpoint
 from torchmosaic.config import MixerConfig, ModelConfig
+from torchmosaic.data import BOTTLE
 from torchmosaic.gmm import GaussianMixture
 from torchmosaic.gmm.quadratic import (
     CompiledQuery,
@@ -37,8 +38,8 @@ from torchmosaic.mosaic import (
     rollout,
 )
 from torchmosaic.mosaic.online import interp_float
-from torchmosaic.pipeline import fit_task_modules, make_task_mixer
-from torchmosaic.task import BOTTLE, Task
+from torchmosaic.pipeline import fit_modules, make_mixer
+from torchmosaic.task import Task
 
 DIMS = list(itertools.product((1, 2, 3), (1, 2, 6)))
 F64 = torch.float64
@@ -375,8 +376,9 @@ def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inpu
     with lambda_j the scipy densities of eq. 13 (joint) or their conditionals; the online
     step gives the same numbers (for each inverse conditioning, also mixed)."""
     modules = random_modules(d_s, d_a, seed=3 * d_s + d_a, inputs=inputs)
+    offset = [0.2 * (k + 1) for k in range(d_a)]      # every action channel its own offset
     mixer = MosaicMixer(modules, smoothing=0.0, responsibility=responsibility,
-                        compensation_torque=0.2)
+                        action_offset=offset)
     s, sp, ap, sn = queries(d_s, d_a, 1, 12, seed=d_s * d_a)
     x_fwd = torch.cat([s, sp, ap], -1)[0].numpy()
     x_inv = torch.cat([s, sn, ap], -1)[0].numpy()
@@ -392,7 +394,7 @@ def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inpu
     lam /= lam.sum(-1, keepdims=True)
     commands = np.stack([gmr_commands(m.inverse_model, x_inv) for m in modules], 1)  # (T,K,da)
     expected = (lam[..., None] * commands).sum(1)
-    expected[:, 0] += 0.2
+    expected += np.asarray(offset)
     with torch.no_grad():
         out = mixer(s, sp, ap, sn)
     np.testing.assert_allclose(out.raw_responsibilities[0].numpy(), lam, rtol=1e-8, atol=1e-12)
@@ -417,7 +419,8 @@ def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inpu
 def test_step_equals_forward(d_s, d_a, desired, options):
     modules = random_modules(d_s, d_a, seed=5 * d_s + d_a)
     mixer = MosaicMixer(modules, desired="progress" if desired == "given" else desired,
-                        desired_velocity=0.7, compensation_torque=0.1, **options)
+                        desired_velocity=0.7, action_offset=[0.1 - 0.05 * k for k in range(d_a)],
+                        **options)
     s, sp, ap, sn = queries(d_s, d_a, 2, 25, seed=11)          # longer than every reference
     given = sn if desired == "given" else None
     with torch.no_grad():
@@ -550,13 +553,17 @@ def test_step_follows_in_place_and_optimizer_changes():
 
 
 def test_python_defaults_are_the_apps():
-    """MosaicMixer()'s defaults equal MixerConfig's and conf/mixer/default.yaml's."""
+    """MosaicMixer()'s defaults equal MixerConfig's and conf/mixer/default.yaml's (the
+    compensation torque is the bottle task's action offset, none by default)."""
     signature = inspect.signature(MosaicMixer.__init__).parameters
     conf = yaml.safe_load((Path(__file__).parents[1] / "conf" / "mixer" / "default.yaml")
                           .read_text())
     schema = MixerConfig()
     assert set(conf) == set(vars(schema))
     for key, value in vars(schema).items():
+        if key == "compensation_torque":
+            assert value == conf[key] == 0.0 and signature["action_offset"].default is None
+            continue
         assert signature[key].default == value == conf[key], key
 
 
@@ -585,20 +592,20 @@ def synthetic_episodes(d_s: int, d_a: int, n: int, seed: int):
 
 
 @pytest.mark.parametrize("d_s, d_a", DIMS)
-def test_fit_task_modules_on_synthetic_data(d_s, d_a):
+def test_fit_modules_on_synthetic_data(d_s, d_a):
     task = Task.generic(d_s, d_a, name="synthetic")
     episodes, labels = synthetic_episodes(d_s, d_a, 10, seed=d_s * 7 + d_a)
     train = list(range(8))
     model = ModelConfig(forward_candidates=[1, 2], inverse_candidates=[1, 2],
                         single_candidates=[1, 2], max_iter=50)
-    modules, fits = fit_task_modules(episodes, labels, task, model, train_indices=train)
+    modules, fits = fit_modules(episodes, labels, task, model, train_indices=train)
     assert len(modules) == 2 and [f["segments"] for f in fits] == [4, 4]
     for m in modules:
         assert (m.d_s, m.d_a) == (d_s, d_a)
         assert m.reference.shape[1] == d_s + d_a and m.reference.shape[0] > 0
-    (single,), _ = fit_task_modules(episodes, None, task, model, train_indices=train,
+    (single,), _ = fit_modules(episodes, None, task, model, train_indices=train,
                                     single=True)
-    mosaic = make_task_mixer(modules, task, episodes=[episodes[i] for i in train])
+    mosaic = make_mixer(modules, task, episodes=[episodes[i] for i in train])
     assert mosaic.task is task and mosaic.action_scale.shape == (d_a,)
     held = Sequences.from_episodes(episodes[8:])
     with torch.no_grad():
@@ -607,7 +614,7 @@ def test_fit_task_modules_on_synthetic_data(d_s, d_a):
     assert torch.equal(mean.argmax(-1), labels[8:])
     rmse = action_rmse(mosaic, held, mode="teacher")[0]
     assert np.isfinite(rmse) and rmse < 0.5          # normalized by the action std
-    one = make_task_mixer([single], task, action_scale=mosaic.action_scale)
+    one = make_mixer([single], task, action_scale=mosaic.action_scale)
     assert single.name == "single" and np.isfinite(action_rmse(one, held, mode="teacher")[0])
     generated = rollout(mosaic, held)
     assert generated.shape == held.a_t.shape and torch.isfinite(generated).all()
@@ -709,45 +716,45 @@ def test_fine_tune_any_dims_lowers_the_loss():
     episodes, labels = synthetic_episodes(3, 6, 6, seed=1)
     model = ModelConfig(forward_candidates=[1], inverse_candidates=[1], single_candidates=[1],
                         max_iter=30)
-    modules, _ = fit_task_modules(episodes, labels, task, model)
-    mixer = make_task_mixer(modules, task, MixerConfig(smoothing=0.5), episodes=episodes)
+    modules, _ = fit_modules(episodes, labels, task, model)
+    mixer = make_mixer(modules, task, MixerConfig(smoothing=0.5), episodes=episodes)
     sequences = Sequences.from_episodes(episodes)
     losses = fine_tune(mixer, sequences, steps=8, lr=1e-3, batch_size=6)
     assert all(np.isfinite(losses)) and losses[-1] < losses[0]
 
 
-def test_discover_task_modules_finds_the_two_strategies():
+def test_discover_modules_finds_the_two_strategies():
     from torchmosaic.cluster import adjusted_rand_index
     from torchmosaic.config import ClusterConfig
-    from torchmosaic.pipeline import discover_task_modules
+    from torchmosaic.pipeline import discover_modules
 
     task = Task.generic(2, 2)
     episodes, labels = synthetic_episodes(2, 2, 8, seed=3)
-    distances, threshold, clustering = discover_task_modules(
+    distances, threshold, clustering = discover_modules(
         episodes, task, ClusterConfig(), groups=labels)
     assert distances.shape == (8, 8) and threshold > 0
     assert adjusted_rand_index(clustering.labels, labels) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="groups"):
-        discover_task_modules(episodes, task, ClusterConfig())
+        discover_modules(episodes, task, ClusterConfig())
 
 
 def test_task_api_shows_progress_and_uses_grouped_folds(capsys):
     # progress=True: the selection sweeps' bars on stderr (the DTW matrix's for discovery);
     # without repetitions, heldout holds out model.heldout_folds grouped folds of episodes
     from torchmosaic.config import ClusterConfig
-    from torchmosaic.pipeline import discover_task_modules
+    from torchmosaic.pipeline import discover_modules
 
     task = Task.generic(3, 6)
     episodes, labels = synthetic_episodes(3, 6, 12, seed=5)
     model = ModelConfig(selection="heldout", forward_candidates=[1, 2], inverse_candidates=[1],
                         single_candidates=[1], max_iter=20)
     capsys.readouterr()
-    discover_task_modules(episodes, task, ClusterConfig(), groups=labels, progress=True)
+    discover_modules(episodes, task, ClusterConfig(), groups=labels, progress=True)
     assert "pairwise" in capsys.readouterr().err
-    fit_task_modules(episodes, labels, task, model, single=True, progress=True)
+    fit_modules(episodes, labels, task, model, single=True, progress=True)
     err = capsys.readouterr().err
     assert "heldout: K x fold" in err and "EM K=" in err
     # 12 episodes in 5 grouped folds: the one candidate is fitted 5 times, not 12
     assert "heldout: K x fold:   0%|          | 0/5 [" in err and "0/12 [" not in err
-    fit_task_modules(episodes, labels, task, model, single=True)
+    fit_modules(episodes, labels, task, model, single=True)
     assert capsys.readouterr().err == ""

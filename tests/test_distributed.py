@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from torchmosaic.config import ClusterConfig, ConfigError
-from torchmosaic.pipeline import discover_task_modules
+from torchmosaic.pipeline import discover_modules
 from torchmosaic.task import Task
 
 # the package exports a function named dtw, which shadows the submodule attribute
@@ -82,7 +82,7 @@ def test_bad_scheduler_address_is_a_config_error_naming_the_key():
     cluster = ClusterConfig(threshold=1.0, backend="dask",
                             scheduler_address="tcp://127.0.0.1:9")
     with pytest.raises(ConfigError, match="cluster.scheduler_address") as error:
-        discover_task_modules(episodes, task, cluster)
+        discover_modules(episodes, task, cluster)
     assert error.value.key == "cluster.scheduler_address"
     assert "127.0.0.1:9" in str(error.value)
 
@@ -101,5 +101,5 @@ def test_missing_dask_is_a_config_error_naming_the_install(monkeypatch):
     episodes = [(s[:, :2], s[:, 2:]) for s in _series(n=4)]
     cluster = ClusterConfig(threshold=1.0, backend="dask")
     with pytest.raises(ConfigError, match=r"torchmosaic\[distributed\]") as error:
-        discover_task_modules(episodes, Task("reach", ("x", "y"), ("vx",)), cluster)
+        discover_modules(episodes, Task("reach", ("x", "y"), ("vx",)), cluster)
     assert error.value.key == "cluster.backend"

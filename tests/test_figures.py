@@ -21,6 +21,7 @@ from torchmosaic.figures import (
     group_runs,
     series_groups,
 )
+from torchmosaic.tasks.bottle.figures import group_name
 
 SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
 
@@ -33,12 +34,13 @@ def _segments():
             for s in SETUPS for r in (1, 2, 3) for c in (1, 2, 3, 4)]
 
 
-def test_series_groups_come_from_what_the_series_carry():
-    assert series_groups(_segments()[:2]) == ["b1c3 I", "b1c3 II"]
-    # a LASA demonstration: its pattern, underscores and all (not parsed as a cycle)
-    lasa = [SimpleNamespace(label="JShape_2", shape="JShape_2", index=0),
-            SimpleNamespace(label="Multi_Models_1#2", shape="Multi_Models_1", index=5)]
-    assert series_groups(lasa) == ["JShape_2", "Multi_Models_1#2"]
+def _groups(segments) -> list[str]:
+    return [group_name(s) for s in segments]
+
+
+def test_series_groups_come_from_the_task():
+    # the bottle's: setup and phase, as in Table 2
+    assert _groups(_segments()[:2]) == ["b1c3 I", "b1c3 II"]
     # a generic task: the episode's name, or its index for a plain (states, actions) pair
     pair = (torch.zeros(3, 1), torch.zeros(3, 1))
     assert series_groups(["pour", pair, pair]) == ["pour", "episode 1", "episode 2"]
@@ -51,7 +53,13 @@ def test_series_groups_of_the_lasa_demonstrations():
         demos = lasa.load_shapes(["JShape", "JShape_2", "Multi_Models_1"])
     except lasa.LasaUnavailableError as error:
         pytest.skip(str(error))
-    groups = series_groups(demos)
+    from torchmosaic.config import Config
+    from torchmosaic.tasks.lasa import TASK
+
+    cfg = Config()
+    cfg.task.name, cfg.task.shapes = "lasa", ["JShape", "JShape_2", "Multi_Models_1"]
+    groups = TASK.load(cfg).group_names     # a pattern, underscores and all (not a cycle)
+    assert groups == [d.label for d in demos]
     assert groups[:7] == ["JShape"] * 7 and groups[7:14] == ["JShape_2"] * 7
     assert groups[14:] == [f"Multi_Models_1#{p}" for p in (0, 0, 0, 1, 1, 2, 2)]
 
@@ -72,7 +80,7 @@ def _random_distances(n, seed=0):
 def test_heatmap_ticks_name_the_setup_and_the_phase_once_each():
     segments = _segments()
     labels = np.array([0 if s.setup == "b4c3" else 1 for s in segments])
-    fig = dtw_heatmap_figure(_random_distances(84), labels, series_groups(segments),
+    fig = dtw_heatmap_figure(_random_distances(84), labels, _groups(segments),
                              threshold=0.5)
     ax = fig.axes[0]
     for axis in ("x", "y"):
@@ -87,7 +95,7 @@ def test_heatmap_ticks_stay_distinct_when_a_group_is_split_between_clusters():
     # b4c3's phase II: repetition 1 in cluster 0, the others in cluster 1
     labels = np.array([0 if s.setup == "b4c3" and (s.phase == 1 or s.repetition == 1) else 1
                        for s in segments])
-    fig = dtw_heatmap_figure(_random_distances(84), labels, series_groups(segments))
+    fig = dtw_heatmap_figure(_random_distances(84), labels, _groups(segments))
     ticks = _tick_labels(fig.axes[0], "x")
     assert len(ticks) == len(set(ticks)) == 15
     assert {"b4c3 II (cluster 1, 3)", "b4c3 II (cluster 2, 6)"} <= set(ticks)
@@ -102,7 +110,7 @@ def test_heatmap_of_single_series_groups_has_no_count():
 
 def test_dendrogram_labels_groups_of_leaves():
     segments = _segments()
-    groups = series_groups(segments)
+    groups = _groups(segments)
     # segments of one group lie close together: the tree keeps them as neighbours
     centre = {g: i for i, g in enumerate(dict.fromkeys(groups))}
     x = torch.tensor([[10.0 * centre[g] + 0.01 * k] for k, g in enumerate(groups)],

@@ -20,7 +20,7 @@ from torchmosaic.cluster import (
     threshold_auto,
     threshold_from_groups,
 )
-from torchmosaic.reproduction import dtw_distance, quadrilateral_area, swept_error_area
+from torchmosaic.tasks.lasa.reproduction import dtw_distance, quadrilateral_area, swept_error_area
 
 
 def _lasa():
@@ -188,14 +188,18 @@ def test_threshold_auto_gives_table2_on_the_bottle_data(tmp_path):
     Both run through ``pipeline.discover_modules``; the reference is the paper's rule
     (``cluster.threshold=None``), which test_data.py checks against Table 2 itself."""
     from torchmosaic.config import Config
-    from torchmosaic.pipeline import discover_modules, load_demonstrations
+    from torchmosaic.pipeline import discover_modules
+    from torchmosaic.tasks.bottle.demonstrations import load_demonstrations
 
     cfg = Config()
     cfg.data.cache_dir = str(tmp_path)
     demos, _ = load_demonstrations(cfg.data)
-    _, paper_threshold, paper = discover_modules(demos, cfg.cluster)
+    options = {"groups": demos.groups(), "scale": demos.feature_scale}
+    _, paper_threshold, paper = discover_modules(demos.episodes(), demos.task, cfg.cluster,
+                                                 **options)
     cfg.cluster.threshold = "auto"
-    distances, threshold, auto = discover_modules(demos, cfg.cluster)
+    distances, threshold, auto = discover_modules(demos.episodes(), demos.task, cfg.cluster,
+                                                  **options)
     assert threshold != paper_threshold
     assert auto.n_clusters == paper.n_clusters == 3
     assert torch.equal(auto.labels, paper.labels)
@@ -236,13 +240,13 @@ def test_threshold_auto_on_a_development_pool_of_six_shapes():
     lasa = _lasa()
     sklearn_metrics = pytest.importorskip("sklearn.metrics")
     from torchmosaic.config import ClusterConfig
-    from torchmosaic.pipeline import discover_task_modules
+    from torchmosaic.pipeline import discover_modules
 
     files = [n for n in lasa.shape_names() if n not in lasa.MULTI_MODELS_PATTERNS]
     pool = sorted(np.random.default_rng(1).choice(files, 6, replace=False).tolist())
     assert pool == ["Angle", "DoubleBendedLine", "Leaf_1", "Line", "Sine", "WShape"]
     demos = lasa.load_shapes(pool)
-    _, _, clustering = discover_task_modules([(d.states, d.actions) for d in demos],
+    _, _, clustering = discover_modules([(d.states, d.actions) for d in demos],
                                              lasa.LASA, ClusterConfig(threshold="auto"))
     truth = [pool.index(d.shape) for d in demos]
     assert clustering.n_clusters == 6
@@ -297,7 +301,7 @@ def test_a_held_out_demonstration_is_never_trained_on():
     """split_heldout refuses a pool in which a held-out demonstration is a copy of a
     training one (here Sine's last, the held-out one, copies Angle's first)."""
     from torchmosaic.data.lasa import LasaDemo
-    from torchmosaic.lasa import split_heldout
+    from torchmosaic.tasks.lasa import split_heldout
 
     g = torch.Generator().manual_seed(0)
 
@@ -321,7 +325,8 @@ def test_a_held_out_index_out_of_range_names_the_pattern_and_the_key():
     """The library speaks of its argument; the app names its own key before any DTW."""
     _lasa()
     from torchmosaic.config import Config, ConfigError
-    from torchmosaic.lasa import run_lasa, split_heldout
+    from torchmosaic.tasks import learn_from_config
+    from torchmosaic.tasks.lasa import split_heldout
 
     demos = _lasa().load_shapes(["Angle"])
     with pytest.raises(IndexError, match=r"^heldout_index=7 is out of range for pattern "
@@ -330,7 +335,7 @@ def test_a_held_out_index_out_of_range_names_the_pattern_and_the_key():
     cfg = Config()
     cfg.task.name, cfg.task.shapes, cfg.task.heldout_index = "lasa", ["Angle"], 7
     with pytest.raises(ConfigError) as info:
-        run_lasa(cfg)
+        learn_from_config(cfg, progress=False)
     assert info.value.key == "task.heldout_index"
     assert info.value.fix.startswith("set task.heldout_index=-1")
 
@@ -411,7 +416,7 @@ def test_reproduce_feeds_back_its_own_state():
     """The reproduction integrates the commanded velocity: a mixer that always commands
     (1, 2) mm/s moves the state by (1, 2) * dt per step from the start point."""
     from torchmosaic.data.lasa import LasaDemo
-    from torchmosaic.lasa import reproduce
+    from torchmosaic.tasks.lasa import reproduce
 
     class Constant:
         n_modules = 1
@@ -471,9 +476,9 @@ def test_pooled_reference_of_one_module_is_the_mixers_own_progress_rule():
     """PooledReference over a module's own reference asks for the same next state as the
     mixer's ``desired="progress"`` rule for d_s > 1 (two separate implementations)."""
     from torchmosaic.config import MixerConfig, ModelConfig
-    from torchmosaic.lasa import PooledReference
-    from torchmosaic.pipeline import fit_task_modules, make_task_mixer
+    from torchmosaic.pipeline import fit_modules, make_mixer
     from torchmosaic.task import Task
+    from torchmosaic.tasks.lasa import PooledReference
 
     task = Task("plane", ("x", "y"), ("vx", "vy"))
     rng = np.random.default_rng(0)
@@ -483,11 +488,11 @@ def test_pooled_reference_of_one_module_is_the_mixers_own_progress_rule():
         s = np.hstack([np.cos(3 * t), np.sin(3 * t)]) + rng.normal(scale=0.01, size=(40, 2))
         a = np.vstack([np.diff(s, axis=0) * 25.0, np.zeros((1, 2))])
         episodes.append((torch.as_tensor(s), torch.as_tensor(a)))
-    modules, _ = fit_task_modules(episodes, [0, 0, 0, 0], task,
+    modules, _ = fit_modules(episodes, [0, 0, 0, 0], task,
                                   ModelConfig(forward_candidates=[2], inverse_candidates=[2]))
     config = MixerConfig(desired="progress")
-    own = make_task_mixer(modules, task, config, episodes=episodes)
-    pooled = PooledReference(make_task_mixer(modules, task, config, episodes=episodes), modules)
+    own = make_mixer(modules, task, config, episodes=episodes)
+    pooled = PooledReference(make_mixer(modules, task, config, episodes=episodes), modules)
     own.reset()
     pooled.reset()
     s, a = episodes[1]

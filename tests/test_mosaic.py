@@ -234,7 +234,7 @@ def test_log_likelihood_floor_bounds_one_outlier():
 
 def test_blended_command_is_eq14_with_gmr_and_compensation():
     modules = random_models(2, differences=True, inputs="all")    # the paper's GMR, as gmr's
-    mixer = MosaicMixer(modules, smoothing=0.0, compensation_torque=0.25)
+    mixer = MosaicMixer(modules, smoothing=0.0, action_offset=[0.25, 0.0])
     rng = np.random.default_rng(2)
     q = rng.normal(size=(7, 4))                       # s_t, s*_{t+1}, tau_prev, grip_prev
     s_prev = rng.normal(size=7)
@@ -292,7 +292,7 @@ def test_forward_model_likelihood_and_prediction_against_references():
 def test_step_equals_batched_forward(responsibility, hard_switch, desired_given, filter_domain):
     modules = random_models(4)
     mixer = MosaicMixer(modules, smoothing=0.7, responsibility=responsibility,
-                        hard_switch=hard_switch, compensation_torque=0.1,
+                        hard_switch=hard_switch, action_offset=[0.1, -2.0],
                         filter_domain=filter_domain)
     g = torch.Generator().manual_seed(4)
     b, t = 3, 40                                       # longer than every reference
@@ -375,7 +375,7 @@ def test_step_rejects_input_whose_square_overflows():
 def test_rollout_feeds_back_its_own_actions():
     """rollout() (online step path) equals the batched torch path run on growing prefixes
     whose previous actions are the generated ones."""
-    mixer = MosaicMixer(random_models(11), smoothing=0.6, compensation_torque=0.02)
+    mixer = MosaicMixer(random_models(11), smoothing=0.6, action_offset=[0.02, 0.5])
 
     class Seg:
         pass

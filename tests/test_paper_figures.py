@@ -8,6 +8,7 @@ import numpy as np
 from scipy.cluster.hierarchy import linkage
 
 from torchmosaic import figures
+from torchmosaic.tasks.bottle import figures as bottle_figures
 
 
 def test_bic_figure_marks_the_criterion_and_each_minimum():
@@ -44,7 +45,7 @@ def test_demonstration_figure_shades_phase_one_and_two():
     rec = SimpleNamespace(t=t, torque=np.sin(t), grip=np.cos(t) + 2, angle=t / 3,
                           setup="b4c3", repetition=1,
                           cycles=[(100, 200), (300, 400), (500, 600), (700, 800), (850, 900)])
-    fig = figures.demonstration_figure(rec, n_cycles=4)
+    fig = bottle_figures.demonstration_figure(rec, n_cycles=4)
     assert len(fig.axes) == 3
     for ax in fig.axes:
         spans = [p for p in ax.patches]

@@ -36,7 +36,7 @@ import pytest
 import torch
 
 from torchmosaic.config import MixerConfig, ModelConfig
-from torchmosaic.pipeline import fit_task_modules, make_task_mixer
+from torchmosaic.pipeline import fit_modules, make_mixer
 from torchmosaic.task import Task
 
 TASK = Task("push", ("position",), ("push",))
@@ -84,8 +84,8 @@ def _mixer(inputs: str, hold: bool = False):
     task = HOLD_TASK if hold else TASK
     model = dataclasses.replace(ModelConfig(), inverse_inputs=inputs, selection="bic",
                                 forward_candidates=[2, 4], inverse_candidates=[2, 4, 6])
-    modules, _ = fit_task_modules(episodes, [0] * len(episodes), task, model)
-    return make_task_mixer(modules, task, MixerConfig(desired="progress"), episodes=episodes)
+    modules, _ = fit_modules(episodes, [0] * len(episodes), task, model)
+    return make_mixer(modules, task, MixerConfig(desired="progress"), episodes=episodes)
 
 
 def _held_plant(mixer, steps: int = 200, disturb: int | None = None) -> np.ndarray:

@@ -87,7 +87,7 @@ def test_bag_and_csv_give_the_same_demoset(recording, version, tmp_path):
 def test_synthesize_writes_bags_that_load_as_the_csv_set(tmp_path):
     """``python -m torchmosaic.data.synthesize format=rosbag`` and ``data.format=rosbag``
     give the DemoSet that the CSV set gives."""
-    from torchmosaic.pipeline import load_demonstrations
+    from torchmosaic.tasks.bottle.demonstrations import load_demonstrations
 
     common = ["seed=1", "repetitions=2", "setups=b2c3"]
     assert synthesize_main([f"out={tmp_path / 'bags'}", "format=rosbag", *common]) == 0

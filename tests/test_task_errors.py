@@ -11,7 +11,7 @@ import torch
 
 import torchmosaic.pipeline as pipeline
 from torchmosaic.config import ClusterConfig, ModelConfig
-from torchmosaic.pipeline import discover_task_modules, fit_task_modules
+from torchmosaic.pipeline import discover_modules, fit_modules
 from torchmosaic.task import Task, check_heldout_split
 
 TASK = Task("reach", ("x", "y"), ("vx",))
@@ -42,8 +42,8 @@ def no_fitting(monkeypatch):
 def test_an_episode_shorter_than_3_samples_is_named_at_the_start(length, no_fitting):
     episodes = _episodes()
     episodes[2] = (episodes[2][0][:length], episodes[2][1][:length])
-    for call in (lambda: fit_task_modules(episodes, [0, 0, 1, 1], TASK, MODEL, names=NAMES),
-                 lambda: discover_task_modules(episodes, TASK, CLUSTER, names=NAMES)):
+    for call in (lambda: fit_modules(episodes, [0, 0, 1, 1], TASK, MODEL, names=NAMES),
+                 lambda: discover_modules(episodes, TASK, CLUSTER, names=NAMES)):
         with pytest.raises(ValueError) as info:
             call()
         message = str(info.value)
@@ -64,8 +64,8 @@ def test_a_nan_or_inf_names_the_episode_the_channel_and_the_sample(where, bad, c
     (states if where == "states" else actions)[7, column] = bad
     (states if where == "states" else actions)[9, column] = bad
     episodes[1] = (states, actions)
-    for call in (lambda: discover_task_modules(episodes, TASK, CLUSTER, names=NAMES),
-                 lambda: fit_task_modules(episodes, [0, 0, 1, 1], TASK, MODEL, names=NAMES)):
+    for call in (lambda: discover_modules(episodes, TASK, CLUSTER, names=NAMES),
+                 lambda: fit_modules(episodes, [0, 0, 1, 1], TASK, MODEL, names=NAMES)):
         with pytest.raises(ValueError) as info:
             call()
         message = str(info.value)
@@ -80,16 +80,16 @@ def test_shape_errors_name_the_episode(no_fitting):
     episodes[3] = (torch.zeros(12, 3, dtype=torch.float64), episodes[3][1])
     with pytest.raises(ValueError, match=r"episode 3 \('fourth'\): states must have shape "
                                          r"\(T, 2\).*got \(12, 3\)"):
-        fit_task_modules(episodes, [0, 0, 1, 1], TASK, MODEL, names=NAMES)
+        fit_modules(episodes, [0, 0, 1, 1], TASK, MODEL, names=NAMES)
     episodes[3] = (episodes[0][0], episodes[0][1][:11])
     with pytest.raises(ValueError, match=r"episode 3 has 12 states but 11 actions"):
-        fit_task_modules(episodes, [0, 0, 1, 1], TASK, MODEL)     # no names: the index
+        fit_modules(episodes, [0, 0, 1, 1], TASK, MODEL)     # no names: the index
 
 
 def test_labels_with_a_gap_are_rejected_before_any_fitting(no_fitting):
     episodes = _episodes()
     with pytest.raises(ValueError) as info:
-        fit_task_modules(episodes, [0, 0, 2, 2], TASK, MODEL, names=NAMES)
+        fit_modules(episodes, [0, 0, 2, 2], TASK, MODEL, names=NAMES)
     message = str(info.value)
     assert "labels hold [0, 2]: cluster 1 has no episode" in message
     assert "0 .. K-1" in message and "torch.unique(labels, return_inverse=True)" in message
@@ -99,7 +99,7 @@ def test_labels_with_a_gap_are_rejected_before_any_fitting(no_fitting):
 def test_a_cluster_without_a_training_episode_is_rejected_before_any_fitting(no_fitting):
     episodes = _episodes()
     with pytest.raises(ValueError) as info:
-        fit_task_modules(episodes, [0, 0, 1, 1], TASK, MODEL, train_indices=[0, 1],
+        fit_modules(episodes, [0, 0, 1, 1], TASK, MODEL, train_indices=[0, 1],
                          names=NAMES)
     message = str(info.value)
     assert "no episode of cluster 1 is in train_indices" in message
@@ -114,7 +114,7 @@ def test_a_cluster_without_a_training_episode_is_rejected_before_any_fitting(no_
 ])
 def test_other_bad_labels_name_the_episode(labels, expected, no_fitting):
     with pytest.raises(ValueError, match=expected):
-        fit_task_modules(_episodes(), labels, TASK, MODEL, names=NAMES)
+        fit_modules(_episodes(), labels, TASK, MODEL, names=NAMES)
 
 
 def test_names_must_match_the_episodes():
@@ -143,7 +143,7 @@ def test_a_held_out_episode_is_never_in_the_training_set():
 def test_the_bottle_split_rejects_a_copied_recording():
     from torchmosaic.data import RecordingError
     from torchmosaic.data.preprocess import DemoSet, Segment
-    from torchmosaic.pipeline import split_repetitions
+    from torchmosaic.tasks.bottle.demonstrations import split_repetitions
 
     g = torch.Generator().manual_seed(0)
 
@@ -176,12 +176,15 @@ def test_the_bottle_app_reports_a_cluster_of_held_out_segments_in_its_own_keys(m
     segments = [Segment("b1c3_1", "b1c3", "b1", "c3", rep, 1, 1, torch.arange(12) / 100.0,
                         *(torch.randn(12, generator=g, dtype=torch.float64) for _ in range(3)))
                 for rep in (1, 2, 3)]
-    monkeypatch.setattr(pipeline, "load_demonstrations",
+    from torchmosaic.tasks import learn_from_config
+    from torchmosaic.tasks.bottle import demonstrations
+
+    monkeypatch.setattr(demonstrations, "load_demonstrations",
                         lambda data, progress=False: (DemoSet(segments), "memory"))
     cfg = Config()
     cfg.cluster.threshold = 1e-9
     with pytest.raises(ConfigError) as info:
-        pipeline.learn(cfg, progress=False)
+        learn_from_config(cfg, progress=False)
     assert info.value.key == "data.heldout_repetitions"
     assert "cluster 3 of the clustering holds only held-out segments (['b1c3_1 r3'])" \
         in str(info.value)

@@ -284,9 +284,14 @@ def test_heldout_study_script(tmp_path, cache_dir):
     assert "below the single GMM in 2 runs" in done.stdout
 
 
-def test_every_task_has_a_runner():
-    """train() dispatches on task.name: each name the config accepts has its stages."""
+def test_every_task_has_a_plugin():
+    """train() runs the plug-in of task.name: each name the config accepts has one, named
+    as the config names it, with the channels of its episodes."""
     from torchmosaic.config import TASKS
-    from torchmosaic.train import _RUNNERS
+    from torchmosaic.tasks import TaskPlugin, get_task, task_names
 
-    assert set(_RUNNERS) == set(TASKS)
+    assert set(TASKS) <= set(task_names())
+    for name in TASKS:
+        plugin = get_task(name)
+        assert isinstance(plugin, TaskPlugin) and plugin.name == name
+        assert plugin.task.d_s >= 1 and plugin.task.d_a >= 1

@@ -30,11 +30,11 @@ from torchmosaic.cluster import (
     agglomerative,
     threshold_from_groups,
 )
-from torchmosaic.data import DemoSet, RecordingError, Segment, preprocess, read_dataset
+from torchmosaic.data import BOTTLE, DemoSet, RecordingError, Segment, preprocess, read_dataset
 from torchmosaic.dtw import barycenter, pairwise, soft_dtw, soft_dtw_divergence
 from torchmosaic.gmm import GaussianMixture, GaussianMixtureRegression, select_n_components
 from torchmosaic.mosaic import ForwardModel, InternalModel, InverseModel, MosaicMixer
-from torchmosaic.task import BOTTLE, Task
+from torchmosaic.task import Task
 
 __all__ = [
     "__version__",

@@ -130,7 +130,8 @@ def _plain(node):
 
 def robot_arguments(cfg) -> dict:
     """The keyword arguments of :func:`torchmosaic.robot.evaluation.run_robot_evaluation`
-    (all but ``checkpoint``, ``run_dir`` and ``writer``) from a composed config.
+    (all but ``checkpoint``, ``run_dir`` and ``writer``) from a composed config
+    (:func:`torchmosaic.robot.evaluation.robot_arguments` on its plain containers).
 
     Parameters
     ----------
@@ -143,14 +144,11 @@ def robot_arguments(cfg) -> dict:
     dict
         ``{"robot": RobotConfig, "bottle": Bottle, "episodes": int, "seed": int}``.
     """
-    from torchmosaic.bottle import bottle_from_dict
-    from torchmosaic.robot.config import robot_config_from_dict
+    from torchmosaic.robot.evaluation import robot_arguments as plain_arguments
 
     get = cfg.get if hasattr(cfg, "get") else lambda key, default=None: getattr(cfg, key,
                                                                                default)
-    robot = robot_config_from_dict(_plain(get("robot")) if get("robot") is not None else {})
-    if bool(get("render", False)) and not robot.render:
-        robot = dataclasses.replace(robot, render=True)
-    bottle = bottle_from_dict(dict(_plain(get("bottle"))), source="config key 'bottle'")
-    return {"robot": robot, "bottle": bottle, "episodes": int(get("episodes", 20)),
-            "seed": int(get("seed", 0))}
+    config = {key: get(key) for key in ("robot", "bottle", "episodes", "seed", "render")}
+    for key in ("robot", "bottle"):
+        config[key] = _plain(config[key]) if config[key] is not None else None
+    return plain_arguments({k: v for k, v in config.items() if v is not None})

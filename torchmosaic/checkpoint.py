@@ -33,7 +33,7 @@ from torchmosaic._version import __version__
 from torchmosaic.mosaic import MosaicMixer
 
 __all__ = ["CheckpointError", "CheckpointNotFoundError", "save_checkpoint", "load_checkpoint", "load_controllers",
-           "mixer_to_dict", "mixer_from_dict", "FORMAT", "FORMAT_VERSION"]
+           "mixer_to_dict", "mixer_from_dict", "check_task", "FORMAT", "FORMAT_VERSION"]
 
 FORMAT = "torchmosaic-checkpoint"
 FORMAT_VERSION = 1
@@ -257,3 +257,28 @@ def load_controllers(path_or_checkpoint: str | os.PathLike | dict, *,
         mixer.eval()
         mixer.reset()
     return controllers
+
+
+def check_task(controllers: dict, task, source=None, *, fix: str | None = None) -> None:
+    """Raise a :class:`CheckpointError` unless every controller has the channels of ``task``.
+
+    Parameters
+    ----------
+    controllers : dict of str to MosaicMixer
+        As :func:`load_controllers` returns them.
+    task : Task
+        The task the caller runs (its state and action channel names must match).
+    source : path, optional
+        The checkpoint file, for the message.
+    fix : str, optional
+        What to pass instead.
+    """
+    for name, mixer in controllers.items():
+        have = mixer.task
+        if (have.state_names, have.action_names) != (task.state_names, task.action_names):
+            raise CheckpointError(
+                f"controller {name!r} was trained on the task {have.name!r} (states "
+                f"{list(have.state_names)}, actions {list(have.action_names)}); this runs "
+                f"the {task.name} task (states {list(task.state_names)}, actions "
+                f"{list(task.action_names)})", path=source,
+                fix=fix or f"pass a checkpoint of a {task.name} run")

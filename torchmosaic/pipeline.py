@@ -1,45 +1,36 @@
-"""The learning half as plain functions (no Hydra): what ``torchmosaic.train.train`` calls.
+"""The learning half as plain functions (no Hydra), for the episodes of any task.
 
-Stages (paper sec. 4.2-4.3):
+Stages (paper sec. 4.3), each on ``(states, actions)`` episodes of a
+:class:`~torchmosaic.task.Task`:
 
-1. :func:`load_demonstrations`: synthesize (cached by the data config's hash) or read a
-   recorded folder, then preprocess into a :class:`~torchmosaic.data.DemoSet`;
-2. :func:`discover_modules`: pairwise soft-DTW matrix, the threshold rule, Algorithm 1;
-3. :func:`fit_modules` / :func:`fit_single`: one forward and one inverse GMM per module by
-   EM, the number of Gaussians by ``model.selection``, plus each cluster's soft-DTW
-   barycenter (:func:`fit_task_modules` and :func:`make_task_mixer` do the same for plain
-   ``(states, actions)`` episodes of any :class:`~torchmosaic.task.Task`);
-4. :func:`evaluate_heldout`: teacher-forced action RMSE on the held-out repetitions for the
+1. :func:`discover_modules`: pairwise soft-DTW matrix, the threshold rule, Algorithm 1;
+2. :func:`fit_modules`: one forward and one inverse GMM per module by EM (or one pair on
+   all episodes, ``single=True``), the number of Gaussians by ``model.selection``, plus each
+   cluster's soft-DTW barycenter; :func:`make_mixer` blends them;
+3. :func:`evaluate_heldout`: teacher-forced action RMSE on the held-out episodes for the
    MOSAIC mixer, the single GMM and hard switching.
 
-:func:`learn` runs them in order and times each stage.
+:func:`learn` runs them in order on an :class:`EpisodeSet` and times each stage. What
+gives the episodes (the bottle's recordings, LASA's files) is a task of
+:mod:`torchmosaic.tasks`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
-import os
-import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import torch
 from torch import Tensor
 
-from torchmosaic._resources import CONF_DIR
-from torchmosaic._version import __version__
 from torchmosaic.cluster import Clustering, agglomerative, threshold_auto, threshold_from_groups
 from torchmosaic.config import (
     ClusterConfig,
     Config,
     ConfigError,
-    DataConfig,
     MixerConfig,
     ModelConfig,
 )
@@ -53,199 +44,32 @@ from torchmosaic.mosaic import (
     fit_internal_model,
     sequence_rmse,
 )
-from torchmosaic.task import BOTTLE, Task, check_heldout_split
+from torchmosaic.task import Task
 
 __all__ = [
-    "data_hash",
-    "load_demonstrations",
-    "zscore_feature_scale",
     "discover_modules",
-    "discover_task_modules",
     "fit_modules",
-    "fit_single",
     "make_mixer",
-    "fit_task_modules",
-    "make_task_mixer",
     "episode_action_scale",
     "evaluate_heldout",
-    "cycle_angle",
+    "size_aware_reg_covar",
+    "clusters_without_training",
     "learn",
+    "EpisodeSet",
     "LearningResult",
 ]
 
 log = logging.getLogger("torchmosaic")
-
-_SYNTH_FILES = ("data/synthesize.py", "data/recording.py", "bottle.py")
-
-
-# ----------------------------------------------------------------------------------------
-# stage 1: data
-# ----------------------------------------------------------------------------------------
-
-def data_hash(data: DataConfig) -> str:
-    """Hash of everything the synthesized recordings depend on.
-
-    The synthesis settings (setups, repetitions, seed) plus the source of the demonstrator
-    and of the bottle definitions, so editing the generator invalidates the cache.
-    """
-    root = Path(__file__).resolve().parent
-    payload = {"setups": list(data.setups), "repetitions": int(data.repetitions),
-               "seed": int(data.seed), "version": __version__}
-    digest = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
-    for name in _SYNTH_FILES:
-        path = root / name
-        if path.exists():
-            digest.update(path.read_bytes())
-    for path in sorted((CONF_DIR / "bottle").glob("*.yaml")):
-        digest.update(path.read_bytes())
-    return digest.hexdigest()[:16]
-
-
-def _synthesize_cached(data: DataConfig, *, progress: bool) -> tuple[list, Path]:
-    """Synthesize the data set, or read it from the cache (verified against its manifest).
-
-    A cache entry whose files do not match its ``manifest.json`` (a truncated or edited
-    file, a missing one) is removed and rebuilt; temporaries of killed runs are removed.
-    """
-    from torchmosaic._io import check_manifest, lock, remove_stale_temporaries, write_manifest
-    from torchmosaic.data import RecordingError, read_dataset, write_dataset
-    from torchmosaic.data.synthesize import synthesize
-
-    cache = Path(os.path.expanduser(data.cache_dir)) / f"synthetic-{data_hash(data)}"
-    for path in remove_stale_temporaries(cache.parent, max_depth=0):
-        log.info("data: removed %s, left behind by a killed run", path)
-    if cache.is_dir():
-        problem = check_manifest(cache)
-        if problem is None:
-            log.info("data: reading cached synthetic recordings from %s", cache)
-            try:
-                return read_dataset(cache, progress=progress), cache
-            except RecordingError as error:
-                problem = str(error).splitlines()[0]
-        log.warning("data: the cached data set %s is damaged (%s); rebuilding it. The cache "
-                    "folder %s only holds synthesized data and can be deleted at any time",
-                    cache, problem, cache.parent)
-        _discard(cache)
-    log.info("data: synthesizing %d setups x %d repetitions (seed %d) into %s",
-             len(data.setups), data.repetitions, data.seed, cache)
-    recordings = synthesize(list(data.setups), repetitions=data.repetitions, seed=data.seed,
-                            progress=progress)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{cache.name}.", dir=cache.parent))
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        lock(fd)                          # a later start leaves a locked folder alone
-        write_dataset(recordings, tmp, progress=False)
-        write_manifest(tmp)
-        try:
-            os.replace(tmp, cache)        # atomic; another process may have won the race
-        except OSError:
-            if not cache.is_dir():
-                raise
-    finally:
-        os.close(fd)
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return recordings, cache
-
-
-def _discard(folder: Path) -> None:
-    """Remove a folder by first renaming it aside, so no reader sees it half deleted."""
-    aside = folder.with_name(f".{folder.name}.damaged-{os.getpid()}")
-    try:
-        os.replace(folder, aside)
-    except OSError:
-        return                            # another process moved it already
-    shutil.rmtree(aside, ignore_errors=True)
-
-
-def load_demonstrations(data: DataConfig, *, progress: bool = False):
-    """Get the recordings and preprocess them (paper sec. 4.1-4.2).
-
-    Returns
-    -------
-    demos : DemoSet
-    source : str
-        The folder the recordings came from (the cache folder when synthesized).
-    """
-    from torchmosaic.config import MissingPathError
-    from torchmosaic.data import preprocess, read_dataset
-
-    if data.source == "folder":
-        folder = Path(os.path.expanduser(str(data.folder)))
-        if not folder.is_dir():
-            raise MissingPathError(f"data.folder={folder} is not a folder of recordings; "
-                                   "point data.folder at one or use data.source=synthetic",
-                                   key="data.folder",
-                                   fix="data.folder=<folder of recordings>")
-        if data.format == "rosbag":
-            from torchmosaic.data.rosbag import read_bag_dataset
-
-            recordings = read_bag_dataset(folder, topics=data.topics, on_error=data.on_error,
-                                          progress=progress)
-        else:
-            recordings = read_dataset(folder, on_error=data.on_error, progress=progress)
-        source = folder
-    else:
-        recordings, source = _synthesize_cached(data, progress=progress)
-    kwargs = {"rate": data.rate, "n_cycles": data.n_cycles, "on_error": data.on_error,
-              "accept_out_of_range": bool(data.accept_out_of_range)}
-    if data.cutoff_hz is not None:
-        kwargs["cutoff_hz"] = data.cutoff_hz
-    demos = preprocess(recordings, **kwargs)
-    if data.feature_scale == "zscore":
-        demos.feature_scale = zscore_feature_scale(demos)
-    return demos, str(source)
-
-
-def zscore_feature_scale(demos) -> Tensor:
-    """Each channel's standard deviation over all segments, shape (3,): ``data.feature_scale=
-    zscore``. Soft-DTW compares values across series, so a common shift changes no distance,
-    and dividing by the standard deviations is the whole z-score here."""
-    stacked = torch.cat([s.stacked() for s in demos.segments]).to(torch.float64)  # (sum T, 3)
-    return stacked.std(0).clamp_min(1e-12)
-
-
-def split_repetitions(demos, heldout: Sequence[int]) -> tuple[list[int], list[int]]:
-    """Indices of the training and held-out segments."""
-    heldout = {int(r) for r in heldout}
-    train = [i for i, s in enumerate(demos.segments) if int(s.repetition) not in heldout]
-    test = [i for i, s in enumerate(demos.segments) if int(s.repetition) in heldout]
-    if not train or not test:
-        raise ValueError(f"data.heldout_repetitions={sorted(heldout)} leaves "
-                         f"{len(train)} training and {len(test)} held-out segments; "
-                         "both must be non-empty")
-    try:
-        check_heldout_split(demos.episodes(), train, test, names=[
-            f"{s.label} r{s.repetition} from {s.source}" for s in demos.segments])
-    except ValueError as error:
-        from torchmosaic.data import RecordingError
-
-        raise RecordingError(str(error), fix="remove the copy from data.folder") from None
-    return train, test
 
 
 # ----------------------------------------------------------------------------------------
 # stage 2: module discovery
 # ----------------------------------------------------------------------------------------
 
-def discover_modules(demos, cluster: ClusterConfig, *, progress: bool = False
-                     ) -> tuple[Tensor, float, Clustering]:
-    """Pairwise DTW distances, the paper's threshold rule and Algorithm 1 (sec. 4.3.1).
-
-    Returns
-    -------
-    distances : Tensor, shape (N, N)
-    threshold : float
-    clustering : Clustering
-    """
-    return _discover(demos.series(), demos.groups(), cluster, progress=progress)
-
-
-def discover_task_modules(episodes: Sequence, task: Task, cluster: ClusterConfig, *,
+def discover_modules(episodes: Sequence, task: Task, cluster: ClusterConfig, *,
                           groups=None, scale=None, names: Sequence[str] | None = None,
                           progress: bool = False) -> tuple[Tensor, float, Clustering]:
-    """:func:`discover_modules` for plain ``(states, actions)`` episodes of any task.
+    """Pairwise DTW distances, a threshold and Algorithm 1 (sec. 4.3.1), for any task.
 
     Parameters
     ----------
@@ -327,21 +151,15 @@ def _on_dask(compute, scheduler_address: str | None) -> Tensor:
 # stage 3: models
 # ----------------------------------------------------------------------------------------
 
-def _reference(demos, indices: Sequence[int], cluster: ClusterConfig,
-               distances: Tensor | None = None) -> Tensor:
-    """The reference trajectory of the segments ``indices`` in physical units, (T, 3).
-
-    The soft-DTW barycenter (``cluster.reference="barycenter"``), or the medoid: the
-    member with the least summed distance to the others (``"medoid"``, needs ``distances``).
-    """
-    return _episode_reference(demos.episodes(), demos.task, indices, cluster, distances,
-                              demos.feature_scale)
-
-
 def _episode_reference(episodes: Sequence, task: Task, indices: Sequence[int],
                        cluster: ClusterConfig, distances: Tensor | None = None,
                        scale=None) -> Tensor:
-    """:func:`_reference` for episodes: shape (T, d_s + d_a), ``scale`` the series scale."""
+    """The reference trajectory of the episodes ``indices`` in physical units, (T, d_s + d_a).
+
+    The soft-DTW barycenter (``cluster.reference="barycenter"``) of the series divided by
+    ``scale``, or the medoid: the member with the least summed distance to the others
+    (``"medoid"``, needs ``distances``).
+    """
     indices = list(indices)
     if cluster.reference == "medoid" and distances is not None:
         sub = distances[indices][:, indices]
@@ -360,25 +178,6 @@ def _fit_kwargs(model: ModelConfig, seed: int, progress: bool) -> dict:
             "max_iter": model.max_iter, "tol": model.tol, "n_init": model.n_init,
             "seed": seed, "progress": progress, "inverse_inputs": model.inverse_inputs,
             "n_folds": model.heldout_folds, "patience": model.selection_patience}
-
-
-def fit_modules(demos, labels: Tensor, train_indices: Sequence[int], model: ModelConfig,
-                cluster: ClusterConfig, *, seed: int = 0, progress: bool = False,
-                distances: Tensor | None = None) -> tuple[list[InternalModel], list[dict]]:
-    """One forward/inverse pair per cluster, on the training segments of that cluster.
-
-    Returns
-    -------
-    modules : list of InternalModel
-    fits : list of dict
-        Per module: ``bic`` curves (forward/inverse, K -> BIC), ``em`` log-likelihood
-        histories of the selected models, ``n_components``, ``segments`` used.
-    """
-    return _fit_clusters(demos.episodes(), demos.task, labels, train_indices, model, cluster,
-                         repetitions=[int(s.repetition) for s in demos.segments],
-                         scale=demos.feature_scale, seed=seed, progress=progress,
-                         distances=distances,
-                         names=[f"{s.label} r{s.repetition}" for s in demos.segments])
 
 
 def clusters_without_training(labels, train_indices: Sequence[int]) -> list[int]:
@@ -455,13 +254,6 @@ def size_aware_reg_covar(model: ModelConfig, per_demo: float, n_segments: int) -
     return max(float(model.reg_covar), float(per_demo) / max(n_segments, 1))
 
 
-def row_segments(demos, indices: Sequence[int], lag: int) -> tuple[Tensor, Tensor]:
-    """Segment and repetition of each row of ``forward_data`` (``lag=1``) or
-    ``inverse_data`` (``lag=2``) of the segments ``indices``, each shape (M,)."""
-    return _row_groups(demos.episodes(), [int(s.repetition) for s in demos.segments],
-                       indices, lag)
-
-
 def _row_groups(episodes, repetitions, indices, lag) -> tuple[Tensor, Tensor]:
     counts = [len(episodes[i][0]) - lag for i in indices]
     segment = torch.repeat_interleave(torch.as_tensor(list(indices)), torch.as_tensor(counts))
@@ -514,39 +306,16 @@ def _fit_one(episodes, task, members, model, cluster, *, seed, progress, name,
     return module, info
 
 
-def fit_single(demos, train_indices: Sequence[int], model: ModelConfig, cluster: ClusterConfig,
-               *, seed: int = 0, progress: bool = False, distances: Tensor | None = None
-               ) -> tuple[InternalModel, dict]:
-    """The single-module baseline: one forward/inverse pair on all training segments."""
-    single_model = dataclasses.replace(model, forward_candidates=list(model.single_candidates))
-    return _fit_one(demos.episodes(), demos.task, list(train_indices), single_model, cluster,
-                    seed=seed, progress=progress, name="single", distances=distances,
-                    repetitions=[int(s.repetition) for s in demos.segments],
-                    scale=demos.feature_scale)
+def fit_modules(episodes: Sequence, labels, task: Task, model: ModelConfig | None = None,
+                *, cluster: ClusterConfig | None = None,
+                train_indices: Sequence[int] | None = None, repetitions=None,
+                distances: Tensor | None = None, single: bool = False, seed: int = 0,
+                names: Sequence[str] | None = None, scale=None, progress: bool = False
+                ) -> tuple[list[InternalModel], list[dict]]:
+    """Fit one forward/inverse pair per cluster from the episodes of any task (sec. 4.3.2).
 
-
-def action_scale(demos, indices: Sequence[int]) -> Tensor:
-    """Standard deviation of (torque, grip) over the segments ``indices``, shape (2,)."""
-    torque = torch.cat([torch.as_tensor(demos[i].torque) for i in indices])
-    grip = torch.cat([torch.as_tensor(demos[i].grip) for i in indices])
-    return torch.stack([torque.std(), grip.std()]).to(torch.float64)
-
-
-# ----------------------------------------------------------------------------------------
-# the generic entry: any task, episodes instead of a DemoSet
-# ----------------------------------------------------------------------------------------
-
-def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig | None = None,
-                     *, cluster: ClusterConfig | None = None,
-                     train_indices: Sequence[int] | None = None, repetitions=None,
-                     distances: Tensor | None = None, single: bool = False, seed: int = 0,
-                     names: Sequence[str] | None = None, progress: bool = False
-                     ) -> tuple[list[InternalModel], list[dict]]:
-    """Fit one forward/inverse pair per cluster from plain episodes of any task.
-
-    The same stage as :func:`fit_modules` (EM, the number of Gaussians by
-    ``model.selection``, the size-aware ``reg_covar``, each cluster's reference trajectory),
-    without a :class:`~torchmosaic.data.DemoSet`.
+    EM, the number of Gaussians by ``model.selection``, the size-aware ``reg_covar``, and
+    each cluster's reference trajectory.
 
     Parameters
     ----------
@@ -558,7 +327,7 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
         least one episode of ``train_indices`` (e.g. ``Clustering.labels``); checked before
         any fitting. Ignored when ``single``.
     task : Task
-        The channels; its ``scale`` scales the series the barycenters are computed on.
+        The channels.
     model : ModelConfig, optional
         Candidates, selection, ``reg_covar``... (defaults: ``ModelConfig()``).
     cluster : ClusterConfig, optional
@@ -578,6 +347,8 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
     seed : int
     names : sequence of str, optional
         One name per episode, for the messages about a bad episode.
+    scale : sequence of float, optional
+        What the series are divided by for the barycenters (default: ``task.scale``).
     progress : bool
         Progress bars on stderr: one per model's selection sweep (candidate fits, per fold
         for ``heldout``) and one per EM batch.
@@ -592,8 +363,8 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
 
     Examples
     --------
-    >>> modules, fits = fit_task_modules(episodes, clustering.labels, task, ModelConfig())
-    >>> mixer = make_task_mixer(modules, task, MixerConfig(), episodes=episodes)
+    >>> modules, fits = fit_modules(episodes, clustering.labels, task, ModelConfig())
+    >>> mixer = make_mixer(modules, task, MixerConfig(), episodes=episodes)
     """
     from torchmosaic.config import ClusterConfig as _ClusterConfig
     from torchmosaic.config import ModelConfig as _ModelConfig
@@ -604,21 +375,22 @@ def fit_task_modules(episodes: Sequence, labels, task: Task, model: ModelConfig 
     train = list(range(len(episodes))) if train_indices is None else [int(i) for i in
                                                                        train_indices]
     if not train:
-        raise ValueError("fit_task_modules: train_indices selects no episode")
+        raise ValueError("fit_modules: train_indices selects no episode")
     if repetitions is not None and len(repetitions) != len(episodes):
         raise ValueError(f"repetitions has {len(repetitions)} entries for {len(episodes)} "
                          "episodes; give one per episode")
     reps = None if repetitions is None else [int(r) for r in repetitions]
+    scale = task.scale if scale is None else scale
     if single:
         single_model = dataclasses.replace(model,
                                            forward_candidates=list(model.single_candidates))
         module, info = _fit_one(episodes, task, train, single_model, cluster, seed=seed,
                                 progress=progress, name="single", distances=distances,
-                                repetitions=reps, scale=task.scale)
+                                repetitions=reps, scale=scale)
         return [module], [info]
     labels = _check_labels(labels, len(episodes), names)
     return _fit_clusters(episodes, task, labels, train, model, cluster, repetitions=reps,
-                         scale=task.scale, seed=seed, progress=progress, distances=distances,
+                         scale=scale, seed=seed, progress=progress, distances=distances,
                          names=names)
 
 
@@ -631,16 +403,16 @@ def episode_action_scale(episodes: Sequence, task: Task,
     return actions.std(0).clamp_min(1e-12)
 
 
-def make_task_mixer(modules: Sequence[InternalModel], task: Task,
-                    mixer: MixerConfig | None = None, *, episodes: Sequence | None = None,
-                    action_scale: Tensor | None = None, hard_switch: bool = False
-                    ) -> MosaicMixer:
+def make_mixer(modules: Sequence[InternalModel], task: Task, mixer: MixerConfig | None = None,
+               *, episodes: Sequence | None = None, action_scale: Tensor | None = None,
+               action_offset: Sequence[float] | None = None, hard_switch: bool = False
+               ) -> MosaicMixer:
     """A :class:`MosaicMixer` of any task with the options of ``mixer``.
 
     Parameters
     ----------
     modules : sequence of InternalModel
-        From :func:`fit_task_modules`.
+        From :func:`fit_modules`.
     task : Task
     mixer : MixerConfig, optional
         Defaults: ``MixerConfig()`` (the app's).
@@ -648,26 +420,21 @@ def make_task_mixer(modules: Sequence[InternalModel], task: Task,
         The training episodes; their per-channel action standard deviation becomes
         ``action_scale`` when that is not given.
     action_scale : Tensor, shape (d_a,), optional
+    action_offset : sequence of float, shape (d_a,), optional
+        The task's constant added to every command (the bottle's compensation torque).
     hard_switch : bool
     """
     from torchmosaic.config import MixerConfig as _MixerConfig
 
+    mixer = _MixerConfig() if mixer is None else mixer
     if action_scale is None and episodes is not None:
         action_scale = episode_action_scale(episodes, task)
-    return make_mixer(modules, _MixerConfig() if mixer is None else mixer,
-                      action_scale=action_scale, hard_switch=hard_switch, task=task)
-
-
-def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
-               action_scale: Tensor | None = None, hard_switch: bool = False,
-               task: Task | None = BOTTLE) -> MosaicMixer:
-    """A :class:`MosaicMixer` with the options of ``mixer`` (``task``: the bottle's)."""
     return MosaicMixer(list(modules), smoothing=mixer.smoothing, task=task,
                        filter_domain=mixer.filter_domain,
-                       responsibility=mixer.responsibility,
-                       compensation_torque=mixer.compensation_torque, hard_switch=hard_switch,
-                       desired=mixer.desired, desired_velocity=mixer.desired_velocity,
-                       dt=mixer.dt, action_scale=action_scale)
+                       responsibility=mixer.responsibility, action_offset=action_offset,
+                       hard_switch=hard_switch, desired=mixer.desired,
+                       desired_velocity=mixer.desired_velocity, dt=mixer.dt,
+                       action_scale=action_scale)
 
 
 # ----------------------------------------------------------------------------------------
@@ -737,8 +504,8 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
             if n_clusters == mixer.n_modules and not mixer.hard_switch:
                 # each segment gets its own cluster's command: out.module_actions (B, T, K, d_a)
                 own = out.module_actions[torch.arange(len(labels)), :, labels]  # (B, T, d_a)
-                own = own + own.new_tensor([mixer.compensation_torque]
-                                           + [0.0] * (mixer.d_a - 1))
+                if mixer.action_offset is not None:
+                    own = own + own.new_tensor(mixer.action_offset)
                 result["rmse_oracle"][name] = sequence_rmse(own, sequences, scale)[0]
                 result["rmse_by_cluster"][f"{name}_oracle"] = [
                     sequence_rmse(own, sequences, scale, labels == j)[0]
@@ -746,28 +513,77 @@ def evaluate_heldout(controllers: dict[str, MosaicMixer], sequences: Sequences,
     return result
 
 
-def cycle_angle(demos, indices: Sequence[int] | None = None) -> float:
-    """Mean demonstrated turning angle per cycle (rad): final minus initial angle."""
-    indices = range(len(demos)) if indices is None else indices
-    angles = [float(demos[i].angle[-1] - demos[i].angle[0]) for i in indices]
-    return sum(angles) / len(angles)
-
-
 # ----------------------------------------------------------------------------------------
-# the whole learning half
+# the whole learning half, for any task
 # ----------------------------------------------------------------------------------------
+
+@dataclass
+class EpisodeSet:
+    """The demonstrations of a task as the learning half takes them (what a task's ``load``
+    returns; see :mod:`torchmosaic.tasks`).
+
+    Attributes
+    ----------
+    episodes : list of (states (T_i, d_s), actions (T_i, d_a))
+    train, heldout : list of int
+        The training and the held-out episodes (the held-out ones score the controllers).
+    names : list of str, optional
+        One name per episode, for messages and metrics (``"b4c3 r2"``, ``"Angle d6"``).
+    labels : list of str, optional
+        The setup or class of each episode (``"b4c3_1"``, ``"Angle"``), listed per cluster in
+        metrics.json.
+    groups : Tensor, shape (N,), optional
+        Same-setup groups, for the paper's threshold rule (``cluster.threshold=null``).
+    group_names : list of str, optional
+        The group each episode is drawn under in the heatmap and the dendrogram.
+    folds : list of int, optional
+        A fold per episode (the bottle's repetitions) for held-out model selection.
+    scale : Tensor, shape (d_s + d_a,), optional
+        What the series are divided by for soft-DTW and the barycenters (default: the
+        task's ``scale``).
+    action_offset : list of float, shape (d_a,), optional
+        A constant the controllers add to every command (the bottle's compensation torque).
+    split_key, split_fix : str, optional
+        The config key that chose the held-out episodes and what to type instead, for the
+        message about a cluster with no training episode.
+    member_key : str
+        The key under which metrics.json lists a cluster's members.
+    kind : str
+        What the task calls its episodes, for messages (``"segments"``).
+    source : str
+        Where the demonstrations came from.
+    raw : object
+        The task's own demonstrations (a DemoSet, LASA demos), for its metrics and figures.
+    """
+
+    episodes: list
+    train: list
+    heldout: list
+    names: list | None = None
+    labels: list | None = None
+    groups: Tensor | None = None
+    group_names: list | None = None
+    folds: list | None = None
+    scale: Tensor | None = None
+    action_offset: list | None = None
+    split_key: str | None = None
+    split_fix: str | None = None
+    member_key: str = "episodes"
+    kind: str = "episodes"
+    source: str = ""
+    raw: object = None
+
 
 @dataclass
 class LearningResult:
     """Everything the learning half produces (the app writes it out)."""
 
-    demos: object
-    data_source: str
+    data: EpisodeSet
+    task: Task
     distances: Tensor
     threshold: float
     clustering: Clustering
-    train_indices: list[int]
-    heldout_indices: list[int]
+    modules: list
     mosaic: MosaicMixer
     single: MosaicMixer
     hard_switch: MosaicMixer
@@ -775,24 +591,41 @@ class LearningResult:
     single_fit: dict
     heldout: dict
     heldout_sequences: Sequences
-    cycle_angle: float
     gradient: dict | None = None
     stage_seconds: dict = field(default_factory=dict)
     selection: str = "bic"
 
+    @property
+    def demos(self):
+        """The task's own demonstrations (``data.raw``)."""
+        return self.data.raw
 
-def learn(cfg: Config, *, progress: bool = True,
+    @property
+    def train_indices(self) -> list[int]:
+        return self.data.train
+
+    @property
+    def heldout_indices(self) -> list[int]:
+        return self.data.heldout
+
+
+def learn(data: EpisodeSet, task: Task, cfg: Config, *, progress: bool = True,
           on_stage: Callable[[str, float], None] | None = None) -> LearningResult:
-    """Run the learning half: data, clustering, models, held-out evaluation.
+    """Run the learning half on a task's episodes: discover the modules, fit them and the
+    single baseline, mix them, and score the controllers on the held-out episodes.
 
     Parameters
     ----------
+    data : EpisodeSet
+        The episodes and their split (a task's ``load``).
+    task : Task
+        Their channels.
     cfg : Config
-        A validated config (dataclasses).
+        A validated config (dataclasses): ``seed``, ``cluster``, ``model``, ``mixer``.
     progress : bool
         Progress bars for the long steps.
     on_stage : callable(name, seconds), optional
-        Called after each stage.
+        Called after each stage (``cluster``, ``model``, ``gradient``, ``evaluate``).
     """
     torch.manual_seed(cfg.seed)
     seconds: dict[str, float] = {}
@@ -803,47 +636,46 @@ def learn(cfg: Config, *, progress: bool = True,
             on_stage(name, seconds[name])
         log.info("stage %-8s %.2f s", name, seconds[name])
 
+    episodes, names = data.episodes, data.names
     start = time.perf_counter()
-    demos, source = load_demonstrations(cfg.data, progress=progress)
-    train_idx, test_idx = split_repetitions(demos, cfg.data.heldout_repetitions)
-    log.info("data: %d segments (%d train, %d held out)", len(demos), len(train_idx),
-             len(test_idx))
-    done("data", start)
-
-    start = time.perf_counter()
-    distances, threshold, clustering = discover_modules(demos, cfg.cluster, progress=progress)
+    distances, threshold, clustering = discover_modules(
+        episodes, task, cfg.cluster, groups=data.groups, scale=data.scale, names=names,
+        progress=progress)
     log.info("cluster: threshold %.4g -> %d modules after %d passes", threshold,
              clustering.n_clusters, clustering.n_passes)
     done("cluster", start)
 
     start = time.perf_counter()
-    untrained = clusters_without_training(clustering.labels, train_idx)
+    untrained = clusters_without_training(clustering.labels, data.train)
     if untrained:                      # the library's check, in the command line's words
         j = untrained[0]
-        names = sorted({f"{demos[i].label} r{demos[i].repetition}"
-                        for i in range(len(demos)) if int(clustering.labels[i]) == j})
+        members = sorted({names[i] if names else str(i) for i in range(len(episodes))
+                          if int(clustering.labels[i]) == j})
         raise ConfigError(
-            f"cluster {j + 1} of the clustering holds only held-out segments ({names}), so "
-            "its module has nothing to train on", key="data.heldout_repetitions",
-            fix="hold out another repetition (data.heldout_repetitions=[1]), or merge "
-                "clusters with a higher cluster.threshold")
-    modules, fits = fit_modules(demos, clustering.labels, train_idx, cfg.model, cfg.cluster,
-                                seed=cfg.seed, progress=progress, distances=distances)
-    single_module, single_fit = fit_single(demos, train_idx, cfg.model, cfg.cluster,
-                                           seed=cfg.seed, progress=progress, distances=distances)
-    scale = action_scale(demos, train_idx)
-    mosaic = make_mixer(modules, cfg.mixer, action_scale=scale)
-    single = make_mixer([single_module], cfg.mixer, action_scale=scale)
+            f"cluster {j + 1} of the clustering holds only held-out {data.kind} ({members}), so "
+            "its module has nothing to train on", key=data.split_key,
+            fix=data.split_fix or "hold out other episodes, or merge clusters with a higher "
+                                  "cluster.threshold")
+    fit = {"cluster": cfg.cluster, "train_indices": data.train, "repetitions": data.folds,
+           "distances": distances, "seed": cfg.seed, "names": names, "scale": data.scale,
+           "progress": progress}
+    modules, fits = fit_modules(episodes, clustering.labels, task, cfg.model, **fit)
+    (single_module,), (single_fit,) = fit_modules(episodes, None, task, cfg.model, single=True,
+                                                  **fit)
+    scale = episode_action_scale(episodes, task, data.train)
+    options = {"action_scale": scale, "action_offset": data.action_offset}
+    mosaic = make_mixer(modules, task, cfg.mixer, **options)
+    single = make_mixer([single_module], task, cfg.mixer, **options)
     done("model", start)
 
-    heldout_seq = Sequences.from_segments([demos[i] for i in test_idx])
-    heldout_labels = clustering.labels[test_idx]
+    heldout_seq = Sequences.from_episodes([episodes[i] for i in data.heldout])
+    heldout_labels = clustering.labels[data.heldout]
     gradient = None
     if cfg.model.training == "gradient":
         start = time.perf_counter()
         before = action_rmse(mosaic, heldout_seq, mode="teacher")[0]
         before_rollout = action_rmse(mosaic, heldout_seq, mode="rollout")[0]
-        train_seq = Sequences.from_segments([demos[i] for i in train_idx])
+        train_seq = Sequences.from_episodes([episodes[i] for i in data.train])
         losses = fine_tune(mosaic, train_seq, steps=cfg.model.gradient_steps,
                            lr=cfg.model.gradient_lr, batch_size=cfg.model.gradient_batch,
                            seed=cfg.seed, progress=progress)
@@ -868,9 +700,7 @@ def learn(cfg: Config, *, progress: bool = True,
     for mixer in controllers.values():
         mixer.reset()
     return LearningResult(
-        demos=demos, data_source=source, distances=distances, threshold=threshold,
-        clustering=clustering, train_indices=train_idx, heldout_indices=test_idx,
-        mosaic=mosaic, single=single, hard_switch=hard, module_fits=fits,
+        data=data, task=task, distances=distances, threshold=threshold, clustering=clustering,
+        modules=modules, mosaic=mosaic, single=single, hard_switch=hard, module_fits=fits,
         single_fit=single_fit, heldout=heldout, heldout_sequences=heldout_seq,
-        cycle_angle=cycle_angle(demos, train_idx), gradient=gradient, stage_seconds=seconds,
-        selection=cfg.model.selection)
+        gradient=gradient, stage_seconds=seconds, selection=cfg.model.selection)

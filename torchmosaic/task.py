@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Task", "BOTTLE", "Episode",
+__all__ = ["Task", "Episode",
            "MIN_EPISODE_LENGTH", "check_heldout_split"]
 
 #: ``(states (T, d_s), actions (T, d_a))``
@@ -341,9 +341,3 @@ def _cat(rows: list[Tensor], width: int) -> Tensor:
     if not rows:
         return torch.empty(0, width, dtype=torch.float64)
     return torch.cat(rows, dim=0)
-
-
-#: The paper's bottle-cap task. Its scale is :data:`torchmosaic.data.DEFAULT_FEATURE_SCALE`
-#: (see there why): the angle over 2 pi, the torque in N·m, the grip over 500 N.
-BOTTLE = Task("bottle", ("angle",), ("torque", "grip"), ("rad",), ("N·m", "N"),
-              (2.0 * math.pi, 1.0, 500.0))

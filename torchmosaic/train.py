@@ -38,15 +38,15 @@ from torchmosaic._hydra import (
     hydra_run_dir,
     job_errors,
     register_configs,
-    robot_arguments,
 )
-from torchmosaic._io import atomic_write_json, atomic_write_text
+from torchmosaic._io import atomic_write_json
 from torchmosaic._version import __version__
 from torchmosaic.checkpoint import save_checkpoint
 from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, tensorboard_writer
 from torchmosaic.config import Config, ConfigError, validate
 from torchmosaic.pipeline import LearningResult, learn
 from torchmosaic.progress import bar
+from torchmosaic.tasks import TaskPlugin, evaluation_hook, get_task, preflight_check
 
 __all__ = ["train", "main", "register_configs", "metrics_from_result", "prepare_run_dir",
            "release_run_dir", "hydra_run_dir"]
@@ -64,17 +64,19 @@ def _lookup(metrics: dict, dotted: str):
     return node
 
 
-def metrics_from_result(result: LearningResult) -> dict:
-    """The metrics.json content of a learning run (without ``robot``)."""
-    demos = result.demos
+def metrics_from_result(result: LearningResult, plugin: TaskPlugin | None = None,
+                        cfg: Config | None = None) -> dict:
+    """The metrics.json content of a learning run (without the evaluation hook's), with the
+    task's own entries (``plugin.metrics``) over the learning half's."""
+    data = result.data
     labels = result.clustering.labels.tolist()
     clusters = []
     for j in range(result.clustering.n_clusters):
         members = [i for i, c in enumerate(labels) if c == j]
         clusters.append({
             "size": len(members),
-            "labels": sorted({demos[i].label for i in members}),
-            "segments": [f"{demos[i].label}_r{demos[i].repetition}" for i in members],
+            "labels": sorted({data.labels[i] for i in members}) if data.labels else [],
+            data.member_key: [data.names[i] if data.names else str(i) for i in members],
         })
     n_components = [{"forward": f["n_components"]["forward"],
                      "inverse": f["n_components"]["inverse"]} for f in result.module_fits]
@@ -86,8 +88,8 @@ def metrics_from_result(result: LearningResult) -> dict:
         "stage_seconds": dict(result.stage_seconds),
         "robot": None,
         "heldout_rmse_rollout": result.heldout["rmse_rollout"],
-        "heldout_rmse_torque": result.heldout["rmse_torque"],
-        "heldout_rmse_grip": result.heldout["rmse_grip"],
+        **{f"heldout_rmse_{name}": result.heldout[f"rmse_{name}"]
+           for name in result.task.action_names},
         "heldout_module_accuracy": result.heldout["module_accuracy"],
         "heldout_rmse_by_cluster": result.heldout["rmse_by_cluster"],
         "heldout_rmse_oracle": result.heldout["rmse_oracle"],
@@ -106,74 +108,37 @@ def metrics_from_result(result: LearningResult) -> dict:
         "clustering_passes": result.clustering.n_passes,
         "bic": [{kind: {str(k): v for k, v in curve.items()} for kind, curve in f["bic"].items()}
                 for f in result.module_fits],
-        "cycle_angle": result.cycle_angle,
-        "n_segments": {"total": len(demos), "train": len(result.train_indices),
-                       "heldout": len(result.heldout_indices)},
-        "data_source": result.data_source,
+        "n_segments": {"total": len(data.episodes), "train": len(data.train),
+                       "heldout": len(data.heldout)},
+        "data_source": data.source,
     }
     if result.gradient is not None:
         metrics["gradient"] = {k: v for k, v in result.gradient.items() if k != "losses"}
+    if plugin is not None:
+        metrics.update(plugin.metrics(result, cfg))
     return metrics
 
 
-def _figure7_recording(demos):
-    """The aligned recording of Fig. 7: b4c3 repetition 1 (both phases distinct), else the
-    first one; None when the demonstrations kept none."""
-    aligned = list(getattr(demos, "aligned", []) or [])
-    for rec in aligned:
-        if rec.setup == "b4c3" and int(rec.repetition) == 1:
-            return rec
-    return aligned[0] if aligned else None
-
-
-def _write_figures(result: LearningResult, run_dir: Path, writer) -> list[str]:
-    """PNG figures and table2.md; the same figures go to TensorBoard."""
+def _write_figures(result: LearningResult, run_dir: Path, writer, plugin: TaskPlugin
+                   ) -> list[str]:
+    """The heatmap and dendrogram of every task, then the task's own figures, as PNGs; the
+    same figures go to TensorBoard."""
     from torchmosaic import figures  # here: matplotlib's import costs every start-up
 
-    demos = result.demos
+    data = result.data
+    groups = data.group_names or figures.series_groups(data.names or data.episodes)
     labels = result.clustering.labels
-    groups = figures.series_groups(demos.segments)
-    held = [demos[i] for i in result.heldout_indices]
-    with torch.no_grad():
-        seq = result.heldout_sequences
-        out = result.mosaic(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
-    lengths = seq.mask.sum(1).tolist()
-    traces = [out.responsibilities[b, :n].numpy() for b, n in enumerate(lengths)]
-    trace_names = [f"{s.label} r{s.repetition} (cluster {int(labels[i]) + 1})"
-                   for s, i in zip(held, result.heldout_indices)]
-    # spread the panels over the clusters
-    order = sorted(range(len(traces)), key=lambda b: (b % 4, b))
-    module_names = [m.name for m in result.mosaic.internal_models]
-    makers = {
+    written = figures.write_figures({
         "dtw_heatmap": lambda: figures.dtw_heatmap_figure(result.distances, labels, groups,
                                                           threshold=result.threshold),
         "dendrogram": lambda: figures.dendrogram_figure(result.clustering.to_linkage(), groups,
                                                         threshold=result.threshold),
-        "bic": lambda: figures.bic_figure(
-            [f["bic"] for f in result.module_fits],
-            [name if f.get("selection", result.selection) == result.selection
-             else f"{name} ({f['selection']}: one segment)"
-             for name, f in zip(module_names, result.module_fits)],
-            criterion=result.selection),
-        "profiles": lambda: figures.profiles_figure(demos.segments, labels),
-        "demonstration": lambda: figures.demonstration_figure(
-            _figure7_recording(demos), n_cycles=max(s.cycle for s in demos.segments)),
-        "responsibilities": lambda: figures.responsibility_figure(
-            [traces[b] for b in order], [trace_names[b] for b in order], module_names),
-    }
-    if _figure7_recording(demos) is None:
-        del makers["demonstration"]
-    written = figures.write_figures(makers, run_dir, writer)
-    table = figures.table2_markdown(demos.segments, labels)
-    atomic_write_text(run_dir / "table2.md", "# Clustering result (layout of the paper's "
-                      "Table 2)\n\n" + table)
-    if writer is not None:
-        writer.add_text("table2", table)
-    written.append("table2.md")
-    return written
+    }, run_dir, writer)
+    return written + plugin.figures(result, run_dir, writer)
 
 
-def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: dict) -> None:
+def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: dict,
+                     plugin: TaskPlugin) -> None:
     for j, fit in enumerate(result.module_fits + [result.single_fit]):
         name = f"module{j + 1}" if j < len(result.module_fits) else "single"
         for kind in ("forward", "inverse"):
@@ -192,6 +157,7 @@ def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: d
         "mixer.filter_domain": cfg.mixer.filter_domain,
         "mixer.responsibility": cfg.mixer.responsibility,
         "mixer.compensation_torque": cfg.mixer.compensation_torque,
+        "task": plugin.name,
         "model.training": cfg.model.training,
         "model.reg_covar": cfg.model.reg_covar,
         "model.inverse_reg_per_demo": cfg.model.inverse_reg_per_demo,
@@ -201,7 +167,7 @@ def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: d
         "cluster.margin": cfg.cluster.margin,
         "data.seed": cfg.data.seed,
         "seed": cfg.seed,
-        "bottle": cfg.bottle.name,
+        **plugin.hparams(cfg),
     }
     final = {f"hparam/heldout_rmse_{k}": v for k, v in metrics["heldout_rmse"].items()}
     final["hparam/n_modules"] = metrics["n_modules"]
@@ -238,17 +204,17 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
             fix=f"python -m torchmosaic.evaluate checkpoint={cfg.checkpoint} (and the same "
                 "+exp=...), or leave checkpoint unset to train")
     plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
-    if plain.task.name == "bottle" and cfg.robot.evaluate:
-        # MuJoCo imports, the scene compiles and steps, before any learning: a broken robot
-        # stack stops the run in seconds, not after the learning half
-        from torchmosaic.robot.preflight import check_robot_stack
-
-        arguments = robot_arguments(cfg)
-        check_robot_stack(arguments["robot"], arguments["bottle"])
+    plugin = get_task(plain.task.name)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    check = preflight_check(plugin) if plugin.evaluates(config) else None
+    if check is not None:
+        # e.g. the bottle's: MuJoCo imports, the scene compiles and steps, before any
+        # learning; a broken robot stack stops the run in seconds, not after the learning
+        check(config)
     run_dir = prepare_run_dir(_run_dir(run_dir))
     try:
         with tensorboard_writer(run_dir / "tensorboard", cfg.logger.tensorboard) as writer:
-            metrics = _RUNNERS[plain.task.name](cfg, plain, run_dir, writer)
+            metrics = _run_task(cfg, plain, plugin, run_dir, writer)
     finally:
         release_run_dir(run_dir)
     objective = _lookup(metrics, cfg.objective)
@@ -273,13 +239,18 @@ def _stage_done(writer, name: str, seconds: float) -> None:
         writer.flush()
 
 
-def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict:
-    """The bottle task: :func:`~torchmosaic.pipeline.learn`, then the robot."""
+def _run_task(cfg: DictConfig, plain: Config, plugin: TaskPlugin, run_dir: Path,
+              writer) -> dict:
+    """Every task's stages: the task's data, :func:`~torchmosaic.pipeline.learn`, the
+    checkpoint, metrics and figures, then the task's evaluation hook (if it runs)."""
     progress = bool(cfg.logger.progress)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    hook = evaluation_hook(plugin) if plugin.evaluates(config) else None
+    hook_stage = getattr(plugin, "evaluation_stage", plugin.evaluation_key or "evaluation")
     stages = ["data", "cluster", "model"] + (["gradient"] if cfg.model.training == "gradient"
                                              else []) + ["evaluate", "save"]
-    if cfg.robot.evaluate:
-        stages.append("robot")
+    if hook is not None:
+        stages.append(hook_stage)
     overall = bar(len(stages), enabled=progress, desc="torchmosaic.train", unit="stage")
 
     def stage_done(name: str, seconds: float) -> None:
@@ -287,59 +258,49 @@ def _train_bottle(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict
         overall.update(1)
 
     try:
-        result = learn(plain, progress=progress, on_stage=stage_done)
         start = time.perf_counter()
-        from torchmosaic.robot.evaluation import robot_reference
-
-        metrics = metrics_from_result(result)
-        config = OmegaConf.to_container(cfg, resolve=True)
+        data = plugin.load(plain, progress=progress)
+        log.info("data: %d episodes (%d train, %d held out)", len(data.episodes),
+                 len(data.train), len(data.heldout))
+        data_seconds = time.perf_counter() - start
+        stage_done("data", data_seconds)
+        log.info("stage %-8s %.2f s", "data", data_seconds)
+        result = learn(data, plugin.task, plain, progress=progress, on_stage=stage_done)
+        result.stage_seconds = {"data": data_seconds, **result.stage_seconds}
+        start = time.perf_counter()
+        extras = plugin.extras(result, plain, progress=progress)
+        metrics = metrics_from_result(result, plugin, plain)
         checkpoint_path = save_checkpoint(
             run_dir / "checkpoint.pt", mosaic=result.mosaic, single=result.single,
-            config=config, cycle_angle=result.cycle_angle,
-            cluster_labels=result.clustering.labels.clone(),
-            robot_reference=robot_reference(result.demos, result.clustering.labels,
-                                            result.train_indices, result.single, plain.cluster),
-            segment_labels=[f"{s.label}_r{s.repetition}" for s in result.demos.segments],
+            config=config, cluster_labels=result.clustering.labels.clone(),
             metrics={k: v for k, v in metrics.items() if k in ("n_modules", "heldout_rmse",
-                                                                 "n_components")})
+                                                                 "n_components")},
+            **{"segment_labels": list(data.names or []), **extras})
         if cfg.logger.figures:
-            metrics["figures"] = _write_figures(result, run_dir, writer)
+            metrics["figures"] = _write_figures(result, run_dir, writer, plugin)
         metrics["stage_seconds"]["save"] = time.perf_counter() - start
         stage_done("save", metrics["stage_seconds"]["save"])
         atomic_write_json(run_dir / "metrics.json", metrics)   # the learning half is safe
-        if cfg.robot.evaluate:
+        if hook is not None:
             start = time.perf_counter()
-            from torchmosaic.robot.evaluation import run_robot_evaluation
-
-            metrics["robot"] = run_robot_evaluation(checkpoint_path, run_dir=run_dir,
-                                                    writer=writer, **robot_arguments(cfg))
-            metrics["stage_seconds"]["robot"] = time.perf_counter() - start
-            stage_done("robot", metrics["stage_seconds"]["robot"])
+            evaluated = hook(checkpoint_path, config, run_dir=run_dir, writer=writer)
+            if plugin.evaluation_key is not None:
+                metrics[plugin.evaluation_key] = evaluated
+            else:
+                figures_written = evaluated.pop("figures", [])
+                metrics.update(evaluated)
+                if cfg.logger.figures:
+                    metrics["figures"] = figures_written + metrics.get("figures", [])
+            metrics["stage_seconds"][hook_stage] = time.perf_counter() - start
+            stage_done(hook_stage, metrics["stage_seconds"][hook_stage])
         metrics["versions"] = {"torchmosaic": __version__, "torch": torch.__version__}
         atomic_write_json(run_dir / "metrics.json", metrics)
         if writer is not None:
-            _log_tensorboard(writer, result, cfg, metrics)
+            _log_tensorboard(writer, result, cfg, metrics, plugin)
+            plugin.log(writer, metrics)
     finally:
         overall.close()
     return metrics
-
-
-def _train_lasa(cfg: DictConfig, plain: Config, run_dir: Path, writer) -> dict:
-    """The LASA task: its own stages (:mod:`torchmosaic.lasa`), no robot.
-
-    Nothing goes to TensorBoard before its last stage; the stage seconds follow it.
-    """
-    from torchmosaic.lasa import train_lasa
-
-    metrics = train_lasa(plain, run_dir, writer, progress=bool(cfg.logger.progress),
-                         figures=bool(cfg.logger.figures))
-    for name, seconds in metrics["stage_seconds"].items():
-        _stage_done(writer, name, seconds)
-    return metrics
-
-
-#: ``task.name`` -> the stages that run it (config.TASKS lists the same names)
-_RUNNERS = {"bottle": _train_bottle, "lasa": _train_lasa}
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name=CONFIG_NAME)

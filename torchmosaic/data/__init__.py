@@ -7,7 +7,7 @@
   into a :class:`DemoSet` of 100 Hz :class:`Segment` s.
 """
 
-from .preprocess import DemoSet, Segment, preprocess
+from .preprocess import BOTTLE, DemoSet, Segment, preprocess
 from .recording import (
     DEFAULT_SETUPS,
     Recording,
@@ -19,6 +19,7 @@ from .recording import (
 )
 
 __all__ = [
+    "BOTTLE",
     "DEFAULT_SETUPS",
     "DemoSet",
     "Demonstrator",

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from torchmosaic.progress import progress as _progress
-from torchmosaic.task import BOTTLE
+from torchmosaic.task import Task
 
 from .recording import (
     _GRIP_HINT,
@@ -48,7 +48,7 @@ from .recording import (
     handle_errors,
 )
 
-__all__ = ["Segment", "DemoSet", "AlignedRecording", "preprocess", "DEFAULT_FEATURE_SCALE",
+__all__ = ["Segment", "DemoSet", "AlignedRecording", "preprocess", "BOTTLE", "DEFAULT_FEATURE_SCALE",
            "detect_pulses"]
 
 #: Feature scaling of :meth:`DemoSet.series` (divides [angle rad, torque N·m, grip N]).
@@ -60,6 +60,9 @@ __all__ = ["Segment", "DemoSet", "AlignedRecording", "preprocess", "DEFAULT_FEAT
 #: effect, as the paper found ("the size of the cap turns out to be playing a less important
 #: role", sec. 4.3.1; checked in tests/test_data.py). The angle (~1.8 rad per stroke) is
 #: divided by 2 pi, so it orders the alignment without dominating it.
+#: The bottle task's channels: state the cap angle, actions the torque and the grip force.
+BOTTLE = Task("bottle", ("angle",), ("torque", "grip"), ("rad",), ("N·m", "N"),
+              (2.0 * math.pi, 1.0, 500.0))
 DEFAULT_FEATURE_SCALE = BOTTLE.scale  # (2 pi, 1, 500)
 
 
@@ -110,7 +113,7 @@ class Segment:
         return torch.stack([self.angle, self.torque, self.grip], dim=-1)
 
     def episode(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(states (T, 1), actions (T, 2))`` of :data:`torchmosaic.task.BOTTLE`."""
+        """``(states (T, 1), actions (T, 2))`` of :data:`BOTTLE`."""
         return self.angle.unsqueeze(-1), torch.stack([self.torque, self.grip], dim=-1)
 
 
@@ -158,7 +161,7 @@ class DemoSet:
     Attributes
     ----------
     task : Task
-        :data:`torchmosaic.task.BOTTLE`: it builds the rows and series from the segments'
+        :data:`BOTTLE`: it builds the rows and series from the segments'
         episodes (:meth:`Segment.episode`).
     """
 

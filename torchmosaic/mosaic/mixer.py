@@ -1,8 +1,8 @@
 """The MOSAIC mixer: modules blended by their responsibilities (paper sec. 3.3, Algorithm 2).
 
 :class:`MosaicMixer` blends the modules' commands by their responsibilities (eq. 13),
-low-pass filtered (sec. 4.4), plus an optional compensation on the first action channel
-(the bottle's torque, Algorithm 2, line 16). The filter runs on the responsibilities, as in
+low-pass filtered (sec. 4.4), plus an optional constant offset per action channel (the
+task's; the bottle's is its compensation torque, Algorithm 2, line 16). The filter runs on the responsibilities, as in
 the paper (``filter_domain="responsibility"``), or on the log-likelihoods before the
 softmax (``"log_likelihood"``); see :class:`MosaicMixer`. It has two paths that compute the
 same numbers:
@@ -37,9 +37,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from torchmosaic.data.preprocess import BOTTLE
 from torchmosaic.mosaic.models import InternalModel, as_states
 from torchmosaic.mosaic.online import _FastPath, interp_float
-from torchmosaic.task import BOTTLE, Task
+from torchmosaic.task import Task
 
 __all__ = ["MosaicMixer", "MixerOutput", "fine_tune", "LOG_LIKELIHOOD_FLOOR",
            "FILTER_DOMAINS", "DESIRED"]
@@ -59,7 +60,7 @@ class MixerOutput:
     Attributes
     ----------
     actions : Tensor, shape (B, T, d_a)
-        Blended commands (eq. 14) plus the compensation.
+        Blended commands (eq. 14) plus the action offset.
     responsibilities : Tensor, shape (B, T, K)
         Filtered responsibilities used for the blend (one-hot in hard-switch mode).
     raw_responsibilities : Tensor, shape (B, T, K)
@@ -111,9 +112,10 @@ class MosaicMixer(nn.Module):
         ``"conditional"`` uses ``p(s_t | s_{t-1}, a_{t-1}, Omega_f^j)``, the prediction
         error of the forward model only, as the original MOSAIC (Wolpert & Kawato 1998)
         does; it is the joint divided by each module's input marginal.
-    compensation_torque : float
-        Constant added to the first action channel of the blend (the bottle's torque, N·m;
-        Algorithm 2, line 16).
+    action_offset : sequence of float, shape (d_a,), optional
+        A constant added to the blend, one value per action channel (the bottle's task sets
+        its compensation torque on the torque channel, N·m, Algorithm 2 line 16); none if
+        None.
     hard_switch : bool
         Use the argmax of the filtered responsibilities (one module at a time), a baseline.
     desired : {"progress", "reference", "constant"}
@@ -133,7 +135,7 @@ class MosaicMixer(nn.Module):
     """
 
     def __init__(self, internal_models: Sequence[InternalModel], *, smoothing: float = 0.95,
-                 responsibility: str = "joint", compensation_torque: float = 0.0,
+                 responsibility: str = "joint", action_offset: Sequence[float] | None = None,
                  hard_switch: bool = False, desired: str = "progress",
                  desired_velocity: float = 1.0, dt: float = 0.01,
                  action_scale: Tensor | None = None,
@@ -166,7 +168,13 @@ class MosaicMixer(nn.Module):
         self.smoothing = float(smoothing)
         self.filter_domain = filter_domain
         self.responsibility = responsibility
-        self.compensation_torque = float(compensation_torque)
+        offset = None if action_offset is None else [float(v) for v in action_offset]
+        if offset is not None and len(offset) != d_a:
+            raise ValueError(f"action_offset has {len(offset)} values; give one per action "
+                             f"channel ({d_a}: {list(task.action_names)})")
+        self.action_offset = None if offset is None or not any(offset) else offset
+        self._offset_np = (None if self.action_offset is None
+                           else np.asarray(self.action_offset, dtype=np.float64))
         self.hard_switch = bool(hard_switch)
         self.desired = desired
         self.desired_velocity = float(desired_velocity)
@@ -207,7 +215,7 @@ class MosaicMixer(nn.Module):
             "smoothing": self.smoothing,
             "filter_domain": self.filter_domain,
             "responsibility": self.responsibility,
-            "compensation_torque": self.compensation_torque,
+            "action_offset": self.action_offset,
             "hard_switch": self.hard_switch,
             "desired": self.desired,
             "desired_velocity": self.desired_velocity,
@@ -220,12 +228,15 @@ class MosaicMixer(nn.Module):
         """An unfitted mixer with the shapes of ``spec``; fill it with ``load_state_dict``.
 
         A spec written before the dimensions were stored is the bottle's (``d_s = 1``,
-        ``d_a = 2``, :data:`torchmosaic.task.BOTTLE`); one written before ``filter_domain``
+        ``d_a = 2``, :data:`torchmosaic.data.BOTTLE`); one written before ``filter_domain``
         existed gets the paper's filter on the responsibilities.
         """
         modules = [InternalModel.from_spec(s) for s in spec["modules"]]
         options = {k: v for k, v in spec.items() if k != "modules"}
         options.setdefault("filter_domain", "responsibility")  # checkpoints before the option
+        if "compensation_torque" in options:   # checkpoints before action_offset: the bottle's
+            torque = float(options.pop("compensation_torque"))      # first channel, N·m
+            options.setdefault("action_offset", [torque] + [0.0] * (modules[0].d_a - 1))
         if "task" in options:
             options["task"] = Task.from_spec(options["task"])
         elif (modules[0].d_s, modules[0].d_a) == (BOTTLE.d_s, BOTTLE.d_a):
@@ -407,9 +418,8 @@ class MosaicMixer(nn.Module):
         commands = torch.stack([m.inverse_model.command(*rows) for m in self.internal_models],
                                dim=-2).reshape(*batch, self.n_modules, self.d_a)  # (B,T,K,d_a)
         actions = (filtered.unsqueeze(-1) * commands).sum(-2)                # eq. 14
-        if self.compensation_torque:
-            actions = actions + actions.new_tensor(
-                [self.compensation_torque] + [0.0] * (self.d_a - 1))
+        if self.action_offset is not None:
+            actions = actions + actions.new_tensor(self.action_offset)
         return MixerOutput(actions, filtered, raw, log_lik, commands,
                            s_next[..., 0] if flat else s_next)
 
@@ -542,8 +552,8 @@ class MosaicMixer(nn.Module):
                       if self.desired == "reference" else self._progress_column(fast))
             np.add(fast.s_t, np.dot(weights, column), out=fast.middle)
         action = fast.action(weights)                                              # eq. 14
-        if self.compensation_torque:
-            action[0] += self.compensation_torque
+        if self._offset_np is not None:
+            action += self._offset_np
         memory.n += 1
         return torch.from_numpy(action), torch.from_numpy(weights)
 

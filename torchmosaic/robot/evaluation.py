@@ -34,7 +34,7 @@ from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig  # noqa: E402
 
 __all__ = ["run_robot_evaluation", "summarize", "run_human", "bottle_record",
-           "success_versus_seal", "robot_reference", "DEFAULT_CYCLE_ANGLE",
+           "success_versus_seal", "DEFAULT_CYCLE_ANGLE", "robot_arguments", "evaluate_checkpoint",
            "SEAL_FACTORS"]
 
 log = logging.getLogger("torchmosaic")
@@ -138,52 +138,38 @@ def run_human(specs, robot: RobotConfig) -> dict:
     return {"summary": summary, "profiles": profiles}
 
 
-def robot_reference(demos, labels, train_indices, single, cluster) -> dict:
-    """What the robot metrics compare with, from the training run (stored in its checkpoint).
+def robot_arguments(config: dict) -> dict:
+    """The keyword arguments of :func:`run_robot_evaluation` (all but ``checkpoint``,
+    ``run_dir`` and ``writer``) from a run config as plain containers.
 
     Parameters
     ----------
-    demos : DemoSet
-        The demonstrations the run learned from.
-    labels : sequence of int
-        The clustering's module (0-based) of every segment of ``demos``.
-    train_indices : sequence of int
-        The segments the models were trained on.
-    single : MosaicMixer
-        The one-module baseline (its forward model saw every training segment).
-    cluster : mapping or ClusterConfig
-        The clustering's settings (``method``, ``gamma``, ``normalize``).
+    config : dict
+        Keys ``robot``, ``bottle``, ``episodes`` (default 20), ``seed`` (0) and ``render``
+        (``True`` turns on ``robot.render``).
 
     Returns
     -------
     dict
-        ``threshold``: the single forward model's 0.1 % log-likelihood quantile on its
-        training rows (:func:`~torchmosaic.robot.metrics.out_of_data_share`);
-        ``feature_scale``: the clustering's feature scale; ``distance``: its soft-DTW
-        settings; ``expected``: setup -> cycle -> module of the human's segments (the
-        clustering's labels, the majority over repetitions); ``series`` and ``labels``: the
-        scaled segment series and their modules, to place an untrained bottle's human
-        cycles in the nearest cluster.
+        ``{"robot": RobotConfig, "bottle": Bottle, "episodes": int, "seed": int}``.
     """
-    from torchmosaic.robot.metrics import log_likelihood_threshold
+    from torchmosaic.bottle import bottle_from_dict
+    from torchmosaic.robot.config import robot_config_from_dict
 
-    def get(key):
-        return cluster[key] if isinstance(cluster, dict) else getattr(cluster, key)
+    robot = robot_config_from_dict(dict(config.get("robot") or {}))
+    if bool(config.get("render", False)) and not robot.render:
+        robot = dataclasses.replace(robot, render=True)
+    bottle = bottle_from_dict(dict(config["bottle"]), source="config key 'bottle'")
+    return {"robot": robot, "bottle": bottle, "episodes": int(config.get("episodes", 20)),
+            "seed": int(config.get("seed", 0))}
 
-    labels = [int(v) for v in labels]
-    if len(labels) != len(demos):
-        raise ValueError(f"{len(labels)} cluster labels for {len(demos)} segments")
-    by_setup: dict[str, dict[int, list[int]]] = {}
-    for segment, label in zip(demos.segments, labels):
-        by_setup.setdefault(segment.setup, {}).setdefault(int(segment.cycle), []).append(label)
-    expected = {setup: {str(c): max(set(v), key=v.count) for c, v in cycles.items()}
-                for setup, cycles in by_setup.items()}
-    return {"threshold": log_likelihood_threshold(single, demos.forward_data(train_indices)),
-            "feature_scale": [float(v) for v in demos.feature_scale],
-            "distance": {"method": get("method"), "gamma": float(get("gamma")),
-                         "normalize": get("normalize")},
-            "expected": expected, "n_cycles": int(max(s.cycle for s in demos.segments)),
-            "series": [s.clone() for s in demos.series()], "labels": labels}
+
+def evaluate_checkpoint(checkpoint, config: dict, *, run_dir=None, writer=None) -> dict:
+    """The bottle task's evaluation hook (:attr:`torchmosaic.tasks.TaskPlugin.evaluation`):
+    :func:`run_robot_evaluation` of ``checkpoint`` with the settings of ``config`` (the run
+    config as plain containers, :func:`robot_arguments`)."""
+    return run_robot_evaluation(checkpoint, run_dir=run_dir, writer=writer,
+                                **robot_arguments(config))
 
 
 def _legacy_reference(checkpoint: dict) -> dict:
@@ -191,7 +177,8 @@ def _legacy_reference(checkpoint: dict) -> dict:
     checkpoints stored it (synthesizes the training data again)."""
     from torchmosaic.checkpoint import load_controllers
     from torchmosaic.config import ClusterConfig, DataConfig
-    from torchmosaic.pipeline import load_demonstrations, split_repetitions
+    from torchmosaic.tasks.bottle.demonstrations import load_demonstrations, split_repetitions
+    from torchmosaic.tasks.bottle.reference import robot_reference
 
     data = DataConfig(**checkpoint["config"]["data"])
     demos, _ = load_demonstrations(data)
@@ -384,18 +371,11 @@ def check_bottle_task(controllers: dict, source) -> None:
     source : path or None
         The checkpoint file, for the message.
     """
-    from torchmosaic.checkpoint import CheckpointError
-    from torchmosaic.task import BOTTLE
+    from torchmosaic.checkpoint import check_task
+    from torchmosaic.data.preprocess import BOTTLE
 
-    for name, mixer in controllers.items():
-        task = mixer.task
-        if (task.state_names, task.action_names) != (BOTTLE.state_names, BOTTLE.action_names):
-            raise CheckpointError(
-                f"controller {name!r} was trained on the task {task.name!r} (states "
-                f"{list(task.state_names)}, actions {list(task.action_names)}); the robot runs "
-                f"the bottle task (states {list(BOTTLE.state_names)}, actions "
-                f"{list(BOTTLE.action_names)})", path=source,
-                fix="pass a checkpoint of a bottle run (python -m torchmosaic.train +exp=b4)")
+    check_task(controllers, BOTTLE, source,
+               fix="pass a checkpoint of a bottle run (python -m torchmosaic.train +exp=b4)")
 
 
 def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,

@@ -23,8 +23,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from torchmosaic.tasks.bottle.reference import joint_log_likelihood
+
 __all__ = ["turn_profile", "human_profile", "tracking", "grip_statistics",
-           "profile_distance", "out_of_data_share", "log_likelihood_threshold",
+           "profile_distance", "out_of_data_share",
            "module_agreement"]
 
 
@@ -143,31 +145,9 @@ def profile_distance(robot: Sequence[Sequence[np.ndarray]], human: Sequence[Sequ
     return out
 
 
-def log_likelihood_threshold(single, forward_rows: torch.Tensor, quantile: float = 0.001) -> float:
-    """The ``quantile`` of the single forward model's log-likelihood on its training rows.
-
-    Parameters
-    ----------
-    single : MosaicMixer
-        The one-module baseline (its forward model saw all training data).
-    forward_rows : Tensor, shape (N, 4)
-        Training rows ``(s_t, s_{t-1}, torque_{t-1}, grip_{t-1})``.
-    """
-    rows = torch.as_tensor(forward_rows, dtype=torch.float64)
-    return float(torch.quantile(_joint_log_likelihood(single, rows), quantile))
-
-
-def _joint_log_likelihood(single, rows: torch.Tensor) -> torch.Tensor:
-    """``log p(s_t, s_{t-1}, a_{t-1})`` of the single forward model (eq. 13's joint density,
-    whatever the mixer's ``responsibility`` option), rows ``(s_t, s_{t-1}, torque, grip)``."""
-    forward_model = single.internal_models[0].forward_model
-    with torch.no_grad():
-        return forward_model.log_likelihood(rows[:, 0], rows[:, 1], rows[:, 2:4])
-
-
 def out_of_data_share(single, turns: Sequence[dict], threshold: float) -> float | None:
     """Share of control steps whose forward inputs ``(s_t, s_{t-1}, a_{t-1})`` fall below
-    ``threshold`` (:func:`log_likelihood_threshold`) under the single GMM's joint density
+    ``threshold`` (:func:`torchmosaic.tasks.bottle.reference.log_likelihood_threshold`) under the single GMM's joint density
     (one definition, whatever the mixer's ``responsibility`` option)."""
     rows = []
     for turn in turns:
@@ -179,7 +159,7 @@ def out_of_data_share(single, turns: Sequence[dict], threshold: float) -> float 
     if not rows:
         return None
     x = torch.as_tensor(np.concatenate(rows), dtype=torch.float64)
-    return float((_joint_log_likelihood(single, x) < threshold).double().mean())
+    return float((joint_log_likelihood(single, x) < threshold).double().mean())
 
 
 def module_agreement(turns: Sequence[dict], expected: dict[int, int], dt: float,
