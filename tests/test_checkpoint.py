@@ -6,8 +6,8 @@ import pickle
 
 import pytest
 import torch
-from test_mosaic import random_models
 
+from tests.mosaic.test_mosaic import random_models
 from torchmosaic.checkpoint import (
     CheckpointError,
     load_checkpoint,

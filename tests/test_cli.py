@@ -155,8 +155,7 @@ def test_out_of_range_torque_names_the_recording_and_the_option(tmp_path, record
 
 
 def _checkpoint(tmp_path: Path) -> Path:
-    from test_checkpoint import _mixers
-
+    from tests.test_checkpoint import _mixers
     from torchmosaic.checkpoint import save_checkpoint
 
     mosaic, single = _mixers()
@@ -265,8 +264,7 @@ def test_a_missing_data_folder_is_a_clean_error(tmp_path):
 def test_a_checkpoint_of_another_task_is_refused_by_the_robot(tmp_path):
     """The robot runs the bottle task: a LASA-like (2-D position, 2-D velocity) checkpoint
     stops with the task named, exit 2, and no run folder, instead of running episodes."""
-    from test_dims import random_modules
-
+    from tests.mosaic.test_dims import random_modules
     from torchmosaic.checkpoint import save_checkpoint
     from torchmosaic.mosaic import MosaicMixer
     from torchmosaic.task import Task

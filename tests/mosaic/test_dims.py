@@ -14,8 +14,8 @@ import torch
 import yaml
 from gmr import GMM as RefGMM
 from scipy.stats import multivariate_normal
-from test_mosaic import physical_gmm
 
+from tests.mosaic.test_mosaic import physical_gmm
 from torchmosaic.checkpoint import CheckpointError, load_controllers, save_checkpoint
 from torchmosaic.config import MixerConfig, ModelConfig
 from torchmosaic.gmm import GaussianMixture
@@ -552,7 +552,7 @@ def test_step_follows_in_place_and_optimizer_changes():
 def test_python_defaults_are_the_apps():
     """MosaicMixer()'s defaults equal MixerConfig's and conf/mixer/default.yaml's."""
     signature = inspect.signature(MosaicMixer.__init__).parameters
-    conf = yaml.safe_load((Path(__file__).parents[1] / "conf" / "mixer" / "default.yaml")
+    conf = yaml.safe_load((Path(__file__).resolve().parents[2] / "conf" / "mixer" / "default.yaml")
                           .read_text())
     schema = MixerConfig()
     assert set(conf) == set(vars(schema))

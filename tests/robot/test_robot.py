@@ -15,7 +15,7 @@ from tests import _forkserver
 from torchmosaic.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 # -- config ---------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from torchmosaic.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.robot.errors import EpisodeError, RobotModelError, RobotStackError
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 #: What a MuJoCo binding says when its signature changed under the code.
 API_BREAK = ("mj_step(): incompatible function arguments. The following argument types "
              "are supported: ...")

@@ -352,7 +352,7 @@ def test_a_cluster_of_held_out_demonstrations_only_is_a_config_error(tmp_path, m
         raise AssertionError("a model was fitted before the bad clustering was reported")
 
     monkeypatch.setattr(pipeline, "fit_internal_model", fit)
-    conf = Path(__file__).resolve().parent.parent / "conf"
+    conf = Path(__file__).resolve().parents[2] / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
         cfg = compose("config", overrides=["+exp=lasa", "task.shapes=[Sine]",
                                            "cluster.threshold=1e-9", "logger.progress=false",
@@ -379,7 +379,7 @@ def test_train_lasa_end_to_end(tmp_path):
     from torchmosaic.checkpoint import load_checkpoint
     from torchmosaic.train import train
 
-    conf = Path(__file__).resolve().parent.parent / "conf"
+    conf = Path(__file__).resolve().parents[2] / "conf"
     overrides = ["+exp=lasa", "task.shapes=[Sine,Multi_Models_2]", "logger.progress=false",
                  "model.forward_candidates=[1,2,4]", "model.inverse_candidates=[1,2,4]",
                  "model.single_candidates=[2,4,8]", "cluster.barycenter_max_iter=5"]

@@ -22,7 +22,7 @@ The four ``Multi_Models_1..4`` files hold 7 demonstrations each that mix 2 or 3 
 motion patterns, and carry no pattern labels. :data:`MULTI_MODELS_PATTERNS` gives the labels
 this package uses, derived by inspection: the demonstrations of one pattern start within
 6 mm of each other and those of different patterns at least 22 mm apart, and plotting the
-paths shows the same grouping (tests/test_lasa.py checks the start-point grouping):
+paths shows the same grouping (tests/tasks/test_lasa.py checks the start-point grouping):
 
 - ``Multi_Models_1``: 3 patterns, demonstrations {0, 1, 2} (start near (28, 0) mm), {3, 4}
   (near (-20, -1)) and {5, 6} (near (1, 13));

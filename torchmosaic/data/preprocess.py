@@ -58,7 +58,7 @@ __all__ = ["Segment", "DemoSet", "AlignedRecording", "preprocess", "DEFAULT_FEAT
 #: size (a c1 cap needs 3x the grip of a c4 cap for the same torque). Dividing it by 500 N
 #: (about twice the largest demonstrated grip, b4 on c3) keeps the cap size the weaker
 #: effect, as the paper found ("the size of the cap turns out to be playing a less important
-#: role", sec. 4.3.1; checked in tests/test_data.py). The angle (~1.8 rad per stroke) is
+#: role", sec. 4.3.1; checked in tests/data/test_data.py). The angle (~1.8 rad per stroke) is
 #: divided by 2 pi, so it orders the alignment without dominating it.
 DEFAULT_FEATURE_SCALE = BOTTLE.scale  # (2 pi, 1, 500)
 

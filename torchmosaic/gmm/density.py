@@ -12,7 +12,7 @@ Two forms of the same ``log w_k + log N(x | mu_k, Sigma_k)``:
   sizes. It loses precision to cancellation for a component far from the origin relative
   to its width, which `expansion_is_inexact` detects; those components use the exact form.
 
-Both forms are tested against each other and against scipy (tests/test_gmm.py).
+Both forms are tested against each other and against scipy (tests/gmm/test_gmm.py).
 """
 
 from __future__ import annotations

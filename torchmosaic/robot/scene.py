@@ -13,7 +13,7 @@ hinge every physics step by :class:`CapHinge`:
   contacts' generalized force. (The hinge's ``frictionloss`` would be the obvious choice,
   but it is a soft constraint: with the hand's 1.2 kg·m² wrist on the cap it resisted like a
   0.5 N·m·s/rad damper, 0.2-0.8 N·m at 0.4-1.7 rad/s against b4's 2.7 N·m, see
-  ``shared/reference/mujoco-notes.md``; ``tests/test_robot.py`` checks that the F/T sensor
+  ``shared/reference/mujoco-notes.md``; ``tests/robot/test_robot.py`` checks that the F/T sensor
   reads the running torque while the cap slides);
 - open (thread travel past ``open_angle``): the thread equality and all friction switch off,
   and the cap can be lifted off along its slide joint.
