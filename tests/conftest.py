@@ -32,6 +32,20 @@ def exploding_policy():
     return ExplodingPolicy()
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One intra-op thread for a module's tests (``pytestmark =
+    pytest.mark.usefixtures("one_thread")``): its tensors are small, so one thread is faster,
+    and far faster when the CPU is shared with other jobs (oversubscribed OpenMP threads
+    spin). The count is restored after the module."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # ---- what the whole session shares, across pytest-xdist's workers -------------------------
 
 @pytest.fixture(scope="session")

@@ -409,7 +409,7 @@ def test_bad_inputs_raise_clear_errors():
         tdtw.dtw(bad, y)
     with pytest.raises(ValueError, match="NaN or inf"):
         tdtw.pairwise([bad[0], y[0]])
-    # length 1 is a valid series (tslearn returns its cost; tests/gmm/test_peer_properties.py),
+    # length 1 is a valid series (tslearn returns its cost; tests/test_dtw_peer_properties.py),
     # length 0 is not
     with pytest.raises(ValueError, match="at least 1"):
         tdtw.soft_dtw(x, y, gamma=0.1, x_lengths=[0, 5])

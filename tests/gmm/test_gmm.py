@@ -26,6 +26,9 @@ from torchmosaic.gmm import (
     select_n_components,
 )
 
+# small tensors: one intra-op thread (tests/conftest.py)
+pytestmark = pytest.mark.usefixtures("one_thread")
+
 # ------------------------------------------------------------------------------------------
 # helpers
 # ------------------------------------------------------------------------------------------
@@ -64,16 +67,6 @@ def t64(a) -> torch.Tensor:
 def sklearn_from(weights, means, covs, **kwargs) -> SkGaussianMixture:
     return SkGaussianMixture(len(weights), covariance_type="full", weights_init=weights,
                              means_init=means, precisions_init=np.linalg.inv(covs), **kwargs)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """These tensors are small: one intra-op thread is faster, and far faster when the CPU
-    is shared with other jobs (oversubscribed OpenMP threads spin)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
