@@ -46,6 +46,57 @@ def one_thread():
     torch.set_num_threads(before)
 
 
+# ---- random models ---------------------------------------------------------------------------
+
+def make_random_gmm(k: int, d: int, rng, spread: float = 1.0):
+    """A random ``k``-component Gaussian mixture in ``d`` dimensions, float64.
+
+    Parameters
+    ----------
+    k, d : int
+        Components and dimensions.
+    rng : numpy.random.Generator, torch.Generator or int
+        A numpy generator gives the parameters as numpy arrays, for tests that build their
+        references (scipy, scikit-learn, gmr) from them: Dirichlet(2) weights, means
+        N(0, spread^2), covariances A A^T + 0.1 I with A ~ N(0, 1) times a scale drawn from
+        U(0.3, 1) per component. A torch generator (drawn from in turn) or a seed (a fresh
+        generator) gives a ``GaussianMixture``: weights U(0.2, 1.2) normalised, means
+        N(0, spread^2), covariances A A^T + 0.3 I with A ~ N(0, 0.16).
+    spread : float
+        The means' standard deviation.
+
+    Returns
+    -------
+    (weights, means, covariances) : ndarray, shapes (k,), (k, d), (k, d, d)
+        For a numpy generator.
+    GaussianMixture
+        For a torch generator or a seed.
+    """
+    import numpy as np
+    import torch
+
+    if isinstance(rng, np.random.Generator):
+        weights = rng.dirichlet(np.full(k, 2.0))
+        means = rng.normal(scale=spread, size=(k, d))
+        a = rng.normal(size=(k, d, d)) * rng.uniform(0.3, 1.0, size=(k, 1, 1))
+        return weights, means, a @ a.transpose(0, 2, 1) + 0.1 * np.eye(d)
+    from torchmosaic.gmm import GaussianMixture
+
+    g = rng if isinstance(rng, torch.Generator) else torch.Generator().manual_seed(int(rng))
+    f64 = torch.float64
+    weights = torch.rand(k, generator=g, dtype=f64) + 0.2
+    means = torch.randn(k, d, generator=g, dtype=f64) * spread
+    a = torch.randn(k, d, d, generator=g, dtype=f64) * 0.4
+    cov = a @ a.mT + 0.3 * torch.eye(d, dtype=f64)      # (k, d, d)
+    return GaussianMixture.from_parameters(weights / weights.sum(), means, cov)
+
+
+@pytest.fixture(scope="session")
+def random_gmm():
+    """:func:`make_random_gmm`, for a test to call (``random_gmm(k, d, rng, spread)``)."""
+    return make_random_gmm
+
+
 # ---- what the whole session shares, across pytest-xdist's workers -------------------------
 
 @pytest.fixture(scope="session")

@@ -34,14 +34,6 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 # ------------------------------------------------------------------------------------------
 
 
-def random_gmm(rng: np.random.Generator, k: int, d: int, spread: float = 3.0):
-    weights = rng.dirichlet(np.full(k, 2.0))
-    means = rng.normal(scale=spread, size=(k, d))
-    a = rng.normal(size=(k, d, d)) * rng.uniform(0.3, 1.0, size=(k, 1, 1))
-    covs = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(d)
-    return weights, means, covs
-
-
 def sample_np(rng, weights, means, covs, n):
     labels = rng.choice(len(weights), size=n, p=weights)
     z = rng.normal(size=(n, means.shape[1], 1))
@@ -70,10 +62,10 @@ def sklearn_from(weights, means, covs, **kwargs) -> SkGaussianMixture:
 
 
 @pytest.fixture(scope="module")
-def blobs():
+def blobs(random_gmm):
     """600 points from a well separated 4-component mixture in 3-D, plus an initial guess."""
     rng = np.random.default_rng(0)
-    w, m, c = random_gmm(rng, 4, 3, spread=4.0)
+    w, m, c = random_gmm(4, 3, rng, spread=4.0)
     x = sample_np(rng, w, m, c, 600)
     init_means = x[rng.choice(len(x), 4, replace=False)]
     init_covs = np.repeat(np.cov(x.T)[None] * 0.3, 4, 0)
@@ -86,9 +78,9 @@ def blobs():
 # ------------------------------------------------------------------------------------------
 
 
-def test_log_prob_matches_scipy():
+def test_log_prob_matches_scipy(random_gmm):
     rng = np.random.default_rng(1)
-    w, m, c = random_gmm(rng, 5, 3)
+    w, m, c = random_gmm(5, 3, rng, spread=3.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     x = rng.normal(scale=6.0, size=(7, 11, 3))  # batch dims and far-away points
     ours = g.log_prob(t64(x)).detach().numpy()
@@ -104,9 +96,9 @@ def test_log_prob_matches_scipy():
                                rtol=1e-12, atol=1e-14)
 
 
-def test_log_prob_float32_and_device_follow_parameters():
+def test_log_prob_float32_and_device_follow_parameters(random_gmm):
     rng = np.random.default_rng(2)
-    w, m, c = random_gmm(rng, 3, 2)
+    w, m, c = random_gmm(3, 2, rng, spread=3.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c)).to(torch.float32)
     x = rng.normal(size=(50, 2))
     out = g.log_prob(torch.as_tensor(x, dtype=torch.float32))
@@ -116,9 +108,9 @@ def test_log_prob_float32_and_device_follow_parameters():
     assert g.log_prob(t64(x)).dtype == torch.float32
 
 
-def test_density_integrates_to_one_on_a_grid():
+def test_density_integrates_to_one_on_a_grid(random_gmm):
     rng = np.random.default_rng(3)
-    w, m, c = random_gmm(rng, 3, 2, spread=1.5)
+    w, m, c = random_gmm(3, 2, rng, spread=1.5)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     lim, n = 12.0, 801
     axis = torch.linspace(-lim, lim, n, dtype=torch.float64)
@@ -247,9 +239,9 @@ def test_fit_from_scratch_finds_a_good_optimum(blobs, init):
     assert np.all(dist.min(0) < 0.5)
 
 
-def test_fit_gradient_within_one_percent_of_em():
+def test_fit_gradient_within_one_percent_of_em(random_gmm):
     rng = np.random.default_rng(5)
-    w, m, c = random_gmm(rng, 3, 2, spread=3.0)
+    w, m, c = random_gmm(3, 2, rng, spread=3.0)
     x = t64(sample_np(rng, w, m, c, 1500))
     em = GaussianMixture(3, 2).fit(x, seed=1)
     gd = GaussianMixture(3, 2).fit_gradient(x, steps=200, lr=0.05, seed=1)
@@ -278,9 +270,9 @@ def gmr_reference(w, m, c, in_idx, x):
 
 
 @pytest.mark.parametrize("in_idx,out_idx", [([0, 1, 2], [3]), ([2, 0], [1, 3]), ([3], [0, 1, 2])])
-def test_gmr_equals_gmr_package(in_idx, out_idx):
+def test_gmr_equals_gmr_package(random_gmm, in_idx, out_idx):
     rng = np.random.default_rng(6)
-    w, m, c = random_gmm(rng, 6, 4)
+    w, m, c = random_gmm(6, 4, rng, spread=3.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     x = rng.normal(scale=3.0, size=(9, len(in_idx)))
     peer, ref = gmr_reference(w, m, c, in_idx, x)
@@ -314,11 +306,11 @@ def test_gmr_equals_gmr_package(in_idx, out_idx):
             assert rel_err(one.covariance[0][order][:, order], ref[i][4]) < 1e-8
 
 
-def test_gmr_far_narrow_components_and_cache_refresh():
+def test_gmr_far_narrow_components_and_cache_refresh(random_gmm):
     """Components far from the mean input relative to their width use the exact path; the
     precomputed terms follow in-place changes of the parent's parameters."""
     rng = np.random.default_rng(7)
-    w, m, c = random_gmm(rng, 4, 3)
+    w, m, c = random_gmm(4, 3, rng, spread=3.0)
     m[0] = [400.0, -300.0, 5.0]
     c[0] = np.diag([1e-4, 2e-4, 1e-3])
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
@@ -346,9 +338,9 @@ def test_gmr_far_narrow_components_and_cache_refresh():
     assert rel_err(single2.mean[0], ref2[3][3]) < 1e-8
 
 
-def test_gmr_forward_hooks_still_run():
+def test_gmr_forward_hooks_still_run(random_gmm):
     rng = np.random.default_rng(16)
-    w, m, c = random_gmm(rng, 2, 2)
+    w, m, c = random_gmm(2, 2, rng, spread=3.0)
     regression = GaussianMixture.from_parameters(t64(w), t64(m), t64(c)).condition([0], [1])
     seen = []
     handle = regression.register_forward_hook(lambda mod, args, out: seen.append(out.mean))
@@ -361,9 +353,9 @@ def test_gmr_forward_hooks_still_run():
     assert len(seen) == 1
 
 
-def test_gmr_is_a_module_that_moves_with_its_parent():
+def test_gmr_is_a_module_that_moves_with_its_parent(random_gmm):
     rng = np.random.default_rng(8)
-    w, m, c = random_gmm(rng, 3, 3)
+    w, m, c = random_gmm(3, 3, rng, spread=3.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     regression = g.condition([0], [1, 2])
     assert isinstance(regression, GaussianMixtureRegression)
@@ -381,9 +373,9 @@ def test_gmr_is_a_module_that_moves_with_its_parent():
 # ------------------------------------------------------------------------------------------
 
 
-def test_gradcheck_log_prob():
+def test_gradcheck_log_prob(random_gmm):
     rng = np.random.default_rng(9)
-    w, m, c = random_gmm(rng, 3, 2, spread=1.0)
+    w, m, c = random_gmm(3, 2, rng, spread=1.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     x = t64(rng.normal(size=(5, 2))).requires_grad_()
 
@@ -405,9 +397,9 @@ def test_gradcheck_log_prob():
     assert torch.autograd.gradcheck(lambda x: g.log_prob(x), (x,))
 
 
-def test_gradcheck_gmr_mean_in_query_and_parent():
+def test_gradcheck_gmr_mean_in_query_and_parent(random_gmm):
     rng = np.random.default_rng(10)
-    w, m, c = random_gmm(rng, 3, 3, spread=1.0)
+    w, m, c = random_gmm(3, 3, rng, spread=1.0)
     base = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     regression = base.condition([0, 2], [1])
     x = t64(rng.normal(size=(4, 2))).requires_grad_()
@@ -435,9 +427,9 @@ def test_gradcheck_gmr_mean_in_query_and_parent():
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(k=st.integers(1, 4), d=st.integers(2, 4), seed=st.integers(0, 2**31 - 1),
        scale=st.floats(0.1, 10.0))
-def test_property_random_valid_gmms(k, d, seed, scale):
+def test_property_random_valid_gmms(random_gmm, k, d, seed, scale):
     rng = np.random.default_rng(seed)
-    w, m, c = random_gmm(rng, k, d, spread=scale)
+    w, m, c = random_gmm(k, d, rng, spread=scale)
     c = c * scale
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     x = rng.normal(scale=2 * scale, size=(6, d))
@@ -459,9 +451,9 @@ def test_property_random_valid_gmms(k, d, seed, scale):
     assert draws.shape == (5, d) and torch.isfinite(draws).all()
 
 
-def test_sample_moments():
+def test_sample_moments(random_gmm):
     rng = np.random.default_rng(11)
-    w, m, c = random_gmm(rng, 3, 2)
+    w, m, c = random_gmm(3, 2, rng, spread=3.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     draws = g.sample(200_000, generator=torch.Generator().manual_seed(0)).numpy()
     mean = w @ m
@@ -661,24 +653,24 @@ def test_early_stopping_picks_the_full_sweeps_k_with_fewer_fits(criterion):
         assert search.best_params_["n_components"] == 4
 
 
-def test_sweep_candidates_start_as_lone_fits():
+def test_sweep_candidates_start_as_lone_fits(random_gmm):
     # each candidate's fit is that of GaussianMixture(K).fit with the same seed, whichever
     # candidates share its batch or chunk
     rng = np.random.default_rng(8)
-    x = t64(sample_np(rng, *random_gmm(rng, 3, 2), 600))
+    x = t64(sample_np(rng, *random_gmm(3, 2, rng, spread=3.0), 600))
     _, scores = select_n_components(x, [2, 3, 5], patience=None, seed=3)
     for k in (2, 3, 5):
         alone = GaussianMixture(k, 2, dtype=torch.float64).fit(x, seed=3, max_iter=200)
         assert scores[k] == pytest.approx(float(alone.bic(x)), rel=1e-9)
 
 
-def test_small_em_runs_on_one_thread_and_restores_the_count(monkeypatch):
+def test_small_em_runs_on_one_thread_and_restores_the_count(random_gmm, monkeypatch):
     # a module-sized problem runs on one thread; the caller's thread count comes back, and
     # the fit is scikit-learn's (same start, same iterations) either way
     from torchmosaic.gmm import em
 
     rng = np.random.default_rng(2)
-    w, m, c = random_gmm(rng, 3, 2)
+    w, m, c = random_gmm(3, 2, rng, spread=3.0)
     x = sample_np(rng, w, m, c, 500)
     seen = []
     real = em._em_iteration
@@ -726,9 +718,9 @@ def test_selection_input_errors():
 # ------------------------------------------------------------------------------------------
 
 
-def test_state_dict_round_trip_and_wrong_shape_message(tmp_path):
+def test_state_dict_round_trip_and_wrong_shape_message(random_gmm, tmp_path):
     rng = np.random.default_rng(12)
-    w, m, c = random_gmm(rng, 3, 2)
+    w, m, c = random_gmm(3, 2, rng, spread=3.0)
     g = GaussianMixture.from_parameters(t64(w), t64(m), t64(c))
     path = tmp_path / "gmm.pt"
     torch.save(g.state_dict(), path)
@@ -787,9 +779,9 @@ def test_bad_input_messages(blobs):
         select_n_components(t64(x), [1, 2], criterion="nope")
 
 
-def test_from_parameters_validation():
+def test_from_parameters_validation(random_gmm):
     rng = np.random.default_rng(13)
-    w, m, c = random_gmm(rng, 3, 2)
+    w, m, c = random_gmm(3, 2, rng, spread=3.0)
     with pytest.raises(ValueError, match=r"sum to 0\.9.*not 1.*normalise"):
         GaussianMixture.from_parameters(t64(w * 0.9), t64(m), t64(c))
     with pytest.raises(ValueError, match=r"positive"):

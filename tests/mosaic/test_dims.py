@@ -15,10 +15,10 @@ import yaml
 from gmr import GMM as RefGMM
 from scipy.stats import multivariate_normal
 
+from tests.conftest import make_random_gmm
 from tests.mosaic.test_mosaic import physical_gmm
 from torchmosaic.checkpoint import CheckpointError, load_controllers, save_checkpoint
 from torchmosaic.config import MixerConfig, ModelConfig
-from torchmosaic.gmm import GaussianMixture
 from torchmosaic.gmm.quadratic import (
     CompiledQuery,
     QuadraticFeatures,
@@ -56,14 +56,6 @@ def _float64():
 # hand-built models of any size, and their physical GMMs for the references
 # ---------------------------------------------------------------------------------------
 
-def random_gmm(k: int, d: int, g: torch.Generator) -> GaussianMixture:
-    weights = torch.rand(k, generator=g, dtype=F64) + 0.2
-    means = torch.randn(k, d, generator=g, dtype=F64)
-    a = torch.randn(k, d, d, generator=g, dtype=F64) * 0.4
-    cov = a @ a.mT + 0.3 * torch.eye(d, dtype=F64)
-    return GaussianMixture.from_parameters(weights / weights.sum(), means, cov)
-
-
 def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3)),
                    differences: bool = True, inputs="state_gate") -> list[InternalModel]:
     """``inputs``: the inverse models' conditioning, one for all or one per module."""
@@ -72,10 +64,10 @@ def random_modules(d_s: int, d_a: int, seed: int, sizes=((3, 4), (5, 2), (2, 3))
     modules = []
     nf, ni = 2 * d_s + d_a, 2 * d_s + 2 * d_a
     for j, (kf, ki) in enumerate(sizes):
-        fwd = ForwardModel(random_gmm(kf, nf, g), differences=differences, d_s=d_s,
+        fwd = ForwardModel(make_random_gmm(kf, nf, g), differences=differences, d_s=d_s,
                            loc=torch.randn(nf, generator=g) * 0.1,
                            scale=torch.rand(nf, generator=g) + 0.5)
-        inv = InverseModel(random_gmm(ki, ni, g), differences=differences, d_s=d_s,
+        inv = InverseModel(make_random_gmm(ki, ni, g), differences=differences, d_s=d_s,
                            loc=torch.randn(ni, generator=g) * 0.1,
                            scale=torch.rand(ni, generator=g) + 0.5, inputs=inputs[j])
         reference = torch.randn(12 + 4 * j, d_s + d_a, generator=g).cumsum(0) * 0.1

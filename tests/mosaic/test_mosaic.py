@@ -8,6 +8,7 @@ import torch
 from gmr import GMM as RefGMM
 from scipy.stats import multivariate_normal
 
+from tests.conftest import make_random_gmm
 from torchmosaic.gmm import GaussianMixture
 from torchmosaic.mosaic import (
     ForwardModel,
@@ -32,17 +33,6 @@ def _float64():
     torch.set_default_dtype(torch.float64)
     yield
     torch.set_default_dtype(previous)
-
-
-def random_gmm(k: int, d: int, seed: int, spread: float = 1.0) -> GaussianMixture:
-    g = torch.Generator().manual_seed(seed)
-    f64 = torch.float64
-    weights = torch.rand(k, generator=g, dtype=f64) + 0.2
-    weights = weights / weights.sum()
-    means = torch.randn(k, d, generator=g, dtype=f64) * spread
-    a = torch.randn(k, d, d, generator=g, dtype=f64) * 0.4
-    cov = a @ a.mT + 0.3 * torch.eye(d, dtype=f64)
-    return GaussianMixture.from_parameters(weights, means, cov)
 
 
 def scipy_mixture_pdf_log(model, x: np.ndarray) -> np.ndarray:
@@ -70,10 +60,10 @@ def random_models(seed: int, sizes=((3, 4), (5, 2), (2, 3)), differences: bool =
     modules = []
     for j, (kf, ki) in enumerate(sizes):
         f64 = torch.float64
-        fwd = ForwardModel(random_gmm(kf, 4, seed + 10 * j), differences=differences,
+        fwd = ForwardModel(make_random_gmm(kf, 4, seed + 10 * j), differences=differences,
                            loc=torch.randn(4, generator=g, dtype=f64) * 0.1,
                            scale=torch.rand(4, generator=g, dtype=f64) + 0.5)
-        inv = InverseModel(random_gmm(ki, 6, seed + 10 * j + 5), differences=differences,
+        inv = InverseModel(make_random_gmm(ki, 6, seed + 10 * j + 5), differences=differences,
                            loc=torch.randn(6, generator=g, dtype=f64) * 0.1,
                            scale=torch.rand(6, generator=g, dtype=f64) + 0.5, inputs=inputs)
         ref = (torch.randn(15 + 5 * j, 3, generator=g, dtype=f64).cumsum(0) * 0.1
