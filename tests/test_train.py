@@ -240,15 +240,14 @@ def test_optuna_search(tmp_path, cache_dir):
 
 
 @pytest.mark.slow
-def test_gradient_training_on_a_recorded_folder(tmp_path, cache_dir):
+def test_gradient_training_on_a_recorded_folder(tmp_path, trained_run):
     """model.training=gradient reports whether fine-tuning improved the held-out error;
-    data=recorded reads a folder of recordings (here the synthetic cache, written by
-    write_dataset in the documented format)."""
+    data=recorded reads a folder of recordings (here the shared trained run's synthetic
+    set, written to the cache by write_dataset in the documented format)."""
     tiny = [o for o in SWEEP if not o.startswith("logger")] + [
         "logger.tensorboard=true", "logger.figures=false", "logger.progress=false"]
-    first = tmp_path / "first"
-    train(_compose(["+exp=b4", *tiny, f"data.cache_dir={tmp_path / 'cache'}"]), run_dir=first)
-    folder = next((tmp_path / "cache").glob("synthetic-*"))
+    folder = Path(trained_run.metrics["data_source"])
+    assert folder.parent == trained_run.cache and folder.name.startswith("synthetic-")
     run = tmp_path / "gradient"
     train(_compose(["+exp=b4", *tiny, "data=recorded", f"data.folder={folder}",
                     "model.training=gradient", "model.gradient_steps=4",
@@ -263,7 +262,7 @@ def test_gradient_training_on_a_recorded_folder(tmp_path, cache_dir):
     assert metrics["data_source"] == str(folder)
     assert "gradient" in metrics["stage_seconds"]
     # the same recordings give the same clustering as the synthetic run
-    assert metrics["clusters"] == json.loads((first / "metrics.json").read_text())["clusters"]
+    assert metrics["clusters"] == trained_run.metrics["clusters"]
 
 
 @pytest.mark.slow
