@@ -52,6 +52,8 @@ def default_run(tmp_path_factory, cache_dir):
     return run, objective
 
 
+# calibration: 3 modules of 3 / 24 / 57 on the default data, Table 2 (docs/calibration.md)
+@pytest.mark.calibration
 @pytest.mark.slow
 def test_end_to_end_default_data(default_run, cache_dir):
     run, objective = default_run
@@ -116,6 +118,8 @@ def test_end_to_end_default_data(default_run, cache_dir):
     assert Path(metrics["data_source"]).name.startswith("synthetic-")
 
 
+# calibration: mosaic < single held-out RMSE, seed 0, on the data of docs/calibration.md
+@pytest.mark.calibration
 @pytest.mark.slow
 def test_mosaic_heldout_rmse_below_single(tmp_path, cache_dir):
     """Teacher-forced one-step action RMSE on held-out repetition 3 (issue 5's check), with

@@ -275,6 +275,8 @@ def test_command_line_writes_a_data_set(tmp_path, capsys):
 # docs/calibration.md; with the sourced values it finds 4-5 clusters). These tests check that
 # the calibrated demonstrator keeps reproducing it, not that Table 2 emerges from the physics.
 
+# calibration: Table 2 (3 / 24 / 57, ARI 1) on seed 0, what docs/calibration.md tuned to
+@pytest.mark.calibration
 def test_calibrated_bottles_reproduce_table2(demos, distances):
     clustering, threshold = cluster_chain(demos, distances)
     assert threshold > 0
@@ -285,6 +287,8 @@ def test_calibrated_bottles_reproduce_table2(demos, distances):
     assert sizes == [3, 24, 57]  # the paper's 3 / 24 / 57 time series
 
 
+# calibration: cap size < bottle in DTW distance, from the grip scale (docs/calibration.md)
+@pytest.mark.calibration
 def test_cap_size_matters_less_than_friction(demos, distances):
     """Paper sec. 4.3.1: the cap size plays a less important role than the bottle."""
     def mean_between(pairs, phase):
@@ -303,6 +307,8 @@ def test_cap_size_matters_less_than_friction(demos, distances):
         assert mean_between(caps, phase) < 0.5 * mean_between(bottles, phase)
 
 
+# calibration: Table 2 on >= 9 of seeds 0-9, what docs/calibration.md tuned the bottles to
+@pytest.mark.calibration
 @pytest.mark.slow
 def test_calibrated_table2_holds_across_seeds():
     hits = 0

@@ -411,6 +411,8 @@ def test_offscreen_video_is_written_atomically(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == [written.name]
 
 
+# calibration: seals 0.24 / 0.48 N·m, 1 / 0 successes: b1's seal 0.30 N·m (docs/calibration.md)
+@pytest.mark.calibration
 def test_success_versus_seal_on_two_points():
     """The curve's points: the seal set exactly to each factor of the nominal one, every
     controller on the same episodes; a ramp whose plateau lies between the two seals opens

@@ -151,6 +151,8 @@ def test_controller_runs_on_sensors_without_ground_truth():
     assert math.isnan(result.cap_angle)  # and it never read the true angle
 
 
+# calibration: plateau 0.6 N·m (0.2 fails): b1's seal 0.30 N·m, not the sourced 0.6 (calibration.md)
+@pytest.mark.calibration
 def test_ramp_tuning_picks_the_lowest_passing_plateau():
     from torchmosaic.robot.episodes import tune_ramp
 

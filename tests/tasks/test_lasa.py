@@ -182,6 +182,8 @@ def test_threshold_auto_finds_planted_groups_and_one_group():
         threshold_auto(torch.zeros(2, 2))
 
 
+# calibration: auto's 3 / 24 / 57 on the bottle data, the Table 2 of docs/calibration.md
+@pytest.mark.calibration
 def test_threshold_auto_gives_table2_on_the_bottle_data(tmp_path):
     """On the default bottle data, auto finds the same clusters as the paper's rule (Table 2).
 
