@@ -1,7 +1,7 @@
 """The import rules of the layout (STYLE.md "The shape of the house"), read from the source.
 
 Every ``import`` statement counts, the ones inside functions too: a lazy import is still a
-dependency.
+dependency. The layer order is the list ``LAYERS`` below, and README.md states it.
 """
 
 from __future__ import annotations
@@ -18,6 +18,46 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "torchmosaic"
 ENTRY_POINTS = {"torchmosaic.train", "torchmosaic.evaluate", "torchmosaic.play"}
 HYDRA_GLUE = "torchmosaic._hydra"
+
+#: The layers, lowest first. A module imports modules of its own layer and of the layers
+#: before it, never of one after it. From "data" on, this is README.md's "The dependencies
+#: point one way: data -> dtw/cluster -> gmm -> mosaic -> tasks -> robot -> entry points";
+#: below data, what every layer may use: the helpers, and the config schemas (plain
+#: dataclasses that any layer may be given, as ``learn(episodes, task, cfg)`` is).
+LAYERS = ["helpers", "config", "data", "dtw/cluster", "gmm", "mosaic", "tasks", "robot",
+          "entry points"]
+
+#: Each module's layer. ``"pkg.*"`` covers the package and every module in it; a plain name
+#: is that one module. A module of torchmosaic that no entry covers fails
+#: test_every_module_has_a_layer (add it here, in the layer it belongs to).
+LAYER_OF = {
+    "torchmosaic._io": "helpers",                # atomic writes
+    "torchmosaic._resources": "helpers",         # conf/ and assets/ as package data
+    "torchmosaic._version": "helpers",
+    "torchmosaic.progress": "helpers",           # progress bars and logging
+    "torchmosaic.task": "helpers",               # Task: the state and action channels
+    "torchmosaic.config": "config",              # the dataclass schemas and validate()
+    "torchmosaic.data.*": "data",
+    "torchmosaic.bottle": "data",                # the cap physics the demonstrations come from
+    "torchmosaic.dtw": "dtw/cluster",
+    "torchmosaic._dtw_ext": "dtw/cluster",       # dtw's C++ kernel, built at run time
+    "torchmosaic.distributed": "dtw/cluster",    # dtw's pairwise tiles on Dask
+    "torchmosaic.cluster": "dtw/cluster",
+    "torchmosaic.gmm.*": "gmm",
+    "torchmosaic.mosaic.*": "mosaic",
+    "torchmosaic.checkpoint": "mosaic",          # the mixers' save/load (tasks and robot read it)
+    "torchmosaic.pipeline": "tasks",             # the learning stages
+    "torchmosaic.lasa": "tasks",
+    "torchmosaic.reproduction": "tasks",         # LASA's reproductions
+    "torchmosaic.figures": "tasks",
+    "torchmosaic": "tasks",                      # the package root: re-exports of the layers below
+    "torchmosaic.robot.*": "robot",
+    "torchmosaic.train": "entry points",
+    "torchmosaic.evaluate": "entry points",
+    "torchmosaic.play": "entry points",
+    "torchmosaic._hydra": "entry points",        # their Hydra glue
+    "torchmosaic.cli": "entry points",           # their shared error handling and exit codes
+}
 
 
 def _module_name(path: Path) -> str:
@@ -66,6 +106,36 @@ def _importers(top_level: str) -> set[str]:
             if any(m == top_level or m.startswith(top_level + ".") for m in found)}
 
 
+def _covers(key: str, name: str) -> bool:
+    """Whether the ``LAYER_OF`` entry ``key`` covers module ``name``."""
+    if key.endswith(".*"):
+        return name == key[:-2] or name.startswith(key[:-1])
+    return name == key
+
+
+def layer_of(name: str) -> str | None:
+    """The layer of module ``name`` in ``LAYER_OF`` (the longest entry that covers it), or
+    None where none does."""
+    covering = [key for key in LAYER_OF if _covers(key, name)]
+    return LAYER_OF[max(covering, key=len)] if covering else None
+
+
+def upward_imports(imports: dict[str, set[str]]) -> list[str]:
+    """Each import of a module of a higher layer, as ``"a (layer) -> b (layer)"``.
+
+    ``imports`` maps a module to what it imports (``IMPORTS``); modules without a layer
+    are left to test_every_module_has_a_layer."""
+    rank = {layer: n for n, layer in enumerate(LAYERS)}
+    found = []
+    for name, targets in sorted(imports.items()):
+        own = layer_of(name)
+        for target in sorted(targets):
+            other = layer_of(target) if target in MODULES else None
+            if own is not None and other is not None and rank[other] > rank[own]:
+                found.append(f"{name} ({own}) -> {target} ({other})")
+    return found
+
+
 def test_the_parser_sees_the_imports_it_checks():
     # the rules below are only as good as this parser: it must see lazy and relative imports
     assert "torchmosaic.robot.evaluation" in IMPORTS["torchmosaic.train"]        # lazy
@@ -73,6 +143,54 @@ def test_the_parser_sees_the_imports_it_checks():
     assert "torchmosaic.figures" in IMPORTS["torchmosaic.train"]   # from torchmosaic import x
     assert "mujoco" in IMPORTS["torchmosaic.robot.scene"]
     assert ENTRY_POINTS <= set(MODULES) and HYDRA_GLUE in MODULES
+
+
+def test_every_module_has_a_layer():
+    assert set(LAYER_OF.values()) <= set(LAYERS)
+    missing = sorted(name for name in MODULES if layer_of(name) is None)
+    assert not missing, (f"{missing} have no layer: add each to LAYER_OF in "
+                         "tests/test_layout.py, in the layer it belongs to (LAYERS)")
+    stale = sorted(key for key in LAYER_OF if not any(_covers(key, name) for name in MODULES))
+    assert not stale, f"{stale} in LAYER_OF (tests/test_layout.py) name no module: remove them"
+
+
+def test_the_layer_check_finds_an_upward_import():
+    # the check itself: a GMM file that imports the robot is found, a downward import is not
+    planted = {"torchmosaic.gmm.em": {"torchmosaic.robot.scene", "torchmosaic.progress"},
+               "torchmosaic.robot.scene": {"torchmosaic.gmm.em"}}
+    assert upward_imports(planted) == [
+        "torchmosaic.gmm.em (gmm) -> torchmosaic.robot.scene (robot)"]
+    assert layer_of("torchmosaic.gmm") == layer_of("torchmosaic.gmm.em") == "gmm"
+    assert layer_of("torchmosaic") == "tasks" and layer_of("torchmosaic.dtw") == "dtw/cluster"
+    assert layer_of("torchmosaic.nothing_here") is None
+
+
+#: The imports against LAYERS that the code has today (issue 20, part 1 removes them)
+_KNOWN_UPWARD = (
+    "config (config) -> data.lasa, data.rosbag (data), gmm.selection (gmm), "
+    "mosaic.models (mosaic) and robot.config (robot): validate()'s LASA loader and the "
+    "option values it checks live in the layers that use them; the robot schema lives "
+    "under robot/")
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=_KNOWN_UPWARD)
+def test_no_module_imports_a_higher_layer():
+    """No module imports a module of a layer after its own (README.md's order, LAYERS)."""
+    found = upward_imports(IMPORTS)
+    assert not found, "imports against the layer order:\n" + "\n".join(found)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="README.md states 'data -> dtw/cluster -> gmm -> mosaic -> robot' "
+                          "(without tasks and entry points): the README of part 1 states it")
+def test_readme_states_the_layer_order_of_this_file():
+    import re
+
+    text = " ".join((ROOT / "README.md").read_text().split())
+    claim = re.search(r"The dependencies point one way: ([\w/ ->]+?) \(", text)
+    assert claim, "README.md lost its sentence 'The dependencies point one way: ... ('"
+    stated = [layer.strip() for layer in claim.group(1).split("->")]
+    assert stated == LAYERS[LAYERS.index("data"):], stated
 
 
 def test_no_entry_point_imports_another():
