@@ -18,13 +18,12 @@ from sklearn.mixture import GaussianMixture as SkGaussianMixture
 from torchmosaic.gmm import (
     GaussianMixture,
     GaussianMixtureRegression,
-    _EMState,
-    _run_em,
     autocorrelation_time,
     effective_sample_size,
     mixture_log_prob,
     select_n_components,
 )
+from torchmosaic.gmm.em import _EMState, _run_em
 
 # small tensors: one intra-op thread (tests/conftest.py)
 pytestmark = pytest.mark.usefixtures("one_thread")

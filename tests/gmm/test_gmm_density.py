@@ -8,7 +8,6 @@ import pytest
 import torch
 from scipy.stats import multivariate_normal
 
-from torchmosaic.gmm import _EMState, _Features, _log_likelihood
 from torchmosaic.gmm.density import (
     component_log_prob,
     expansion_is_inexact,
@@ -17,6 +16,7 @@ from torchmosaic.gmm.density import (
     quadratic_coefficients,
     whitened_log_prob,
 )
+from torchmosaic.gmm.em import _EMState, _Features, _log_likelihood
 
 
 def random_components(rng, k, d, spread=3.0):

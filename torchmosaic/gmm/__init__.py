@@ -15,23 +15,10 @@ Layout (data flows top to bottom):
 - :mod:`~torchmosaic.gmm.selection`: `select_n_components` and the effective sample size.
 """
 
-# The private names are re-exported so that code written against the old single-file
-# module (``from torchmosaic.gmm import _EMState, _run_em``) keeps working.
-# ruff: noqa: F401
+# ruff: noqa: F401  (the modules' public names, importable from the package too)
 
-from torchmosaic.gmm._validation import (
-    _CHOLESKY_HINT,
-    NotFittedError,
-    _as_tensor,
-    _check_data,
-    _check_indices,
-    _cholesky,
-    _convergence_warning,
-)
+from torchmosaic.gmm._validation import NotFittedError
 from torchmosaic.gmm.density import (
-    _BLOCK_BYTES,
-    _LOG_2PI,
-    _chunk_rows,
     component_log_prob,
     expansion_is_inexact,
     log_normalizer,
@@ -39,23 +26,6 @@ from torchmosaic.gmm.density import (
     precision_factors,
     quadratic_coefficients,
     whitened_log_prob,
-)
-from torchmosaic.gmm.em import (
-    _LLOYD_ITERATIONS,
-    _em_iteration,
-    _EMState,
-    _exact_log_prob,
-    _Features,
-    _init_state,
-    _kmeans_plusplus,
-    _lloyd,
-    _log_likelihood,
-    _log_prob_coefficients,
-    _m_step,
-    _normalize,
-    _params_from_sums,
-    _run_em,
-    _weighted_mean_loglik,
 )
 from torchmosaic.gmm.mixture import GaussianMixture
 from torchmosaic.gmm.regression import (
@@ -65,9 +35,6 @@ from torchmosaic.gmm.regression import (
 )
 from torchmosaic.gmm.selection import (
     CRITERIA,
-    _buckets,
-    _group_labels,
-    _sweep,
     autocorrelation_time,
     effective_sample_size,
     select_n_components,
@@ -92,5 +59,7 @@ def __getattr__(name: str):
     # made on first use: a subclass of scikit-learn's ConvergenceWarning needs scikit-learn,
     # which importing torchmosaic.gmm should not import
     if name == "ConvergenceWarning":
+        from torchmosaic.gmm._validation import _convergence_warning
+
         return _convergence_warning()
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

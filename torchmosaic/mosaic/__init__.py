@@ -22,23 +22,17 @@ from torchmosaic.mosaic.mixer import (
     LOG_LIKELIHOOD_FLOOR,
     MixerOutput,
     MosaicMixer,
-    _interp,  # noqa: F401  (importable as before the split)
     fine_tune,
 )
-from torchmosaic.mosaic.models import (  # noqa: F401
+from torchmosaic.mosaic.models import (
     PROGRESS_ONSET,
     ForwardModel,
     InternalModel,
     InverseModel,
-    _fit_latent,
-    _LatentGMM,
-    _marginal_log_prob,
-    _standardization,
     fit_forward_model,
     fit_internal_model,
     fit_inverse_model,
 )
-from torchmosaic.mosaic.online import _FastPath  # noqa: F401
 
 __all__ = [
     "ForwardModel",
