@@ -25,11 +25,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Task", "BOTTLE", "Episode",
+__all__ = ["Task", "BOTTLE", "StatesActions",
            "MIN_EPISODE_LENGTH", "check_heldout_split"]
 
-#: ``(states (T, d_s), actions (T, d_a))``
-Episode = tuple[Tensor, Tensor]
+#: One episode's ``(states (T, d_s), actions (T, d_a))``. (The robot's run of one episode
+#: is another thing: :class:`torchmosaic.robot.controller.Episode`.)
+StatesActions = tuple[Tensor, Tensor]
 #: The fewest samples an episode may have: an inverse-model row ``[s_t, s_{t+1}, a_{t-1},
 #: a_t]`` needs a previous and a next sample.
 MIN_EPISODE_LENGTH = 3
@@ -137,7 +138,7 @@ class Task:
     # -- episodes ---------------------------------------------------------------------------
 
     def episode(self, states, actions, *, index: int | None = None,
-                name: str | None = None) -> Episode:
+                name: str | None = None) -> StatesActions:
         """Check one episode and return it as tensors ``(T, d_s)``, ``(T, d_a)``.
 
         A 1-D ``states`` of length T is read as ``(T, 1)`` when ``d_s = 1`` (and a 1-D
@@ -196,7 +197,7 @@ class Task:
         return states, actions
 
     def episodes(self, episodes: Sequence, names: Sequence[str] | None = None
-                 ) -> list[Episode]:
+                 ) -> list[StatesActions]:
         """:meth:`episode` for each ``(states, actions)`` pair; a message names episode
         ``i`` by its index and ``names[i]`` (optional, one name per episode)."""
         episodes = list(episodes)
