@@ -12,8 +12,8 @@ uses. An *episode* is a pair ``(states, actions)`` of tensors, shapes ``(T, d_s)
 - the series that soft-DTW compares (sec. 4.3.1), ``[states, actions] / scale`` of shape
   ``(T, d_s + d_a)``, :meth:`Task.series`.
 
-The bottle-cap task of the paper is :data:`BOTTLE`: state ``("angle",)`` (rad), action
-``("torque", "grip")`` (N·m, N). Nothing here imports Hydra or any model code.
+A task's own channels live with its data (the bottle's :data:`torchmosaic.data.BOTTLE`,
+LASA's :data:`torchmosaic.data.lasa.LASA`). Nothing here imports Hydra or any model code.
 """
 
 from __future__ import annotations
@@ -25,11 +25,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-__all__ = ["Task", "Episode",
+__all__ = ["Task", "StatesActions",
            "MIN_EPISODE_LENGTH", "check_heldout_split"]
 
-#: ``(states (T, d_s), actions (T, d_a))``
-Episode = tuple[Tensor, Tensor]
+#: One episode's ``(states (T, d_s), actions (T, d_a))``. (The robot's run of one episode
+#: is another thing: :class:`torchmosaic.robot.controller.Episode`.)
+StatesActions = tuple[Tensor, Tensor]
 #: The fewest samples an episode may have: an inverse-model row ``[s_t, s_{t+1}, a_{t-1},
 #: a_t]`` needs a previous and a next sample.
 MIN_EPISODE_LENGTH = 3
@@ -137,7 +138,7 @@ class Task:
     # -- episodes ---------------------------------------------------------------------------
 
     def episode(self, states, actions, *, index: int | None = None,
-                name: str | None = None) -> Episode:
+                name: str | None = None) -> StatesActions:
         """Check one episode and return it as tensors ``(T, d_s)``, ``(T, d_a)``.
 
         A 1-D ``states`` of length T is read as ``(T, 1)`` when ``d_s = 1`` (and a 1-D
@@ -196,7 +197,7 @@ class Task:
         return states, actions
 
     def episodes(self, episodes: Sequence, names: Sequence[str] | None = None
-                 ) -> list[Episode]:
+                 ) -> list[StatesActions]:
         """:meth:`episode` for each ``(states, actions)`` pair; a message names episode
         ``i`` by its index and ``names[i]`` (optional, one name per episode)."""
         episodes = list(episodes)
