@@ -964,7 +964,7 @@ def _app_fingerprint(cfg, learned, monkeypatch, run_dir: Path, capsys) -> dict:
             1) or learned.data)
         for name, value in (("extras", {}), ("metrics", {}), ("figures", [])):
             patch.setattr(lasa.LasaTask, name, lambda *a, value=value, **k: value)
-        patch.setattr(lasa, "evaluate_checkpoint", lambda *a, **k: {"sea_mean": {"mosaic": 1.0}})
+        patch.setattr(lasa, "evaluate_reproductions", lambda *a, **k: {"sea_mean": {"mosaic": 1.0}})
         capsys.readouterr()
         seen["objective"] = train.train(cfg, run_dir=run_dir)
         seen["stderr_bars"] = "torchmosaic.train" in capsys.readouterr().err

@@ -396,7 +396,7 @@ class TaskConfig:
     ----------
     name : str
         ``"bottle"`` (the paper's task; the ``data``, ``bottle`` and ``robot`` groups apply)
-        or ``"lasa"`` (LASA handwriting, :mod:`torchmosaic.lasa`; the fields below apply,
+        or ``"lasa"`` (LASA handwriting, :mod:`torchmosaic.tasks.lasa`; the fields below apply,
         the ``data`` group and the robot stage do not).
     shapes : list of str
         LASA files whose demonstrations form the pool (module discovery runs on all of

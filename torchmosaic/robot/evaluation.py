@@ -34,7 +34,7 @@ from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig  # noqa: E402
 
 __all__ = ["run_robot_evaluation", "summarize", "run_human", "bottle_record",
-           "success_versus_seal", "DEFAULT_CYCLE_ANGLE", "robot_arguments", "evaluate_checkpoint",
+           "success_versus_seal", "DEFAULT_CYCLE_ANGLE", "evaluate_checkpoint",
            "SEAL_FACTORS"]
 
 log = logging.getLogger("torchmosaic")

@@ -24,7 +24,7 @@ from torchmosaic.tasks.bottle import demonstrations
 from torchmosaic.tasks.bottle.demonstrations import cycle_angle
 from torchmosaic.tasks.bottle.reference import robot_reference
 
-__all__ = ["BottleTask", "TASK", "figure7_recording"]
+__all__ = ["BottleTask", "figure7_recording"]
 
 
 class BottleTask(TaskPlugin):

@@ -3,7 +3,7 @@
 ``python -m torchmosaic.train +exp=lasa`` runs it (:data:`TASK`, a
 :class:`~torchmosaic.tasks.TaskPlugin`; the learning half is the one every task shares,
 :func:`torchmosaic.pipeline.learn`), and ``python -m torchmosaic.evaluate +exp=lasa
-checkpoint=PATH`` reruns its evaluation hook, the reproductions (:func:`evaluate_checkpoint`).
+checkpoint=PATH`` reruns its evaluation hook, the reproductions (:func:`evaluate_reproductions`).
 With ``s`` = 2-D position (mm) and ``a`` = 2-D velocity (mm/s) of the LASA demonstrations
 (:mod:`torchmosaic.data.lasa`, the task :data:`LASA`):
 
@@ -46,8 +46,8 @@ from torchmosaic.task import check_heldout_split
 from torchmosaic.tasks import TaskPlugin
 from torchmosaic.tasks.lasa.reproduction import dtw_distance, swept_error_area
 
-__all__ = ["LasaTask", "TASK", "split_heldout", "reproduce", "reproduce_heldout",
-           "reproduction_metrics", "evaluate_checkpoint", "load_demos", "Reproductions",
+__all__ = ["LasaTask", "split_heldout", "reproduce", "reproduce_heldout",
+           "reproduction_metrics", "evaluate_reproductions", "load_demos", "Reproductions",
            "CONTROLLERS"]
 
 log = logging.getLogger("torchmosaic")
@@ -369,7 +369,7 @@ def _log_tensorboard(writer, metrics: dict) -> None:
                 writer.add_scalar(f"heldout_{key}/{name}", value, b)
 
 
-def evaluate_checkpoint(checkpoint, config: dict, *, run_dir=None, writer=None) -> dict:
+def evaluate_reproductions(checkpoint, config: dict, *, run_dir=None, writer=None) -> dict:
     """LASA's evaluation hook: reproduce the held-out demonstrations online from a checkpoint.
 
     Parameters
@@ -435,7 +435,7 @@ class LasaTask(TaskPlugin):
 
     name = "lasa"
     task = LASA
-    evaluation = "torchmosaic.tasks.lasa:evaluate_checkpoint"
+    evaluation = "torchmosaic.tasks.lasa:evaluate_reproductions"
     evaluation_key = None
     evaluation_stage = "reproduce"
 
