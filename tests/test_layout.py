@@ -140,7 +140,7 @@ def upward_imports(imports: dict[str, set[str]]) -> list[str]:
 
 def test_the_parser_sees_the_imports_it_checks():
     # the rules below are only as good as this parser: it must see lazy and relative imports
-    assert "torchmosaic.robot.evaluation" in IMPORTS["torchmosaic.train"]        # lazy
+    assert "torchmosaic.tasks.bottle.figures" in IMPORTS["torchmosaic.tasks.bottle"]  # lazy
     assert "torchmosaic.data.recording" in IMPORTS["torchmosaic.data.preprocess"]  # relative
     assert "torchmosaic.figures" in IMPORTS["torchmosaic.train"]   # from torchmosaic import x
     assert "mujoco" in IMPORTS["torchmosaic.robot.scene"]

@@ -79,8 +79,7 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
     if source is not None:       # a bad checkpoint stops before the run folder gets files
         checkpoint = load_checkpoint(source)
         check_task(load_controllers(checkpoint, source=source), plugin.task, source,
-                   fix=f"pass a checkpoint of a {plugin.name} run (python -m torchmosaic.train "
-                       f"task={plugin.name} ...)")
+                   fix=f"pass a checkpoint of a {plugin.name} run ({plugin.train_command})")
     elif plugin.evaluation_key is None:
         raise ConfigError(f"task.name={plugin.name}: its evaluation needs a checkpoint",
                           key="checkpoint", fix="checkpoint=<run folder>/checkpoint.pt")

@@ -54,6 +54,8 @@ class TaskPlugin:
         Where metrics.json stores what the hook returns (None: merged at the top level).
     evaluation_stage : str
         The stage's name in ``stage_seconds`` and the progress bar.
+    train_command : str
+        The command that trains a checkpoint of this task, for messages.
     preflight : str or None
         ``"module:function"``, called as ``preflight(config)`` before any learning when the
         hook will run: a check that fails in seconds (the bottle's: MuJoCo imports and the
@@ -65,6 +67,7 @@ class TaskPlugin:
     evaluation: str | None = None
     evaluation_key: str | None = None
     evaluation_stage: str = "evaluation"
+    train_command: str = "python -m torchmosaic.train"
     preflight: str | None = None
 
     def load(self, cfg, *, progress: bool = False) -> EpisodeSet:

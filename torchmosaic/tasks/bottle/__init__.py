@@ -34,6 +34,7 @@ class BottleTask(TaskPlugin):
     task = BOTTLE
     evaluation = "torchmosaic.robot.evaluation:evaluate_checkpoint"
     evaluation_key = "robot"
+    train_command = "python -m torchmosaic.train +exp=b4"
     evaluation_stage = "robot"
     preflight = "torchmosaic.robot.preflight:check_config"
 

@@ -437,6 +437,7 @@ class LasaTask(TaskPlugin):
     task = LASA
     evaluation = "torchmosaic.tasks.lasa:evaluate_reproductions"
     evaluation_key = None
+    train_command = "python -m torchmosaic.train +exp=lasa"
     evaluation_stage = "reproduce"
 
     def log(self, writer, metrics: dict) -> None:
