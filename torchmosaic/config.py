@@ -385,6 +385,17 @@ class LoggerConfig:
 
 
 TASKS = ("bottle", "lasa")
+#: task names added by :func:`torchmosaic.tasks.register_task` (beside the folders of
+#: torchmosaic/tasks/, which :func:`known_tasks` lists without importing them)
+_REGISTERED_TASKS: set[str] = set()
+
+
+def known_tasks() -> tuple[str, ...]:
+    """The values ``task.name`` may take: the task folders that ship (:data:`TASKS` among
+    them) and the registered tasks."""
+    folder = Path(__file__).resolve().parent / "tasks"
+    shipped = {p.name for p in folder.iterdir() if (p / "__init__.py").is_file()}
+    return tuple(sorted(shipped | set(TASKS) | _REGISTERED_TASKS))
 _LASA_SHAPES = ["Angle", "CShape", "Sine", "Worm", "Multi_Models_1"]
 
 
@@ -612,7 +623,7 @@ def validate(cfg: Any) -> Any:
     number("mixer.desired_velocity")
     positive("mixer.dt")
     # task
-    choice("task.name", TASKS)
+    choice("task.name", known_tasks())
     if _get(cfg, "task.name") == "lasa":
         shapes = _get(cfg, "task.shapes")
         if isinstance(shapes, str) or not list(shapes) or \

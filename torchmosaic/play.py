@@ -20,6 +20,7 @@ from torchmosaic.bottle import bottle_from_dict
 from torchmosaic.checkpoint import load_checkpoint, load_controllers
 from torchmosaic.cli import preflight, remove_unused_run_dir, user_errors
 from torchmosaic.config import validate
+from torchmosaic.tasks import get_task, task_names
 
 __all__ = ["has_display", "display_works", "play", "main"]
 
@@ -83,6 +84,14 @@ def play(cfg: DictConfig, log_dir=None) -> int:
     log_dir : path, optional
         Where MuJoCo may write ``MUJOCO_LOG.TXT`` (the run folder); default the working folder.
     """
+    plugin = get_task(cfg.task.name)
+    if plugin.viewer is None:
+        playable = [name for name in task_names() if get_task(name).viewer is not None]
+        print(f"torchmosaic.play: task.name={plugin.name} has no viewer; play shows an "
+              f"episode of the tasks {playable} (their robot in MuJoCo's viewer). Evaluate "
+              f"this task instead: python -m torchmosaic.evaluate task.name={plugin.name} "
+              "checkpoint=PATH", file=sys.stderr)
+        return 2
     if not has_display():
         print(NO_DISPLAY, file=sys.stderr)
         return 2

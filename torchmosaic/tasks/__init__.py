@@ -54,6 +54,9 @@ class TaskPlugin:
         Where metrics.json stores what the hook returns (None: merged at the top level).
     evaluation_stage : str
         The stage's name in ``stage_seconds`` and the progress bar.
+    viewer : str or None
+        ``"module:function"`` of its interactive viewer (``python -m torchmosaic.play``);
+        None: the task has none, and play says so.
     train_command : str
         The command that trains a checkpoint of this task, for messages.
     preflight : str or None
@@ -67,6 +70,7 @@ class TaskPlugin:
     evaluation: str | None = None
     evaluation_key: str | None = None
     evaluation_stage: str = "evaluation"
+    viewer: str | None = None
     train_command: str = "python -m torchmosaic.train"
     preflight: str | None = None
 
@@ -106,9 +110,12 @@ _REGISTERED: dict[str, str] = {}
 def register_task(name: str, target: str) -> None:
     """Make ``target`` (``"package.module:ATTRIBUTE"``, a :class:`TaskPlugin`) the task
     ``name``."""
+    from torchmosaic import config
+
     if ":" not in target:
         raise ValueError(f"register_task({name!r}, {target!r}): give 'module:attribute'")
     _REGISTERED[str(name)] = str(target)
+    config._REGISTERED_TASKS.add(str(name))   # task.name may now name it
 
 
 def task_names() -> list[str]:
