@@ -674,7 +674,7 @@ def _mixer_fingerprint(modules, demos, mixer_cfg: MixerConfig) -> dict:
               for name in demos.task.action_names]
     mixer = pipeline.make_mixer(modules, demos.task, mixer_cfg, episodes=demos.episodes(),
                                 action_offset=offset)
-    seq = Sequences.from_segments(demos.segments)
+    seq = Sequences.from_episodes(demos.episodes())
     with torch.no_grad():
         out = mixer(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
     mixer.reset()

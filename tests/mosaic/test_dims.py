@@ -679,28 +679,6 @@ def test_episode_profiles_figure_has_a_row_per_channel():
     np.testing.assert_array_equal(lines[1].get_ydata(), episodes[3][0][:, 0].numpy())
 
 
-def test_sequences_from_episodes_and_from_segments_agree():
-    class Seg:
-        pass
-
-    g = torch.Generator().manual_seed(5)
-    segments, episodes = [], []
-    for n in (6, 9):
-        seg = Seg()
-        seg.angle, seg.torque, seg.grip = (torch.randn(n, generator=g) for _ in range(3))
-        segments.append(seg)
-        episodes.append((seg.angle, torch.stack([seg.torque, seg.grip], -1)))
-    a, b = Sequences.from_segments(segments), Sequences.from_episodes(episodes)
-    for field in ("s_t", "s_prev", "s_next", "a_prev", "a_t", "mask"):
-        assert torch.equal(getattr(a, field), getattr(b, field)), field
-    assert a.s_t.shape == (2, 7, 1) and a.a_t.shape == (2, 7, 2)
-    assert torch.equal(a.s_t[1, :7, 0], segments[1].angle[1:-1])
-    assert torch.equal(a.s_next[0, :4, 0], segments[0].angle[2:])
-    assert not a.mask[0, 4:].any() and a.mask[1].all()
-    with pytest.raises(ValueError, match="3 samples"):
-        Sequences.from_episodes([(torch.zeros(2), torch.zeros(2, 2))])
-
-
 def test_fine_tune_any_dims_lowers_the_loss():
     from torchmosaic.mosaic import fine_tune
 

@@ -26,6 +26,14 @@ from torchmosaic.mosaic import (
 from torchmosaic.task import Task
 
 
+def _sequences_of(segments) -> Sequences:
+    """Sequences of bottle-like segments (1-D ``angle``, ``torque``, ``grip``)."""
+    return Sequences.from_episodes([(torch.as_tensor(seg.angle, dtype=torch.float64),
+                                     torch.stack([torch.as_tensor(seg.torque, dtype=torch.float64),
+                                                  torch.as_tensor(seg.grip, dtype=torch.float64)],
+                                                 -1)) for seg in segments])
+
+
 @pytest.fixture(autouse=True)
 def _float64():
     """Hand-built models and data in float64 (restored after each test)."""
@@ -378,7 +386,7 @@ def test_rollout_feeds_back_its_own_actions():
         seg.torque = torch.randn(n, generator=g)
         seg.grip = torch.randn(n, generator=g)
         segments.append(seg)
-    seq = Sequences.from_segments(segments)
+    seq = _sequences_of(segments)
     generated = rollout(mixer, seq)
     for b, n in enumerate(seq.mask.sum(1).tolist()):
         a_prev = seq.a_prev[b:b + 1, :n].clone()
@@ -582,13 +590,13 @@ def test_modular_mixer_beats_single_and_fine_tuning_reduces_loss():
     scale = torch.tensor([1.0, 10.0])
     mosaic = MosaicMixer(modules, smoothing=0.5, action_scale=scale)
     one = MosaicMixer([single], smoothing=0.5, action_scale=scale)
-    seq = Sequences.from_segments(test["stiff"] + test["free"])
+    seq = _sequences_of(test["stiff"] + test["free"])
     assert action_rmse(mosaic, seq, mode="teacher")[0] < action_rmse(one, seq, mode="teacher")[0]
     with torch.no_grad():
         out = mosaic(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
     mean_resp = (out.responsibilities * seq.mask[..., None]).sum(1) / seq.mask.sum(1)[:, None]
     assert (mean_resp.argmax(-1) == torch.tensor([0, 0, 0, 1, 1, 1])).all()
-    train_seq = Sequences.from_segments(train["stiff"] + train["free"])
+    train_seq = _sequences_of(train["stiff"] + train["free"])
     losses = fine_tune(mosaic, train_seq, steps=15, lr=1e-3, batch_size=12)
     assert all(np.isfinite(losses))
     assert np.mean(losses[-3:]) < losses[0]
@@ -609,7 +617,7 @@ def test_heldout_breakdown_and_oracle_against_direct_commands():
     hard = mixer.with_options(hard_switch=True)
     segments = _segments("stiff", 3, seed=1) + _segments("free", 2, seed=2)
     labels = torch.tensor([0, 2, 0, 2, 0])         # cluster 1 has no held-out segment
-    seq = Sequences.from_segments(segments)
+    seq = _sequences_of(segments)
     result = evaluate_heldout({"mosaic": mixer, "single": single, "hard_switch": hard}, seq,
                               labels)
 

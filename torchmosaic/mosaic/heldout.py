@@ -67,18 +67,6 @@ class Sequences:
             mask[i, :lengths[i]] = True
         return cls(s[:, 1:-1], s[:, :-2], s[:, 2:], a[:, :-2], a[:, 1:-1], mask)
 
-    @classmethod
-    def from_segments(cls, segments: Sequence, dtype: torch.dtype = torch.float64) -> Sequences:
-        """Build from bottle segments with 1-D ``angle``, ``torque`` and ``grip`` (length
-        T_i >= 3): the episodes ``(angle, [torque, grip])``."""
-        if not segments:
-            raise ValueError("every segment needs at least 3 samples")
-        return cls.from_episodes(
-            [(torch.as_tensor(seg.angle, dtype=dtype),
-              torch.stack([torch.as_tensor(seg.torque, dtype=dtype),
-                           torch.as_tensor(seg.grip, dtype=dtype)], dim=-1))
-             for seg in segments], dtype)
-
     def __len__(self) -> int:
         return self.s_t.shape[0]
 
