@@ -1,5 +1,7 @@
 # torchmosaic training app: python -m torchmosaic.train +exp=b4
-# Schema: torchmosaic/config.py (registered as "config_schema" by torchmosaic/train.py).
+# Schema: torchmosaic/config.py, registered as "config_schema" by torchmosaic/_hydra.py. Its
+# defaults are the values (seed 0, episodes 20, ...): the files of the groups below hold only
+# what differs from them (docs/configuration.md); --help lists every key.
 defaults:
   - config_schema
   - data: default
@@ -13,9 +15,3 @@ defaults:
   - hydra: default
   - _self_
   - hparams_search: null   # e.g. hparams_search=mosaic_optuna
-
-seed: 0
-checkpoint: null        # evaluate/play: the checkpoint to load (train refuses one)
-episodes: 20            # robot episodes per controller
-render: false
-objective: heldout_rmse.mosaic   # the metrics.json value returned to sweepers

@@ -171,9 +171,8 @@ def test_train_refuses_a_checkpoint_and_names_evaluate(tmp_path):
     assert "never reads a checkpoint" in str(info.value)
     assert info.value.fix.startswith(f"python -m torchmosaic.evaluate checkpoint={checkpoint}")
     assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
-    comment = next(line for line in (CONF / "config.yaml").read_text().splitlines()
-                   if line.startswith("checkpoint:"))
-    assert "train refuses" in comment and "instead of training" not in comment
+    described = Config.__doc__.split("checkpoint : str or None", 1)[1].split(" : ", 1)[0]
+    assert "refuses it" in described and "instead of training" not in described
 
 
 @pytest.mark.parametrize("override, nearest", [
@@ -223,3 +222,67 @@ def test_override_keys_are_checked_before_composition():
     with pytest.raises(ConfigError, match="did you mean mixer.smoothing") as info:
         check_override_keys(["mixer.smothing=0.5"], groups)
     assert info.value.fix == "mixer.smoothing=0.5"
+
+
+# ---- one source for each value (issue 20, part 3) -------------------------------------------
+
+def _schema_default(parts: list[str], schema: type = Config):
+    """The schema class's own default at a dotted key: (True, value), or (False, None) for a
+    field without one. A nested group descends by its type, so the bottle group's default is
+    :class:`~torchmosaic.bottle.Bottle`'s, not the default bottle's."""
+    import dataclasses
+    import typing
+
+    f = {f.name: f for f in dataclasses.fields(schema)}[parts[0]]
+    sub = typing.get_type_hints(schema)[parts[0]]
+    if dataclasses.is_dataclass(sub) and len(parts) > 1:
+        return _schema_default(parts[1:], sub)
+    if f.default is not dataclasses.MISSING:
+        return True, f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return True, f.default_factory()
+    return False, None
+
+
+def _repeated_values(conf: Path) -> list[str]:
+    """``file: key`` for every value in a config file that repeats the schema's default."""
+    import json
+
+    import yaml
+
+    repeated = []
+    for path in sorted(conf.rglob("*.yaml")):
+        group = path.relative_to(conf).parts[0]
+        if group in ("hydra", "hparams_search"):      # Hydra's own nodes, the sweep's pins
+            continue
+        text = path.read_text()
+        data = yaml.safe_load(text) or {}
+        data.pop("defaults", None)
+        glob = path.name == "config.yaml" or text.startswith("# @package _global_")
+
+        def walk(node, parts):
+            known, default = _schema_default(parts)
+            if isinstance(node, dict) and not isinstance(default, dict):
+                for name, value in node.items():
+                    walk(value, parts + [str(name)])
+            elif known and node != "???" and json.dumps(node, sort_keys=True) == json.dumps(
+                    default, sort_keys=True):
+                repeated.append(f"{path.relative_to(conf)}: {'.'.join(parts)}")
+
+        for name, value in data.items():
+            walk(value, ([] if glob else [group]) + [str(name)])
+    return repeated
+
+
+def test_config_files_hold_only_what_differs_from_the_schema():
+    """The schema's dataclasses hold the defaults; a YAML value that repeats one would be a
+    second source that can drift (docs/configuration.md)."""
+    assert _repeated_values(CONF) == []
+
+
+def test_the_default_composition_is_the_schema():
+    """Composing the default config adds nothing to the schema's defaults (its bottle is b4,
+    loaded from conf/bottle/b4.yaml)."""
+    composed = OmegaConf.to_container(_compose(), resolve=True)
+    schema = OmegaConf.to_container(OmegaConf.structured(Config()), resolve=True)
+    assert composed == schema

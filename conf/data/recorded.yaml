@@ -1,4 +1,5 @@
-# Read recordings (the format in README.md) from a folder: data=recorded data.folder=DIR
+# Read recordings (the format in docs/recording-format.md) from a folder:
+# data=recorded data.folder=DIR
 defaults:
   - default
 source: folder

@@ -1,2 +1,2 @@
-# The paper's bottle-cap task (default): the data, bottle and robot groups apply
-name: bottle
+# The paper's bottle-cap task (default; task.name=bottle is the schema's default): the data,
+# bottle and robot groups apply.
