@@ -41,9 +41,8 @@ def test_every_group_option_composes_and_instantiates(group, option):
     assert isinstance(obj.robot, RobotConfig)
     if group == "bottle":
         # the bottle group is the same bottle torchmosaic.bottle loads without Hydra
-        bottle = load_bottle(option)
-        assert obj.bottle.name == bottle.name == option
-        assert obj.bottle.seal_torque == bottle.seal_torque
+        # and every field of it: a field the file leaves out is Bottle's default, not b4's
+        assert obj.bottle == load_bottle(option) and obj.bottle.name == option
 
 
 def test_default_bottle_is_b4():
@@ -135,8 +134,10 @@ INVALID = [
     ("episodes=0", "episodes", "integer >= 1"),
     ("data.feature_scale=minmax", "data.feature_scale", "one of"),
     ("objective=''", "objective", "dotted"),
-    ("bottle.seal_torque=-1", "bottle.seal_torque", "> 0"),
-    ("bottle.open_angle=0", "bottle.open_angle", "> 0"),
+    ("bottle.seal_torque=-1", "bottle.seal_torque", "positive"),
+    ("bottle.open_angle=0", "bottle.open_angle", "positive"),
+    ("bottle.seal_drag=2", "bottle.seal_drag", "[0, 1]"),
+    ("bottle.kinetic_torque=2", "bottle", "kinetic_torque <= restiction_torque"),
     ("robot.physics_dt=0.1", "robot", "physics_dt"),
     ("robot.cap=c9", "robot", "robot.cap"),
 ]
@@ -260,17 +261,17 @@ def _repeated_values(conf: Path) -> list[str]:
         data.pop("defaults", None)
         glob = path.name == "config.yaml" or text.startswith("# @package _global_")
 
-        def walk(node, parts):
+        def walk(node, parts, where):
             known, default = _schema_default(parts)
             if isinstance(node, dict) and not isinstance(default, dict):
                 for name, value in node.items():
-                    walk(value, parts + [str(name)])
+                    walk(value, parts + [str(name)], where)
             elif known and node != "???" and json.dumps(node, sort_keys=True) == json.dumps(
                     default, sort_keys=True):
-                repeated.append(f"{path.relative_to(conf)}: {'.'.join(parts)}")
+                repeated.append(f"{where}: {'.'.join(parts)}")
 
         for name, value in data.items():
-            walk(value, ([] if glob else [group]) + [str(name)])
+            walk(value, ([] if glob else [group]) + [str(name)], path.relative_to(conf))
     return repeated
 
 

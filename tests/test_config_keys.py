@@ -26,8 +26,8 @@ import pytest
 import torch
 
 from torchmosaic import pipeline
+from torchmosaic.bottle import Bottle
 from torchmosaic.config import (
-    BottleConfig,
     ClusterConfig,
     Config,
     ConfigError,
@@ -692,7 +692,7 @@ def test_mixer_key(key, modules, demos):
 
 # ---- bottle ---------------------------------------------------------------------------------
 
-def _bottle_fingerprint(bottle_cfg: BottleConfig) -> dict:
+def _bottle_fingerprint(bottle_cfg: Bottle) -> dict:
     from torchmosaic._hydra import robot_arguments
     from torchmosaic.bottle import CAPS, CapFriction
     from torchmosaic.robot.evaluation import bottle_record
@@ -711,7 +711,7 @@ def _bottle_fingerprint(bottle_cfg: BottleConfig) -> dict:
 
 @pytest.mark.parametrize("key", BOTTLE_CASES)
 def test_bottle_key(key):
-    base = BottleConfig()
+    base = Config().bottle
     changed = _set(base, _field(key), BOTTLE_CASES[key])
     validate(_set(Config(), key, BOTTLE_CASES[key]))
     assert _differs(_bottle_fingerprint(base), _bottle_fingerprint(changed)), \

@@ -61,9 +61,14 @@ __all__ = [
 BOTTLE_DIR = CONF_DIR / "bottle"
 
 
-@dataclass(frozen=True)
+@dataclass
 class Bottle:
-    """Thread friction of one bottle.
+    """Thread friction of one bottle; also the schema of the ``bottle`` config group.
+
+    ``conf/bottle/*.yaml`` hold only the fields that differ from the defaults below (the
+    required ones and the bottle's own), and :class:`torchmosaic.config.Config` holds one
+    (b4 by default). The checks run on construction (``__post_init__``) and again in
+    :meth:`replace`; :func:`torchmosaic.config.validate` runs them on a composed config.
 
     Parameters
     ----------
@@ -77,12 +82,13 @@ class Bottle:
         Break torque (N·m) at each restart after the seal has broken (re-stiction after a
         regrasp), between ``kinetic_torque`` and ``seal_torque``.
     open_angle : float
-        Thread travel (rad) after which the cap is free and lifts off.
+        Thread travel (rad) after which the cap is free and lifts off; 8.7 rad (about
+        500 deg of thread, 4-6 strokes of 90-120 deg: paper sec. 4.1) for every bottle.
     kinetic_slope : float
         Relative change of the kinetic torque per radian of travel (angle dependence); the
         torque is ``kinetic_torque * max(0.2, 1 + kinetic_slope * angle)``.
     thread_pitch : float
-        Axial rise of the cap per turn (m).
+        Axial rise of the cap per turn (m); 2.7 mm, the PCO 1881 pitch.
     description : str
         Free text.
     seal_drag : float
@@ -114,7 +120,7 @@ class Bottle:
     seal_torque: float
     kinetic_torque: float
     restiction_torque: float
-    open_angle: float
+    open_angle: float = 8.7
     kinetic_slope: float = 0.0
     thread_pitch: float = 0.0027  # PCO 1881 pitch, 2.7 mm
     description: str = ""
@@ -273,6 +279,7 @@ def load_bottle(name_or_path: str | Path, **overrides) -> Bottle:
         )
     with open(path, encoding="utf-8") as handle:
         data = yaml.safe_load(handle) or {}
+    data.pop("defaults", None)      # Hydra's defaults list: the schema, i.e. Bottle itself
     data.update(overrides)
     return bottle_from_dict(data, source=str(path))
 

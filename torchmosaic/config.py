@@ -6,7 +6,8 @@ ConfigStore, so a typo in a key fails at composition; each entry point calls
 ``mixer.smoothing`` outside ``[0, 1)``, ...) fails at start-up with a message naming the key.
 
 Groups (``conf/<group>/*.yaml``): ``data``, ``cluster``, ``model``, ``mixer``, ``robot``
-(schema :class:`torchmosaic.robot.config.RobotConfig`), ``bottle``, ``logger``, ``task``
+(schema :class:`torchmosaic.robot.config.RobotConfig`), ``bottle`` (schema
+:class:`torchmosaic.bottle.Bottle`), ``logger``, ``task``
 (``bottle`` or ``lasa``), ``exp`` (experiments, ``# @package _global_``) and ``hydra``.
 """
 
@@ -22,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchmosaic.bottle import Bottle, bottle_from_dict, load_bottle
 from torchmosaic.data.rosbag import DEFAULT_TOPICS
 from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
 from torchmosaic.mosaic.models import INVERSE_INPUTS
@@ -34,7 +36,7 @@ __all__ = [
     "ClusterConfig",
     "ModelConfig",
     "MixerConfig",
-    "BottleConfig",
+    "Bottle",
     "LoggerConfig",
     "TaskConfig",
     "Config",
@@ -46,6 +48,8 @@ __all__ = [
     "GROUP_SCHEMAS",
 ]
 
+#: the bottle of ``conf/config.yaml``'s defaults list, which the schema's default loads
+DEFAULT_BOTTLE = "b4"
 _SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
 _CANDIDATES = [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 SELECTIONS = ("bic", "bic_effective", "heldout")
@@ -347,25 +351,6 @@ class MixerConfig:
 
 
 @dataclass
-class BottleConfig:
-    """The evaluation bottle (``conf/bottle/*.yaml``; see :class:`torchmosaic.bottle.Bottle`)."""
-
-    name: str = "b4"
-    seal_torque: float = 3.0
-    kinetic_torque: float = 1.0
-    restiction_torque: float = 1.3
-    open_angle: float = 8.7
-    kinetic_slope: float = -0.03
-    thread_pitch: float = 0.0027
-    seal_drag: float = 0.85
-    seal_release_angle: float = 1.9
-    seal_spread: float = 0.35
-    seal_spread_share: float = 0.35
-    thread_spread: float = 0.08
-    description: str = ""
-
-
-@dataclass
 class LoggerConfig:
     """What the run writes besides checkpoint.pt and metrics.json.
 
@@ -449,7 +434,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     mixer: MixerConfig = field(default_factory=MixerConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
-    bottle: BottleConfig = field(default_factory=BottleConfig)
+    bottle: Bottle = field(default_factory=lambda: load_bottle(DEFAULT_BOTTLE))
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
 
@@ -461,7 +446,7 @@ GROUP_SCHEMAS = {
     "model": ModelConfig,
     "mixer": MixerConfig,
     "robot": RobotConfig,
-    "bottle": BottleConfig,
+    "bottle": Bottle,
     "logger": LoggerConfig,
     "task": TaskConfig,
 }
@@ -650,10 +635,19 @@ def validate(cfg: Any) -> Any:
     integer("episodes", 1)
     if not isinstance(_get(cfg, "objective"), str) or not _get(cfg, "objective"):
         fail("objective", "must be a dotted metrics.json key", "set objective=heldout_rmse.mosaic")
-    # bottle (the same checks as torchmosaic.bottle.Bottle)
-    for key in ("bottle.seal_torque", "bottle.kinetic_torque", "bottle.restiction_torque",
-                "bottle.open_angle"):
-        positive(key)
+    # bottle: Bottle's own checks
+    bottle = _get(cfg, "bottle")
+    try:
+        bottle_from_dict(dataclasses.asdict(bottle) if isinstance(bottle, Bottle)
+                         else dict(bottle), source="config group 'bottle'")
+    except ValueError as error:
+        # Bottle's messages name the field they are about
+        found = re.search(r"field '(\w+)'", str(error))
+        key = f"bottle.{found.group(1)}" if found else "bottle"
+        where = f"config key {key!r}" if found else "config group 'bottle'"
+        raise ConfigError(f"{where}: {error}", key=key,
+                          fix=f"{key}=<a valid value> (the bottles: conf/bottle/*.yaml)"
+                          ) from None
     # robot: RobotConfig validates itself
     robot = _get(cfg, "robot")
     try:

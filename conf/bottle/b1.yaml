@@ -6,11 +6,13 @@
 # kinetic_torque: CALIBRATED, 0.4 x seal (an estimate: the lubricant lowers the running
 #   friction less than the breakaway; Dulal et al. 2018 is qualitative).
 # restiction_torque: estimate, ~1.3 x kinetic (no source measured re-stiction).
+# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
+defaults:
+  - bottle_schema
+  - _self_
 name: b1
 seal_torque: 0.30
 kinetic_torque: 0.12
 restiction_torque: 0.16
-open_angle: 8.7          # sourced: ~500 deg of thread, 4-6 strokes of 90-120 deg (paper sec. 4.1)
-kinetic_slope: 0.0
-thread_pitch: 0.0027     # sourced: PCO 1881, 2.7 mm
 description: lubricated cap and bottle surfaces

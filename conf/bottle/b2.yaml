@@ -5,11 +5,13 @@
 #   a seal that breaks once, but the factor is an estimate; the reference note suggests
 #   0.35 x seal).
 # restiction_torque: estimate, 1.3 x kinetic.
+# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
+defaults:
+  - bottle_schema
+  - _self_
 name: b2
 seal_torque: 1.15
 kinetic_torque: 0.30
 restiction_torque: 0.39
-open_angle: 8.7
-kinetic_slope: 0.0
-thread_pitch: 0.0027
 description: clean surfaces

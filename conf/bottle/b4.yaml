@@ -7,11 +7,14 @@
 #   with which Table 2 appears on 2 of 5 seeds.
 # kinetic_slope: estimate (no source), the adhesive wearing off along the thread.
 # restiction_torque: estimate, 1.3 x kinetic.
+# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
+defaults:
+  - bottle_schema
+  - _self_
 name: b4
 seal_torque: 3.00
 kinetic_torque: 1.00
 restiction_torque: 1.30
-open_angle: 8.7
 kinetic_slope: -0.03
-thread_pitch: 0.0027
 description: adhesive material on the cap and bottle surfaces

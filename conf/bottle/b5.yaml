@@ -1,9 +1,11 @@
 # Unseen bottle for the robot tests: friction between b2 and b3.
+# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
+defaults:
+  - bottle_schema
+  - _self_
 name: b5
 seal_torque: 1.25
 kinetic_torque: 0.33
 restiction_torque: 0.43
-open_angle: 8.7
-kinetic_slope: 0.0
-thread_pitch: 0.0027
 description: unseen, between b2 and b3
