@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
@@ -287,3 +288,70 @@ def test_the_default_composition_is_the_schema():
     composed = OmegaConf.to_container(_compose(), resolve=True)
     schema = OmegaConf.to_container(OmegaConf.structured(Config()), resolve=True)
     assert composed == schema
+
+
+#: str options that take free text (paths, names, addresses), so no list of choices
+FREE_TEXT = {"checkpoint", "objective", "data.folder", "data.setups", "data.cache_dir",
+             "cluster.scheduler_address", "robot.model_path", "bottle.name",
+             "bottle.description", "task.shapes"}
+
+
+def test_every_str_option_declares_its_choices():
+    import typing
+
+    from torchmosaic.config import option_choices, schema_fields
+
+    stringy = {key for key, f in schema_fields().items()
+               if "str" in str(f.type) and "dict" not in str(f.type)}
+    assert stringy - FREE_TEXT == set(option_choices()), \
+        "a str option without metadata['choices'] (or one that should be in FREE_TEXT)"
+    for key, (options, default) in option_choices().items():
+        assert isinstance(options, tuple) and options and all(isinstance(o, str)
+                                                              for o in options), key
+        assert set(default if isinstance(default, list) else [default]) <= set(options), key
+    assert typing.get_type_hints(Config)["bottle"].__name__ == "Bottle"
+
+
+def test_the_code_checks_the_same_declaration_as_validate():
+    """One tuple per option: the field's metadata is the object the using module checks."""
+    from torchmosaic import cluster, dtw
+    from torchmosaic.config import option_choices
+    from torchmosaic.data import recording
+    from torchmosaic.mosaic import mixer, models
+    from torchmosaic.robot import config as robot_config
+
+    owners = {
+        "data.format": recording.FORMATS, "data.on_error": recording.ON_ERROR,
+        "cluster.method": dtw.METHODS, "cluster.normalize": dtw.NORMALIZATIONS,
+        "cluster.algorithm": cluster.ALGORITHMS,
+        "model.inverse_inputs": models.INVERSE_INPUTS,
+        "mixer.filter_domain": mixer.FILTER_DOMAINS,
+        "mixer.responsibility": mixer.RESPONSIBILITIES, "mixer.desired": mixer.DESIRED,
+        "robot.cap": robot_config.CAP_NAMES,
+        "robot.previous_action": robot_config.PREVIOUS_ACTIONS,
+        "robot.controllers": robot_config.CONTROLLERS,
+    }
+    choices = option_choices()
+    for key, owned in owners.items():
+        assert choices[key][0] is owned, f"{key}: validate reads another list than the code"
+    # the using code rejects a value outside its tuple, and says which values it allows
+    checks = {
+        "cluster.method": lambda v: dtw.pairwise([torch.zeros(3, 1)] * 2, method=v),
+        "cluster.normalize": lambda v: dtw.pairwise([torch.zeros(3, 1)] * 2, normalize=v),
+        "cluster.algorithm": lambda v: cluster.agglomerative(torch.zeros(2, 2), 1.0, method=v),
+        "data.on_error": lambda v: recording.read_dataset("nowhere", on_error=v),
+        "robot.cap": lambda v: RobotConfig(cap=v),
+        "robot.previous_action": lambda v: RobotConfig(previous_action=v),
+        "robot.controllers": lambda v: RobotConfig(controllers=[v]),
+    }
+    for key, check in checks.items():
+        with pytest.raises(ValueError) as info:
+            check("nothing-of-the-kind")
+        message = str(info.value)
+        assert all(option in message for option in choices[key][0]), (key, message)
+    # and validate's message names the key, the choices and the default as the fix
+    cfg = _compose(["mixer.filter_domain=posterior"])
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    assert str(list(mixer.FILTER_DOMAINS)) in str(info.value)
+    assert info.value.fix == "set mixer.filter_domain=log_likelihood"

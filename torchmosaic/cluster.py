@@ -40,6 +40,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "ALGORITHMS",
     "Clustering",
     "Merge",
     "agglomerative",
@@ -49,6 +50,9 @@ __all__ = [
     "silhouette_score",
     "adjusted_rand_index",
 ]
+
+#: :func:`agglomerative`'s methods (the app's ``cluster.algorithm``)
+ALGORITHMS = ("algorithm1", "average")
 
 
 @dataclass(frozen=True)
@@ -301,6 +305,8 @@ def agglomerative(distances, threshold: float, *, method: str = "algorithm1") ->
     -------
     Clustering
     """
+    if method not in ALGORITHMS:
+        raise ValueError(f"method must be one of {ALGORITHMS}, got {method!r}")
     d = _check_distances(distances)
     threshold = _check_threshold(threshold)
     n = d.shape[0]
@@ -308,11 +314,9 @@ def agglomerative(distances, threshold: float, *, method: str = "algorithm1") ->
         raise ValueError("distances is empty; need at least one series")
     if method == "algorithm1":
         groups, history, levels = _algorithm1(d, threshold)
-    elif method == "average":
+    else:  # "average"
         groups, history = _scipy_average(d, threshold)
         levels = [_relabel(groups, n)] if history else []
-    else:
-        raise ValueError(f"method must be 'algorithm1' or 'average', got {method!r}")
     labels = _relabel(groups, n)
     return Clustering(labels=labels, n_clusters=len(groups), history=history, levels=levels,
                       threshold=threshold, method=method, distances=d)

@@ -24,8 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from torchmosaic.bottle import Bottle, bottle_from_dict, load_bottle
+from torchmosaic.cluster import ALGORITHMS
+from torchmosaic.data.recording import DEFAULT_SETUPS, FORMATS, ON_ERROR
 from torchmosaic.data.rosbag import DEFAULT_TOPICS
+from torchmosaic.dtw import METHODS, NORMALIZATIONS
 from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
+from torchmosaic.mosaic.mixer import DESIRED, FILTER_DOMAINS, RESPONSIBILITIES
 from torchmosaic.mosaic.models import INVERSE_INPUTS
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
@@ -45,15 +49,25 @@ __all__ = [
     "check_known_keys",
     "check_override_keys",
     "schema_keys",
+    "schema_fields",
+    "option_choices",
     "GROUP_SCHEMAS",
 ]
 
 #: the bottle of ``conf/config.yaml``'s defaults list, which the schema's default loads
 DEFAULT_BOTTLE = "b4"
-_SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
 _CANDIDATES = [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
-SELECTIONS = ("bic", "bic_effective", "heldout")
+
+# The allowed values of each str option (scikit-learn's ``_parameter_constraints``): one
+# tuple per option, in the module whose code branches on it (imported above) or, for the
+# options only this app's stages read, here. Each field names its tuple in
+# ``metadata["choices"]``; :func:`validate` and ``--help`` read them from there.
+SOURCES = ("synthetic", "folder")
 FEATURE_SCALES = ("physical", "zscore")
+REFERENCES = ("barycenter", "medoid")
+BACKENDS = ("local", "dask")
+SELECTIONS = ("bic", "bic_effective", "heldout")   # of gmm.selection.CRITERIA: no AIC here
+TRAININGS = ("em", "gradient")
 
 
 class ConfigError(ValueError):
@@ -135,20 +149,20 @@ class DataConfig:
         dotted field path); :data:`torchmosaic.data.rosbag.DEFAULT_TOPICS` by default.
     """
 
-    source: str = "synthetic"
+    source: str = field(default="synthetic", metadata={"choices": SOURCES})
     folder: str | None = None
-    setups: list[str] = field(default_factory=lambda: list(_SETUPS))
+    setups: list[str] = field(default_factory=lambda: list(DEFAULT_SETUPS))
     repetitions: int = 3
     seed: int = 0
     rate: float = 100.0
     cutoff_hz: float | None = None
     n_cycles: int = 4
     heldout_repetitions: list[int] = field(default_factory=lambda: [3])
-    feature_scale: str = "physical"
+    feature_scale: str = field(default="physical", metadata={"choices": FEATURE_SCALES})
     cache_dir: str = "outputs/.cache"
-    on_error: str = "raise"
+    on_error: str = field(default="raise", metadata={"choices": ON_ERROR})
     accept_out_of_range: bool = False
-    format: str = "csv"
+    format: str = field(default="csv", metadata={"choices": FORMATS})
     topics: dict[str, Any] = field(default_factory=lambda: copy.deepcopy(DEFAULT_TOPICS))
 
 
@@ -195,17 +209,17 @@ class ClusterConfig:
         busy. The matrix does not depend on it.
     """
 
-    method: str = "divergence"
+    method: str = field(default="divergence", metadata={"choices": METHODS})
     gamma: float = 0.1
-    normalize: str = "path"
+    normalize: str = field(default="path", metadata={"choices": NORMALIZATIONS})
     band: int | None = None
-    algorithm: str = "algorithm1"
+    algorithm: str = field(default="algorithm1", metadata={"choices": ALGORITHMS})
     margin: float = 0.10
     threshold: Any = None  # float | "auto" | None (OmegaConf has no float-or-str union)
-    reference: str = "barycenter"
+    reference: str = field(default="barycenter", metadata={"choices": REFERENCES})
     barycenter_gamma: float = 0.1
     barycenter_max_iter: int = 30
-    backend: str = "local"
+    backend: str = field(default="local", metadata={"choices": BACKENDS})
     scheduler_address: str | None = None
     tile_size: int = 256
 
@@ -286,7 +300,7 @@ class ModelConfig:
         Segments per fine-tuning step.
     """
 
-    selection: str = "heldout"
+    selection: str = field(default="heldout", metadata={"choices": SELECTIONS})
     forward_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     inverse_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     single_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
@@ -299,8 +313,8 @@ class ModelConfig:
     inverse_reg_per_demo: float = 0.02
     forward_reg_per_demo: float = 0.02
     differences: bool = True
-    inverse_inputs: str = "chain"
-    training: str = "em"
+    inverse_inputs: str = field(default="chain", metadata={"choices": INVERSE_INPUTS})
+    training: str = field(default="em", metadata={"choices": TRAININGS})
     gradient_steps: int = 100
     gradient_lr: float = 3e-3
     gradient_batch: int = 16
@@ -342,10 +356,11 @@ class MixerConfig:
     """
 
     smoothing: float = 0.95
-    filter_domain: str = "log_likelihood"
-    responsibility: str = "joint"
+    filter_domain: str = field(default="log_likelihood",
+                               metadata={"choices": FILTER_DOMAINS})
+    responsibility: str = field(default="joint", metadata={"choices": RESPONSIBILITIES})
     compensation_torque: float = 0.0
-    desired: str = "progress"
+    desired: str = field(default="progress", metadata={"choices": DESIRED})
     desired_velocity: float = 1.0
     dt: float = 0.01
 
@@ -396,7 +411,7 @@ class TaskConfig:
         What the clustering divides ``[x, y, vx, vy]`` (mm, mm/s) by before soft-DTW.
     """
 
-    name: str = "bottle"
+    name: str = field(default="bottle", metadata={"choices": TASKS})
     shapes: list[str] = field(default_factory=lambda: list(_LASA_SHAPES))
     heldout_index: int = -1
     rate: float = 25.0
@@ -452,6 +467,44 @@ GROUP_SCHEMAS = {
 }
 
 
+def schema_fields(schema: type = Config, prefix: str = "") -> dict[str, dataclasses.Field]:
+    """Every leaf field of ``schema`` by its dotted key (``"mixer.smoothing"``), in order."""
+    leaves = {}
+    for f in dataclasses.fields(schema):
+        sub = _sub_schema(f)
+        if sub is None:
+            leaves[prefix + f.name] = f
+        else:
+            leaves.update(schema_fields(sub, f"{prefix}{f.name}."))
+    return leaves
+
+
+def option_choices(schema: type = Config) -> dict[str, tuple[tuple, Any]]:
+    """``{key: (allowed values, default)}`` of every option that declares its choices.
+
+    The choices are the field's ``metadata["choices"]``: the very tuple that the code using
+    the option checks (:data:`torchmosaic.mosaic.mixer.FILTER_DOMAINS`, ...). For a list
+    option (``robot.controllers``) they are the allowed entries.
+    """
+    return {key: (f.metadata["choices"], _field_default(f))
+            for key, f in schema_fields(schema).items() if "choices" in f.metadata}
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
+def _cli(value: Any) -> str:
+    """``value`` as it is typed on the command line (``[a,b]``, ``null``, ``true``)."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_cli(v) for v in value) + "]"
+    if value is None:
+        return "null"
+    return str(value).lower() if isinstance(value, bool) else str(value)
+
+
 def _get(cfg: Any, dotted: str) -> Any:
     node = cfg
     for part in dotted.split("."):
@@ -492,9 +545,13 @@ def validate(cfg: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             fail(key, f"must be an integer >= {low}", f"set {key}=<an integer >= {low}>")
 
-    def choice(key: str, options: tuple[str, ...]) -> None:
-        if _get(cfg, key) not in options:
-            fail(key, f"must be one of {list(options)}", f"set {key}={options[0]}")
+    for key, (options, default) in option_choices().items():
+        value = _get(cfg, key)
+        for item in (value if isinstance(value, (list, tuple)) or type(value).__name__ ==
+                     "ListConfig" else [value]):
+            if item not in options:
+                fail(key, f"must be one of {list(options)}" if item is value else
+                     f"has {item!r}, not one of {list(options)}", f"set {key}={_cli(default)}")
 
     def candidates(key: str) -> None:
         value = list(_get(cfg, key))
@@ -502,8 +559,6 @@ def validate(cfg: Any) -> Any:
             fail(key, "must be a non-empty list of integers >= 1", f"set {key}=[2,4,8]")
 
     # data
-    choice("data.source", ("synthetic", "folder"))
-    choice("data.format", ("csv", "rosbag"))
     topics = _get(cfg, "data.topics") or {}
     unknown = sorted(set(topics) - set(DEFAULT_TOPICS))
     if unknown:
@@ -537,15 +592,10 @@ def validate(cfg: Any) -> Any:
         fail("data.heldout_repetitions",
              f"must be a non-empty list of repetitions in 1..{reps} that leaves at least one "
              "for training", "set data.heldout_repetitions=[3]")
-    choice("data.on_error", ("raise", "skip"))
-    choice("data.feature_scale", FEATURE_SCALES)
     # cluster
-    choice("cluster.method", ("divergence", "soft", "dtw"))
     positive("cluster.gamma")
-    choice("cluster.normalize", ("path", "none"))
     if _get(cfg, "cluster.band") is not None:
         integer("cluster.band", 1)
-    choice("cluster.algorithm", ("algorithm1", "average"))
     if number("cluster.margin") < 0:
         fail("cluster.margin", "must be >= 0", "set cluster.margin=0.10")
     if _get(cfg, "cluster.threshold") is not None and _get(cfg, "cluster.threshold") != "auto":
@@ -553,17 +603,14 @@ def validate(cfg: Any) -> Any:
             fail("cluster.threshold", "must be a positive number, auto, or null (the paper's "
                  "rule)", "set cluster.threshold=auto")
         positive("cluster.threshold")
-    choice("cluster.reference", ("barycenter", "medoid"))
     positive("cluster.barycenter_gamma")
     integer("cluster.barycenter_max_iter", 1)
-    choice("cluster.backend", ("local", "dask"))
     address = _get(cfg, "cluster.scheduler_address")
     if address is not None and (not isinstance(address, str) or not address.strip()):
         fail("cluster.scheduler_address", "must be a Dask scheduler address or null",
              "set cluster.scheduler_address=tcp://host:8786 (null: a local cluster)")
     integer("cluster.tile_size", 1)
     # model
-    choice("model.selection", SELECTIONS)
     for key in ("model.forward_candidates", "model.inverse_candidates", "model.single_candidates"):
         candidates(key)
     integer("model.heldout_folds", 2)
@@ -577,8 +624,6 @@ def validate(cfg: Any) -> Any:
     for key in ("model.inverse_reg_per_demo", "model.forward_reg_per_demo"):
         if number(key) < 0:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
-    choice("model.inverse_inputs", INVERSE_INPUTS)
-    choice("model.training", ("em", "gradient"))
     if _get(cfg, "model.training") == "gradient" and _get(cfg, "task.name") == "lasa":
         fail("model.training", "the LASA task has no fine-tuning stage (only the bottle's "
              "learning half fine-tunes), so it would be ignored", "set model.training=em")
@@ -590,14 +635,10 @@ def validate(cfg: Any) -> Any:
     if not 0.0 <= smoothing < 1.0:
         fail("mixer.smoothing", "the low-pass filter coefficient must lie in [0, 1)",
              "set mixer.smoothing=0.95 (0 disables the filter)")
-    choice("mixer.filter_domain", ("log_likelihood", "responsibility"))
-    choice("mixer.responsibility", ("joint", "conditional"))
     number("mixer.compensation_torque")
-    choice("mixer.desired", ("reference", "progress", "constant"))
     number("mixer.desired_velocity")
     positive("mixer.dt")
     # task
-    choice("task.name", TASKS)
     if _get(cfg, "task.name") == "lasa":
         shapes = _get(cfg, "task.shapes")
         if isinstance(shapes, str) or not list(shapes) or \

@@ -47,6 +47,8 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "METHODS",
+    "NORMALIZATIONS",
     "soft_dtw",
     "soft_dtw_divergence",
     "soft_path_length",
@@ -537,7 +539,7 @@ def _value_and_length(x: Tensor, y: Tensor, xl: Tensor, yl: Tensor, gamma: float
 
 def _check_normalize(normalize) -> str | None:
     if normalize not in _NORMALIZE:
-        raise ValueError(f"normalize must be 'path' or None, got {normalize!r}")
+        raise ValueError(f"normalize must be one of {NORMALIZATIONS} or None, got {normalize!r}")
     return "path" if normalize == "path" else None
 
 
@@ -786,8 +788,11 @@ def _stack_series(series, lengths):
     return padded, lengths
 
 
-_METHODS = ("soft", "divergence", "dtw")
-_NORMALIZE = (None, "none", "path")
+#: the pairwise distances :func:`pairwise` computes (the app's ``cluster.method``)
+METHODS = ("divergence", "soft", "dtw")
+#: :func:`pairwise`'s normalizations (``cluster.normalize``; ``None`` is ``"none"``)
+NORMALIZATIONS = ("path", "none")
+_NORMALIZE = (None, *NORMALIZATIONS)
 
 
 def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
@@ -857,8 +862,8 @@ def pairwise(series, *, method: str = "divergence", gamma: float = 0.1,
     """
     from torchmosaic.progress import bar
 
-    if method not in _METHODS:
-        raise ValueError(f"method must be one of {_METHODS}, got {method!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     normalize = _check_normalize(normalize)
     if method != "dtw":
         gamma = _check_gamma(gamma)

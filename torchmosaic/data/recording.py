@@ -31,6 +31,8 @@ from torchmosaic.progress import progress
 
 __all__ = [
     "DEFAULT_SETUPS",
+    "FORMATS",
+    "ON_ERROR",
     "RecordingError",
     "Recording",
     "FT_COLUMNS",
@@ -49,6 +51,10 @@ __all__ = [
 
 #: The paper's seven setups (Tables 1 and 2).
 DEFAULT_SETUPS = ("b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3")
+#: how a folder stores its recordings: this CSV format or ROS bags (:mod:`torchmosaic.data.rosbag`)
+FORMATS = ("csv", "rosbag")
+#: what reading a folder does with a bad recording: fail listing them all, or skip it
+ON_ERROR = ("raise", "skip")
 
 FT_COLUMNS = ("time", "torque_z", "force_z")
 MOCAP_COLUMNS = ("time",) + tuple(f"r{i}{j}" for i in range(3) for j in range(3)) + (
@@ -546,8 +552,8 @@ def handle_errors(good: list, errors: list, on_error: str, what: str) -> list:
 
 
 def _check_on_error(on_error: str) -> None:
-    if on_error not in ("raise", "skip"):
-        raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+    if on_error not in ON_ERROR:
+        raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
 
 
 def _bar(iterable, enabled, total, desc):

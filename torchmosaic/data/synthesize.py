@@ -57,6 +57,7 @@ from torchmosaic.progress import progress
 
 from .recording import (
     DEFAULT_SETUPS,
+    FORMATS,
     FT_COLUMNS,
     MOCAP_COLUMNS,
     TACTILE_COLUMNS,
@@ -670,8 +671,9 @@ def main(argv: list[str] | None = None) -> int:
     if not options["out"]:
         print("synthesize: out=DIR is required", file=sys.stderr)
         return 2
-    if options["format"] not in ("csv", "rosbag"):
-        print(f"synthesize: format must be csv or rosbag, got {options['format']!r}",
+    if options["format"] not in FORMATS:
+        print(f"synthesize: format must be one of {', '.join(FORMATS)}, got "
+              f"{options['format']!r}",
               file=sys.stderr)
         return 2
     try:

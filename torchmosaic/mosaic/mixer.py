@@ -42,14 +42,18 @@ from torchmosaic.mosaic.online import _FastPath, interp_float
 from torchmosaic.task import BOTTLE, Task
 
 __all__ = ["MosaicMixer", "MixerOutput", "fine_tune", "LOG_LIKELIHOOD_FLOOR",
-           "FILTER_DOMAINS", "DESIRED"]
+           "FILTER_DOMAINS", "RESPONSIBILITIES", "DESIRED"]
 
 # With filter_domain="log_likelihood", one step's log-likelihood counts at most this many
 # nats below the best module's: a single outlier sample cannot shut a module out for long.
 LOG_LIKELIHOOD_FLOOR = 1000.0
-FILTER_DOMAINS = ("responsibility", "log_likelihood")
+#: what the low-pass filter runs on (the app's ``mixer.filter_domain``)
+FILTER_DOMAINS = ("log_likelihood", "responsibility")
+#: the likelihood behind the responsibilities (``mixer.responsibility``)
+RESPONSIBILITIES = ("joint", "conditional")
 _VERSION = operator.attrgetter("_version")   # a tensor's in-place version counter
-DESIRED = ("reference", "progress", "constant")
+#: where the desired next state comes from (``mixer.desired``)
+DESIRED = ("progress", "reference", "constant")
 
 
 @dataclass
@@ -144,13 +148,13 @@ class MosaicMixer(nn.Module):
         if not 0.0 <= float(smoothing) < 1.0:
             raise ValueError(f"smoothing (the low-pass coefficient) must lie in [0, 1), "
                              f"got {smoothing}")
-        if responsibility not in ("joint", "conditional"):
-            raise ValueError(f"responsibility must be 'joint' or 'conditional', "
+        if responsibility not in RESPONSIBILITIES:
+            raise ValueError(f"responsibility must be one of {RESPONSIBILITIES}, "
                              f"got {responsibility!r}")
         if desired not in DESIRED:
             raise ValueError(f"desired must be one of {DESIRED}, got {desired!r}")
         if filter_domain not in FILTER_DOMAINS:
-            raise ValueError(f"filter_domain must be 'responsibility' or 'log_likelihood', "
+            raise ValueError(f"filter_domain must be one of {FILTER_DOMAINS}, "
                              f"got {filter_domain!r}")
         dims = {(m.d_s, m.d_a) for m in internal_models}
         if len(dims) != 1:

@@ -10,9 +10,17 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-__all__ = ["RobotConfig", "robot_config_from_dict"]
+from torchmosaic.bottle import CAPS
 
-_CONTROLLERS = ("mosaic", "single", "hard_switch", "ramp", "human")
+__all__ = ["RobotConfig", "robot_config_from_dict", "CONTROLLERS", "PREVIOUS_ACTIONS",
+           "CAP_NAMES"]
+
+#: the controllers the evaluation can run (``robot.controllers`` lists some of them)
+CONTROLLERS = ("mosaic", "single", "hard_switch", "ramp", "human")
+#: what the policy gets as ``a_{t-1}`` (``robot.previous_action``)
+PREVIOUS_ACTIONS = ("measured", "commanded")
+#: the caps the robot can open (``robot.cap``)
+CAP_NAMES = tuple(CAPS)
 
 
 @dataclass
@@ -131,7 +139,7 @@ class RobotConfig:
 
     evaluate: bool = True
     model_path: str | None = None
-    cap: str = "c3"
+    cap: str = field(default="c3", metadata={"choices": CAP_NAMES})
     physics_dt: float = 0.002
     control_rate_hz: float = 100.0
     cycles: int = 4
@@ -153,14 +161,15 @@ class RobotConfig:
     ramp_rate: float = 3.0
     ramp_grip_ratio: float = 72.37
     ramp_max_torque: float = 3.3
-    previous_action: str = "measured"
+    previous_action: str = field(default="measured", metadata={"choices": PREVIOUS_ACTIONS})
     compensation: bool = True
     rendered_inertia: float = 1.0e-3
     velocity_noise: float = 0.001
     grip_noise: float = 0.2
     grip_integral_gain: float = 20.0
     free_torque: float = 0.03
-    controllers: list[str] = field(default_factory=lambda: list(_CONTROLLERS))
+    controllers: list[str] = field(default_factory=lambda: list(CONTROLLERS),
+                                   metadata={"choices": CONTROLLERS})
     workers: int = 0
     render: bool = False
     render_fps: int = 15
@@ -221,15 +230,16 @@ class RobotConfig:
         if self.min_grip >= self.max_grip:
             raise ValueError(f"robot.min_grip ({self.min_grip}) must be below robot.max_grip "
                              f"({self.max_grip})")
-        if self.cap not in ("c1", "c2", "c3", "c4"):
-            raise ValueError(f"robot.cap must be one of c1, c2, c3, c4, got {self.cap!r}")
-        if self.previous_action not in ("commanded", "measured"):
-            raise ValueError(f"robot.previous_action must be 'commanded' or 'measured', "
+        if self.cap not in CAP_NAMES:
+            raise ValueError(f"robot.cap must be one of {', '.join(CAP_NAMES)}, "
+                             f"got {self.cap!r}")
+        if self.previous_action not in PREVIOUS_ACTIONS:
+            raise ValueError(f"robot.previous_action must be one of {list(PREVIOUS_ACTIONS)}, "
                              f"got {self.previous_action!r}")
-        unknown = [c for c in self.controllers if c not in _CONTROLLERS]
+        unknown = [c for c in self.controllers if c not in CONTROLLERS]
         if unknown or not self.controllers:
             raise ValueError(f"robot.controllers has unknown or no entries {unknown}; "
-                             f"choose from {list(_CONTROLLERS)}")
+                             f"choose from {list(CONTROLLERS)}")
         if self.model_path is not None and not str(self.model_path).endswith(".xml"):
             raise ValueError(f"robot.model_path must point to an MJCF .xml file, "
                              f"got {self.model_path!r}")
