@@ -1,7 +1,7 @@
 """Markdown tables (docs/lasa.md) from the metrics.json of LASA runs.
 
 Run ``python -m torchmosaic.train +exp=lasa hydra.run.dir=<dir>`` (optionally with
-``task.shapes=[...]``), then ``python benchmarks/lasa_tables.py <dir> [<dir> ...]``.
+``lasa.shapes=[...]``), then ``python benchmarks/lasa_tables.py <dir> [<dir> ...]``.
 """
 
 from __future__ import annotations

@@ -293,7 +293,7 @@ def test_the_default_composition_is_the_schema():
 #: str options that take free text (paths, names, addresses), so no list of choices
 FREE_TEXT = {"checkpoint", "objective", "data.folder", "data.setups", "data.cache_dir",
              "cluster.scheduler_address", "robot.model_path", "bottle.name",
-             "bottle.description", "task.shapes"}
+             "bottle.description", "lasa.shapes"}
 
 
 def test_every_str_option_declares_its_choices():
@@ -355,3 +355,14 @@ def test_the_code_checks_the_same_declaration_as_validate():
         validate(cfg)
     assert str(list(mixer.FILTER_DOMAINS)) in str(info.value)
     assert info.value.fix == "set mixer.filter_domain=log_likelihood"
+
+
+@pytest.mark.parametrize("old, new", [("task.shapes=[Angle]", "lasa.shapes=[Angle]"),
+                                      ("task.rate=10", "lasa.rate=10")])
+def test_a_moved_key_names_its_new_place(old, new):
+    from torchmosaic.cli import config_groups
+    from torchmosaic.config import check_override_keys
+
+    with pytest.raises(ConfigError, match=f"is now {new.split('=')[0]}") as info:
+        check_override_keys([old], config_groups())
+    assert info.value.key == old.split("=")[0] and info.value.fix == new

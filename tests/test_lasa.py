@@ -262,17 +262,21 @@ def test_config_accepts_auto_and_rejects_other_strings():
         validate(cfg)
 
 
-def test_config_names_a_misspelt_lasa_file_at_start_up():
+def test_config_names_a_misspelt_lasa_file_before_any_dtw(monkeypatch):
+    """validate does not import the LASA loader (issue 20): the run's first step, loading
+    the pool, names the key and the nearest file."""
     _lasa()
+    import torchmosaic.lasa as lasa
     from torchmosaic.config import Config, ConfigError, validate
 
+    monkeypatch.setattr(lasa, "discover", lambda *a: pytest.fail("discovery ran"))
     cfg = Config()
     cfg.task.name = "lasa"
-    cfg.task.shapes = ["Angle", "Multi_Models_1"]
+    cfg.lasa.shapes = ["Angel"]
     validate(cfg)
-    cfg.task.shapes = ["Angel"]
-    with pytest.raises(ConfigError, match=r"set task.shapes=\[Angle\]"):
-        validate(cfg)
+    with pytest.raises(ConfigError, match=r"set lasa.shapes=\[Angle\]") as info:
+        lasa.run_lasa(cfg)
+    assert info.value.key == "lasa.shapes" and "LASA has no file 'Angel'" in str(info.value)
 
 
 def test_a_shape_listed_twice_is_a_config_error():
@@ -283,12 +287,12 @@ def test_a_shape_listed_twice_is_a_config_error():
 
     cfg = Config()
     cfg.task.name = "lasa"
-    cfg.task.shapes = ["Angle", "Sine", "Angle"]
+    cfg.lasa.shapes = ["Angle", "Sine", "Angle"]
     with pytest.raises(ConfigError) as info:
         validate(cfg)
-    assert info.value.key == "task.shapes"
+    assert info.value.key == "lasa.shapes"
     assert "'Angle' more than once" in str(info.value)
-    assert info.value.fix == "set task.shapes=[Angle,Sine]"
+    assert info.value.fix == "set lasa.shapes=[Angle,Sine]"
     with pytest.raises(ValueError, match="names lists 'Angle' more than once"):
         _lasa().load_shapes(["Angle", "Angle"])
 
@@ -328,11 +332,11 @@ def test_a_held_out_index_out_of_range_names_the_pattern_and_the_key():
                                          r"Angle \(7 demonstrations\)"):
         split_heldout(demos, 7)
     cfg = Config()
-    cfg.task.name, cfg.task.shapes, cfg.task.heldout_index = "lasa", ["Angle"], 7
+    cfg.task.name, cfg.lasa.shapes, cfg.lasa.heldout_index = "lasa", ["Angle"], 7
     with pytest.raises(ConfigError) as info:
         run_lasa(cfg)
-    assert info.value.key == "task.heldout_index"
-    assert info.value.fix.startswith("set task.heldout_index=-1")
+    assert info.value.key == "lasa.heldout_index"
+    assert info.value.fix.startswith("set lasa.heldout_index=-1")
 
 
 def test_a_cluster_of_held_out_demonstrations_only_is_a_config_error(tmp_path, monkeypatch):
@@ -354,12 +358,12 @@ def test_a_cluster_of_held_out_demonstrations_only_is_a_config_error(tmp_path, m
     monkeypatch.setattr(pipeline, "fit_internal_model", fit)
     conf = Path(__file__).resolve().parent.parent / "conf"
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
-        cfg = compose("config", overrides=["+exp=lasa", "task.shapes=[Sine]",
+        cfg = compose("config", overrides=["+exp=lasa", "lasa.shapes=[Sine]",
                                            "cluster.threshold=1e-9", "logger.progress=false",
                                            "logger.tensorboard=false"])
     with pytest.raises(ConfigError) as info:
         train(cfg, run_dir=tmp_path / "run")
-    assert info.value.key == "task.heldout_index"
+    assert info.value.key == "lasa.heldout_index"
     assert "holds only held-out demonstrations (['Sine d6'])" in str(info.value)
     assert "cluster.threshold" in info.value.fix
 
@@ -380,7 +384,7 @@ def test_train_lasa_end_to_end(tmp_path):
     from torchmosaic.train import train
 
     conf = Path(__file__).resolve().parent.parent / "conf"
-    overrides = ["+exp=lasa", "task.shapes=[Sine,Multi_Models_2]", "logger.progress=false",
+    overrides = ["+exp=lasa", "lasa.shapes=[Sine,Multi_Models_2]", "logger.progress=false",
                  "model.forward_candidates=[1,2,4]", "model.inverse_candidates=[1,2,4]",
                  "model.single_candidates=[2,4,8]", "cluster.barycenter_max_iter=5"]
     with initialize_config_dir(config_dir=str(conf), version_base="1.3"):

@@ -43,6 +43,7 @@ __all__ = [
     "Bottle",
     "LoggerConfig",
     "TaskConfig",
+    "LasaConfig",
     "Config",
     "RobotConfig",
     "validate",
@@ -396,8 +397,19 @@ class TaskConfig:
     ----------
     name : str
         ``"bottle"`` (the paper's task; the ``data``, ``bottle`` and ``robot`` groups apply)
-        or ``"lasa"`` (LASA handwriting, :mod:`torchmosaic.lasa`; the fields below apply,
+        or ``"lasa"`` (LASA handwriting, :mod:`torchmosaic.lasa`; the ``lasa`` keys apply,
         the ``data`` group and the robot stage do not).
+    """
+
+    name: str = field(default="bottle", metadata={"choices": TASKS})
+
+
+@dataclass
+class LasaConfig:
+    """The LASA handwriting task's own keys (``task=lasa``; docs/lasa.md).
+
+    Parameters
+    ----------
     shapes : list of str
         LASA files whose demonstrations form the pool (module discovery runs on all of
         them, without labels).
@@ -406,12 +418,12 @@ class TaskConfig:
         is held out for the reproduction: its index among that pattern's demonstrations
         (``-1``: the last). The models train on the others.
     rate : float
-        Resampling rate (Hz) of the demonstrations (:mod:`torchmosaic.data.lasa`).
+        Resampling rate (Hz) of the demonstrations (:mod:`torchmosaic.data.lasa`), and so
+        the rate of the reproduction's control loop: the mixer's period is ``1 / rate``.
     scale : list of float
         What the clustering divides ``[x, y, vx, vy]`` (mm, mm/s) by before soft-DTW.
     """
 
-    name: str = field(default="bottle", metadata={"choices": TASKS})
     shapes: list[str] = field(default_factory=lambda: list(_LASA_SHAPES))
     heldout_index: int = -1
     rate: float = 25.0
@@ -452,6 +464,7 @@ class Config:
     bottle: Bottle = field(default_factory=lambda: load_bottle(DEFAULT_BOTTLE))
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    lasa: LasaConfig = field(default_factory=LasaConfig)
 
 
 #: group name -> schema, for the ConfigStore
@@ -639,39 +652,28 @@ def validate(cfg: Any) -> Any:
     number("mixer.desired_velocity")
     positive("mixer.dt")
     # task
-    if _get(cfg, "task.name") == "lasa":
-        shapes = _get(cfg, "task.shapes")
-        if isinstance(shapes, str) or not list(shapes) or \
-                not all(isinstance(x, str) and x for x in shapes):
-            fail("task.shapes", "must be a non-empty list of LASA file names",
-                 "set task.shapes=[Angle,Sine]")
-        twice = [name for i, name in enumerate(shapes) if name in list(shapes)[:i]]
-        if twice:
-            unique = list(dict.fromkeys(shapes))
-            fail("task.shapes", f"lists {twice[0]!r} more than once: its demonstrations would "
-                 "be loaded twice, and a copy of each held-out one would be trained on",
-                 f"set task.shapes=[{','.join(unique)}]")
-        from torchmosaic.data.lasa import LasaUnavailableError, shape_names
-
-        try:
-            known = shape_names()
-        except LasaUnavailableError as error:
-            fail("task.name", str(error), 'pip install "torchmosaic[lasa]"')
-        for name in shapes:
-            if name not in known:
-                close = difflib.get_close_matches(name, known, n=1)
-                fail("task.shapes", f"LASA has no file {name!r} (its 30 files: {known})",
-                     f"set task.shapes=[{close[0] if close else known[0]}]")
-        index = _get(cfg, "task.heldout_index")
-        if isinstance(index, bool) or not isinstance(index, int):
-            fail("task.heldout_index", "must be an integer (-1: the last demonstration)",
-                 "set task.heldout_index=-1")
-        positive("task.rate")
-        scale = list(_get(cfg, "task.scale"))
-        if len(scale) != 4 or any(isinstance(v, bool) or not isinstance(v, (int, float))
-                                  or not math.isfinite(v) or v <= 0 for v in scale):
-            fail("task.scale", "must be 4 positive numbers (x, y in mm; vx, vy in mm/s)",
-                 "set task.scale=[10,10,10,10]")
+    # lasa (the LASA loader checks the file names when the run loads them)
+    shapes = _get(cfg, "lasa.shapes")
+    if isinstance(shapes, str) or not list(shapes) or \
+            not all(isinstance(x, str) and x for x in shapes):
+        fail("lasa.shapes", "must be a non-empty list of LASA file names",
+             "set lasa.shapes=[Angle,Sine]")
+    twice = [name for i, name in enumerate(shapes) if name in list(shapes)[:i]]
+    if twice:
+        unique = list(dict.fromkeys(shapes))
+        fail("lasa.shapes", f"lists {twice[0]!r} more than once: its demonstrations would "
+             "be loaded twice, and a copy of each held-out one would be trained on",
+             f"set lasa.shapes=[{','.join(unique)}]")
+    index = _get(cfg, "lasa.heldout_index")
+    if isinstance(index, bool) or not isinstance(index, int):
+        fail("lasa.heldout_index", "must be an integer (-1: the last demonstration)",
+             "set lasa.heldout_index=-1")
+    positive("lasa.rate")
+    scale = list(_get(cfg, "lasa.scale"))
+    if len(scale) != 4 or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not math.isfinite(v) or v <= 0 for v in scale):
+        fail("lasa.scale", "must be 4 positive numbers (x, y in mm; vx, vy in mm/s)",
+             "set lasa.scale=[10,10,10,10]")
     # top level
     integer("episodes", 1)
     if not isinstance(_get(cfg, "objective"), str) or not _get(cfg, "objective"):
@@ -744,7 +746,18 @@ def nearest_key(key: str, known: list[str]) -> str | None:
     return close[0] if close else None
 
 
+#: keys that moved or went: old key -> (the key to set instead, why)
+MOVED_KEYS = {
+    **{f"task.{name}": (f"lasa.{name}", "LASA's keys have their own node, lasa")
+       for name in ("shapes", "heldout_index", "rate", "scale")},
+}
+
+
 def _unknown_key_error(key: str, where: str, value: str | None = None) -> ConfigError:
+    if key in MOVED_KEYS:
+        new, why = MOVED_KEYS[key]
+        return ConfigError(f"config key {key!r} ({where}) is now {new}: {why}", key=key,
+                           fix=f"{new}={'<value>' if value is None else value}")
     known = schema_keys()
     suggestion = nearest_key(key, known)
     parent = key.rpartition(".")[0]

@@ -4,14 +4,14 @@
 passes the composed config). With ``s`` = 2-D position (mm) and ``a`` = 2-D velocity (mm/s)
 of the LASA demonstrations (:mod:`torchmosaic.data.lasa`, the task :data:`LASA`):
 
-1. **module discovery** on the pool of all demonstrations of ``task.shapes``, without
-   labels: the pairwise soft-DTW matrix of ``[x, y, vx, vy] / task.scale`` and Algorithm 1
+1. **module discovery** on the pool of all demonstrations of ``lasa.shapes``, without
+   labels: the pairwise soft-DTW matrix of ``[x, y, vx, vy] / lasa.scale`` and Algorithm 1
    with ``cluster.threshold`` (``auto`` in ``conf/exp/lasa.yaml``:
    :func:`torchmosaic.cluster.threshold_auto`; a number; or ``null``, the paper's rule with
    each *file* as a setup). The adjusted Rand index against the pattern labels scores it;
 2. **models**: per cluster, a forward GMM over ``(s_t, s_{t-1}, a_{t-1})`` (6-D) and an
    inverse GMM over ``(s_t, s*_{t+1}, a_{t-1}, a_t)`` (8-D), on the training
-   demonstrations (all but ``task.heldout_index`` of each pattern), plus the cluster's
+   demonstrations (all but ``lasa.heldout_index`` of each pattern), plus the cluster's
    reference trajectory; and the single-module baseline, one pair over all patterns;
 3. **reproduction**: each held-out demonstration is reproduced online from its start
    point: :meth:`~torchmosaic.mosaic.MosaicMixer.step` in a loop that feeds back its own
@@ -41,8 +41,8 @@ from torchmosaic.data.lasa import LASA, LasaDemo, load_shapes
 from torchmosaic.reproduction import dtw_distance, swept_error_area
 from torchmosaic.task import check_heldout_split
 
-__all__ = ["LasaRun", "discover", "split_heldout", "reproduce", "run_lasa", "lasa_metrics",
-           "lasa_figures", "train_lasa", "CONTROLLERS"]
+__all__ = ["LasaRun", "check_shapes", "discover", "split_heldout", "reproduce", "run_lasa",
+           "lasa_metrics", "lasa_figures", "train_lasa", "CONTROLLERS"]
 
 log = logging.getLogger("torchmosaic")
 
@@ -225,6 +225,44 @@ def fit_gmr_policy(demos: Sequence[LasaDemo], indices: Sequence[int], model, *, 
                             "bic": {str(k): float(v) for k, v in bic.items()}}
 
 
+def check_shapes(lasa_cfg) -> None:
+    """Check ``lasa.shapes`` against the LASA files, before a run writes anything.
+
+    :func:`torchmosaic.config.validate` checks the keys' form without importing the
+    loader; this names a missing optional dependency or a misspelt file (and the nearest
+    one) as a config error.
+    """
+    import difflib
+
+    from torchmosaic.config import ConfigError
+    from torchmosaic.data.lasa import LasaUnavailableError, shape_names
+
+    try:
+        known = shape_names()
+    except LasaUnavailableError as error:
+        raise ConfigError(f"config key 'task.name': {error}", key="task.name",
+                          fix='pip install "torchmosaic[lasa]"') from None
+    for name in lasa_cfg.shapes:
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=1)
+            fix = f"set lasa.shapes=[{close[0] if close else known[0]}]"
+            raise ConfigError(f"config key 'lasa.shapes': LASA has no file {name!r} (its 30 "
+                              f"files: {known}); {fix}", key="lasa.shapes", fix=fix)
+
+
+def _load_pool(lasa_cfg) -> list[LasaDemo]:
+    """The demonstrations of ``lasa.shapes`` at ``lasa.rate``; the loader's errors in the
+    command line's words."""
+    from torchmosaic.config import ConfigError
+
+    check_shapes(lasa_cfg)
+    try:
+        return load_shapes(list(lasa_cfg.shapes), rate=lasa_cfg.rate)
+    except ValueError as error:        # the rate: (0, 1000] Hz
+        raise ConfigError(f"config key 'lasa.rate': {error}", key="lasa.rate",
+                          fix="set lasa.rate=25") from None
+
+
 def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
     """The whole LASA run on a plain :class:`~torchmosaic.config.Config`."""
     from torchmosaic.config import ConfigError
@@ -232,18 +270,18 @@ def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
 
     stages = {}
     start = time.perf_counter()
-    task = cfg.task
-    demos = load_shapes(list(task.shapes), rate=task.rate)
+    lasa_cfg = cfg.lasa
+    demos = _load_pool(lasa_cfg)
     try:
-        train, held = split_heldout(demos, int(task.heldout_index))
+        train, held = split_heldout(demos, int(lasa_cfg.heldout_index))
     except IndexError as error:        # the library's check, in the command line's words
-        raise ConfigError(f"config key 'task.heldout_index': {error}", key="task.heldout_index",
-                          fix="set task.heldout_index=-1 (the last demonstration of each "
+        raise ConfigError(f"config key 'lasa.heldout_index': {error}", key="lasa.heldout_index",
+                          fix="set lasa.heldout_index=-1 (the last demonstration of each "
                               "pattern)") from None
     stages["data"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    scale = torch.as_tensor(list(task.scale), dtype=torch.float64)
+    scale = torch.as_tensor(list(lasa_cfg.scale), dtype=torch.float64)
     distances, threshold, rule, clustering = discover(demos, cfg.cluster, scale)
     ari = adjusted_rand_index(clustering.labels, pattern_labels(demos))
     log.info("cluster: threshold %.4g (%s) -> %d modules for %d patterns, ARI %.3f",
@@ -257,8 +295,8 @@ def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
         members = [n for n, c in zip(names, clustering.labels.tolist()) if c == untrained[0]]
         raise ConfigError(f"cluster {untrained[0] + 1} of the clustering holds only held-out "
                           f"demonstrations ({members}), so its module has nothing to train on",
-                          key="task.heldout_index",
-                          fix="hold out another demonstration (task.heldout_index=0), or "
+                          key="lasa.heldout_index",
+                          fix="hold out another demonstration (lasa.heldout_index=0), or "
                               "merge clusters with a higher cluster.threshold")
     episodes = episodes_of(demos)
     train_episodes = [episodes[i] for i in train]
@@ -486,8 +524,8 @@ def train_lasa(cfg, run_dir, writer=None, *, progress: bool = False,
     run = run_lasa(cfg, progress=progress)
     start = time.perf_counter()
     metrics = lasa_metrics(run)
-    metrics["shapes"] = list(cfg.task.shapes)
-    metrics["rate"] = float(cfg.task.rate)
+    metrics["shapes"] = list(cfg.lasa.shapes)
+    metrics["rate"] = float(cfg.lasa.rate)
     _save_checkpoint(run, cfg, run_dir / "checkpoint.pt", metrics)
     if figures:
         metrics["figures"] = lasa_figures(run, run_dir, writer)

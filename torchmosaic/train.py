@@ -245,6 +245,11 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
 
         arguments = robot_arguments(cfg)
         check_robot_stack(arguments["robot"], arguments["bottle"])
+    if plain.task.name == "lasa":
+        # the same for LASA's files (validate does not import the loader)
+        from torchmosaic.lasa import check_shapes
+
+        check_shapes(plain.lasa)
     run_dir = prepare_run_dir(_run_dir(run_dir))
     try:
         with tensorboard_writer(run_dir / "tensorboard", cfg.logger.tensorboard) as writer:
