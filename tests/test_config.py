@@ -106,7 +106,7 @@ INVALID = [
     ("mixer.responsibility=posterior", "mixer.responsibility", "one of"),
     ("mixer.filter_domain=posterior", "mixer.filter_domain", "one of"),
     ("mixer.desired=oracle", "mixer.desired", "one of"),
-    ("mixer.dt=0", "mixer.dt", "> 0"),
+    ("robot.control_rate_hz=50", "robot.control_rate_hz", "data.rate"),
     ("model.reg_covar=0", "model.reg_covar", "> 0"),
     ("model.inverse_reg_per_demo=-1", "model.inverse_reg_per_demo", ">= 0"),
     ("model.forward_reg_per_demo=-1", "model.forward_reg_per_demo", ">= 0"),

@@ -119,7 +119,9 @@ class DataConfig:
     seed : int
         Seed of the synthetic demonstrator.
     rate : float
-        Resampling rate (Hz) of the preprocessing.
+        Resampling rate (Hz) of the preprocessing: the one rate of the bottle task. The
+        mixer's control period is ``1 / rate``, and ``robot.control_rate_hz`` follows it
+        (``${data.rate}`` in ``conf/robot/default.yaml``).
     cutoff_hz : float or None
         Low-pass cutoff (Hz); ``None`` keeps the preprocessing's default.
     n_cycles : int
@@ -352,8 +354,10 @@ class MixerConfig:
         held-out metrics give the models the demonstrated ``s_{t+1}``.
     desired_velocity : float
         Cap velocity (rad/s) of ``desired="constant"``.
-    dt : float
-        Control period (s) used by ``desired="constant"``.
+
+    The mixer's control period (``desired="constant"``'s step) is not a key of its own: it
+    is ``1 / data.rate`` (``1 / lasa.rate`` for ``task=lasa``), the rate the models were
+    trained at, and the robot's ``robot.control_rate_hz`` is ``data.rate`` too.
     """
 
     smoothing: float = 0.95
@@ -363,7 +367,6 @@ class MixerConfig:
     compensation_torque: float = 0.0
     desired: str = field(default="progress", metadata={"choices": DESIRED})
     desired_velocity: float = 1.0
-    dt: float = 0.01
 
 
 @dataclass
@@ -650,9 +653,7 @@ def validate(cfg: Any) -> Any:
              "set mixer.smoothing=0.95 (0 disables the filter)")
     number("mixer.compensation_torque")
     number("mixer.desired_velocity")
-    positive("mixer.dt")
-    # task
-    # lasa (the LASA loader checks the file names when the run loads them)
+    # lasa (torchmosaic.lasa.check_shapes checks the file names, before the run)
     shapes = _get(cfg, "lasa.shapes")
     if isinstance(shapes, str) or not list(shapes) or \
             not all(isinstance(x, str) and x for x in shapes):
@@ -702,6 +703,15 @@ def validate(cfg: Any) -> Any:
         raise ConfigError(f"config group 'robot': {error}", key=key,
                           fix=f"{key}=<a valid value> (defaults: conf/robot/default.yaml)"
                           ) from None
+    if _get(cfg, "task.name") == "bottle" and robot.control_rate_hz != number("data.rate"):
+        # one rate: the robot runs the models at the rate they were trained at
+        raise ConfigError(
+            f"config key 'robot.control_rate_hz': the controller runs the models at the rate "
+            f"of their demonstrations, data.rate (got {robot.control_rate_hz:g} Hz and "
+            f"data.rate={number('data.rate'):g} Hz)", key="robot.control_rate_hz",
+            fix="on the command line set data.rate=<Hz> alone: robot.control_rate_hz follows "
+                "it (${data.rate} in conf/robot/default.yaml); in a Config built in Python, "
+                "give robot.control_rate_hz the value of data.rate")
     if robot.model_path is not None and not Path(robot.model_path).is_file():
         raise MissingPathError(
             f"config key 'robot.model_path': no MJCF file at {robot.model_path} (relative "
@@ -750,12 +760,19 @@ def nearest_key(key: str, known: list[str]) -> str | None:
 MOVED_KEYS = {
     **{f"task.{name}": (f"lasa.{name}", "LASA's keys have their own node, lasa")
        for name in ("shapes", "heldout_index", "rate", "scale")},
+    "mixer.dt": ("data.rate", "the control period is derived from the one rate, 1 / data.rate "
+                 "(1 / lasa.rate for task=lasa)"),
 }
 
 
 def _unknown_key_error(key: str, where: str, value: str | None = None) -> ConfigError:
     if key in MOVED_KEYS:
         new, why = MOVED_KEYS[key]
+        if key == "mixer.dt":          # a period in s; the rate in Hz
+            try:
+                value = f"{1.0 / float(value):g}"
+            except (TypeError, ValueError, ZeroDivisionError):
+                value = None
         return ConfigError(f"config key {key!r} ({where}) is now {new}: {why}", key=key,
                            fix=f"{new}={'<value>' if value is None else value}")
     known = schema_keys()

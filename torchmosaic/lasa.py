@@ -308,11 +308,14 @@ def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
                                            cluster=cfg.cluster, train_indices=train,
                                            distances=distances, single=True, seed=cfg.seed,
                                            progress=progress)
+    rate = lasa_cfg.rate               # the mixer's control period is 1 / rate
     controllers = {
-        "mosaic": make_task_mixer(modules, LASA, cfg.mixer, episodes=train_episodes),
-        "single": make_task_mixer(single, LASA, cfg.mixer, episodes=train_episodes),
+        "mosaic": make_task_mixer(modules, LASA, cfg.mixer, episodes=train_episodes,
+                                  rate=rate),
+        "single": make_task_mixer(single, LASA, cfg.mixer, episodes=train_episodes,
+                                  rate=rate),
         "hard_switch": make_task_mixer(modules, LASA, cfg.mixer, episodes=train_episodes,
-                                       hard_switch=True),
+                                       hard_switch=True, rate=rate),
     }
     policy, policy_fit = fit_gmr_policy(demos, train, cfg.model, seed=cfg.seed)
     stages["model"] = time.perf_counter() - start
@@ -324,7 +327,7 @@ def run_lasa(cfg, *, progress: bool = False) -> LasaRun:
                   controllers=controllers, stage_seconds=stages, policy_fit=policy_fit)
     pooled = PooledReference(controllers["single"], modules)
     own = [make_task_mixer([modules[int(clustering.labels[i])]], LASA, cfg.mixer,
-                           episodes=train_episodes) for i in held]
+                           episodes=train_episodes, rate=rate) for i in held]
     for name in CONTROLLERS:
         run.paths[name], run.responsibilities[name] = [], []
         with torch.no_grad():

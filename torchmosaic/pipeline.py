@@ -633,8 +633,8 @@ def episode_action_scale(episodes: Sequence, task: Task,
 
 def make_task_mixer(modules: Sequence[InternalModel], task: Task,
                     mixer: MixerConfig | None = None, *, episodes: Sequence | None = None,
-                    action_scale: Tensor | None = None, hard_switch: bool = False
-                    ) -> MosaicMixer:
+                    action_scale: Tensor | None = None, hard_switch: bool = False,
+                    rate: float | None = None) -> MosaicMixer:
     """A :class:`MosaicMixer` of any task with the options of ``mixer``.
 
     Parameters
@@ -649,25 +649,30 @@ def make_task_mixer(modules: Sequence[InternalModel], task: Task,
         ``action_scale`` when that is not given.
     action_scale : Tensor, shape (d_a,), optional
     hard_switch : bool
+    rate : float, optional
+        The episodes' sampling rate (Hz): the mixer's control period is ``1 / rate``
+        (default: :class:`~torchmosaic.mosaic.MosaicMixer`'s ``dt``).
     """
     from torchmosaic.config import MixerConfig as _MixerConfig
 
     if action_scale is None and episodes is not None:
         action_scale = episode_action_scale(episodes, task)
     return make_mixer(modules, _MixerConfig() if mixer is None else mixer,
-                      action_scale=action_scale, hard_switch=hard_switch, task=task)
+                      action_scale=action_scale, hard_switch=hard_switch, task=task, rate=rate)
 
 
 def make_mixer(modules: Sequence[InternalModel], mixer: MixerConfig, *,
                action_scale: Tensor | None = None, hard_switch: bool = False,
-               task: Task | None = BOTTLE) -> MosaicMixer:
-    """A :class:`MosaicMixer` with the options of ``mixer`` (``task``: the bottle's)."""
+               task: Task | None = BOTTLE, rate: float | None = None) -> MosaicMixer:
+    """A :class:`MosaicMixer` with the options of ``mixer`` (``task``: the bottle's), its
+    control period ``1 / rate`` (``rate``: the data's, Hz; None: the mixer's default)."""
+    period = {} if rate is None else {"dt": 1.0 / float(rate)}
     return MosaicMixer(list(modules), smoothing=mixer.smoothing, task=task,
                        filter_domain=mixer.filter_domain,
                        responsibility=mixer.responsibility,
                        compensation_torque=mixer.compensation_torque, hard_switch=hard_switch,
                        desired=mixer.desired, desired_velocity=mixer.desired_velocity,
-                       dt=mixer.dt, action_scale=action_scale)
+                       action_scale=action_scale, **period)
 
 
 # ----------------------------------------------------------------------------------------
@@ -832,8 +837,8 @@ def learn(cfg: Config, *, progress: bool = True,
     single_module, single_fit = fit_single(demos, train_idx, cfg.model, cfg.cluster,
                                            seed=cfg.seed, progress=progress, distances=distances)
     scale = action_scale(demos, train_idx)
-    mosaic = make_mixer(modules, cfg.mixer, action_scale=scale)
-    single = make_mixer([single_module], cfg.mixer, action_scale=scale)
+    mosaic = make_mixer(modules, cfg.mixer, action_scale=scale, rate=cfg.data.rate)
+    single = make_mixer([single_module], cfg.mixer, action_scale=scale, rate=cfg.data.rate)
     done("model", start)
 
     heldout_seq = Sequences.from_segments([demos[i] for i in test_idx])

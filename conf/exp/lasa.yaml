@@ -1,6 +1,7 @@
 # @package _global_
 # LASA handwriting (issue 12, docs/lasa.md): python -m torchmosaic.train +exp=lasa
-# Needs pip install "torchmosaic[lasa]". s = 2-D position (mm), a = 2-D velocity (mm/s), 25 Hz.
+# Needs pip install "torchmosaic[lasa]". s = 2-D position (mm), a = 2-D velocity (mm/s), 25 Hz
+# (lasa.rate; the mixer's period is 1 / lasa.rate).
 defaults:
   - override /task: lasa
 
@@ -13,7 +14,6 @@ model:
   single_candidates: [1, 2, 4, 6, 8, 12, 16, 20, 25, 30]
 mixer:
   smoothing: 0.8           # 0.2 s time constant at 25 Hz, as the bottle's 0.95 at 100 Hz
-  dt: 0.04                 # 1 / task.rate
 robot:
   evaluate: false          # no robot stage for LASA
 objective: sea_mean.mosaic
