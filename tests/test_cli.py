@@ -371,3 +371,17 @@ def test_a_misspelt_lasa_file_and_the_old_key_exit_2(tmp_path):
     proc = run_cli("train", ["+exp=lasa", "task.shapes=[Angle]"], tmp_path, timeout=120)
     assert_clean_error(proc, "field: task.shapes", "is now lasa.shapes",
                        "fix: lasa.shapes=[Angle]")
+
+
+@pytest.mark.parametrize("app", ["train", "evaluate", "play"])
+def test_help_lists_the_keys_and_hydra_help_stays(app, tmp_path):
+    proc = run_cli(app, ["--help"], tmp_path, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert f"torchmosaic.{app}: " in proc.stdout and "Traceback" not in proc.stderr
+    assert "    mixer.filter_domain = log_likelihood {log_likelihood, responsibility}" \
+        in proc.stdout
+    assert "    lasa.shapes = [Angle,CShape,Sine,Worm,Multi_Models_1]" in proc.stdout
+    assert not (tmp_path / "outputs").exists()
+    if app == "train":
+        proc = run_cli(app, ["--hydra-help"], tmp_path, timeout=120)
+        assert proc.returncode == 0 and "== Flags ==" in proc.stdout

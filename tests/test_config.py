@@ -366,3 +366,32 @@ def test_a_moved_key_names_its_new_place(old, new):
     with pytest.raises(ConfigError, match=f"is now {new.split('=')[0]}") as info:
         check_override_keys([old], config_groups())
     assert info.value.key == old.split("=")[0] and info.value.fix == new
+
+
+def test_help_lists_every_key_with_its_description_choices_and_default():
+    """``--help`` is generated from the one source: the schema's docstrings, choices and
+    the composed defaults (issue 20, part 3, item 5)."""
+    from torchmosaic._hydra import config_help
+    from torchmosaic.config import key_descriptions, option_choices, schema_keys
+
+    text = config_help("torchmosaic.train", "the training app")
+    described = key_descriptions()
+    leaves = [k for k in schema_keys() if not any(o.startswith(k + ".") for o in schema_keys())]
+    assert sorted(described) == sorted(leaves)
+    lines = text.splitlines()
+    for key in leaves:
+        assert described[key], f"{key} has no docstring entry in its schema"
+        at = next(i for i, line in enumerate(lines) if line.strip().startswith(f"{key} = "))
+        assert described[key].split()[0] in lines[at + 1], key      # the description follows
+        if key in option_choices():
+            assert "{" + ", ".join(option_choices()[key][0]) + "}" in lines[at], key
+    composed = _compose()
+    for key, shown in [("mixer.smoothing", "0.95"), ("bottle.seal_torque", "3.0"),
+                       ("robot.control_rate_hz", "${data.rate}"), ("data.folder", "null"),
+                       ("robot.compensation", "true"), ("lasa.rate", "25.0")]:
+        assert f"    {key} = {shown}" in text
+        assert str(OmegaConf.select(composed, key)).lower() in (shown, "none", "100.0")
+    for group, options in [("bottle=", "b1 b2 b3 b4* b5 b6"), ("+exp=", "b1 b4 b5 b6 lasa"),
+                           ("task=", "bottle* lasa"), ("model=", "default* fast gradient")]:
+        assert f"  {group:<18} {options}" in lines
+    assert "--hydra-help" in text

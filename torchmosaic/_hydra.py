@@ -31,7 +31,7 @@ from torchmosaic._resources import CONF_DIR
 from torchmosaic.cli import summarize_failed_points, user_errors
 from torchmosaic.config import GROUP_SCHEMAS, Config
 
-__all__ = ["CONFIG_PATH", "CONFIG_NAME", "register_configs", "hydra_run_dir",
+__all__ = ["CONFIG_PATH", "CONFIG_NAME", "register_configs", "config_help", "hydra_run_dir",
            "robot_arguments", "sweep_job", "job_errors", "ConfigCopies", "FailedPoints"]
 
 #: ``config_path`` of every ``@hydra.main``: an absolute path, right in a checkout and in a
@@ -49,6 +49,68 @@ def register_configs() -> None:
 
 
 register_configs()
+
+
+def config_help(app: str, summary: str = "") -> str:
+    """The text of ``python -m <app> --help``: every config group with its options, and
+    every key with its default, its allowed values and its one-line description.
+
+    The descriptions are the schema dataclasses' docstrings
+    (:func:`torchmosaic.config.key_descriptions`), the allowed values their
+    ``metadata["choices"]`` (:func:`torchmosaic.config.option_choices`), and the defaults
+    those of the composed default config (an interpolation such as ``${data.rate}`` as
+    written). Hydra's own help stays at ``--hydra-help``.
+    """
+    import textwrap
+
+    from hydra import compose, initialize_config_dir
+
+    from torchmosaic.cli import config_groups, group_options
+    from torchmosaic.config import key_descriptions, option_choices
+
+    with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
+        cfg = compose(CONFIG_NAME, return_hydra_config=True)
+    chosen = dict(cfg.hydra.runtime.choices)
+    defaults = OmegaConf.to_container(cfg, resolve=False)
+    lines = [f"{app}: {summary}".rstrip(": "), "",
+             f"  python -m {app} [+exp=NAME] [GROUP=OPTION ...] [KEY=VALUE ...]",
+             "  Hydra's own options: --hydra-help. How the values are set: "
+             "docs/configuration.md.", "",
+             "Config groups (GROUP=OPTION; * the default):"]
+    for group in sorted(config_groups()):
+        options = group_options(group)
+        if not options or group == "hydra":
+            continue
+        marked = " ".join(f"{o}*" if chosen.get(group) == o else o for o in options)
+        prefix = "+exp=" if group == "exp" else f"{group}="
+        lines.append(f"  {prefix:<18} {marked}")
+    lines += ["", "Keys (KEY=VALUE): default, {allowed values}, what it does:"]
+    choices = option_choices()
+    node = None
+    for key, text in key_descriptions().items():
+        head = key.split(".")[0] if "." in key else ""
+        if head != node:
+            node = head
+            option = f" ({head}={chosen[head]})" if head in chosen else ""
+            lines.append(f"  {head or 'top level'}{option}")
+        value = defaults
+        for part in key.split("."):
+            value = value[part]
+        allowed = " {" + ", ".join(choices[key][0]) + "}" if key in choices else ""
+        lines.append(f"    {key} = {_shown(value)}{allowed}")
+        lines += textwrap.wrap(text, 92, initial_indent=" " * 8, subsequent_indent=" " * 8)
+    return "\n".join(lines) + "\n"
+
+
+def _shown(value: Any) -> str:
+    """A default as typed on the command line (``null``, ``[a,b]``, ``{ft,mocap}``)."""
+    if isinstance(value, dict):
+        return "{" + ",".join(map(str, value)) + "}"
+    if isinstance(value, list):
+        return "[" + ",".join(_shown(v) for v in value) + "]"
+    if value is None:
+        return "null"
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def hydra_run_dir() -> str | None:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import contextlib
 import difflib
+import importlib
 import json
 import logging
 import os
@@ -406,8 +407,23 @@ def check_group_choices(argv: list[str], conf: Path = _CONF) -> None:
 
 def preflight(app: str, argv: list[str] | None = None) -> None:
     """Check the command line before Hydra composes (and makes a run folder): the override
-    keys against the schema, the group options against ``conf/``."""
+    keys against the schema, the group options against ``conf/``.
+
+    ``--help`` (``-h``) prints every group and key with its default, allowed values and
+    description (:func:`torchmosaic._hydra.config_help`) and exits; ``--hydra-help`` is
+    left to Hydra.
+    """
     argv = sys.argv[1:] if argv is None else argv
+    if "--help" in argv or "-h" in argv:
+        from torchmosaic._hydra import config_help
+
+        main = sys.modules.get("__main__")
+        spec = getattr(main, "__spec__", None)
+        module = main if spec is not None and spec.name == app else importlib.import_module(app)
+        summary = (module.__doc__ or "").strip().split("\n\n")[0]
+        summary = summary.replace("\n", " ").replace("``", "")
+        sys.stdout.write(config_help(app, summary))
+        raise SystemExit(0)
     with user_errors(app):
         check_override_keys(argv, config_groups())
         check_group_choices(argv)

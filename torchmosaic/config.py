@@ -52,6 +52,7 @@ __all__ = [
     "schema_keys",
     "schema_fields",
     "option_choices",
+    "key_descriptions",
     "GROUP_SCHEMAS",
 ]
 
@@ -504,6 +505,62 @@ def option_choices(schema: type = Config) -> dict[str, tuple[tuple, Any]]:
     """
     return {key: (f.metadata["choices"], _field_default(f))
             for key, f in schema_fields(schema).items() if "choices" in f.metadata}
+
+
+def _documented_fields(schema: type) -> dict[str, str]:
+    """``{field: description}`` from the ``Parameters`` section of ``schema``'s numpy-style
+    docstring (the one place a field is described)."""
+    import inspect
+
+    lines = inspect.cleandoc(schema.__doc__ or "").splitlines()
+    if "Parameters" not in lines:
+        return {}
+    described, name = {}, None
+    for line in lines[lines.index("Parameters") + 2:]:
+        entry = re.match(r"^(\w+) : ", line)
+        if entry:
+            name = entry.group(1)
+            described[name] = ""
+        elif line.startswith("    ") and name is not None:
+            described[name] = f"{described[name]} {line.strip()}".strip()
+        elif line.strip():                 # unindented prose: the section has ended
+            break
+    return described
+
+
+def _one_line(text: str) -> str:
+    """The first sentence of a docstring entry, its reST markup turned to plain text."""
+    text = re.sub(r":\w+:`~?([^`<]*?)(?: <[^>]*>)?`", r"\1", text)   # :class:`~a.B` -> a.B
+    text = text.replace("``", "")
+    for end in re.finditer(r"\.\s+(?=[A-Z(])", text):    # not after "e.g", "sec", "eq"...
+        if not re.search(r"(\be\.g|\bi\.e|\bsec|\beq|\bFig|\bcf)$", text[:end.start()]):
+            text = text[:end.start()]
+            break
+    return text.rstrip(".") + "."
+
+
+def key_descriptions(schema: type = Config) -> dict[str, str]:
+    """``{dotted key: one-line description}`` of every leaf key of ``schema``, read from the
+    dataclasses' docstrings (what ``python -m torchmosaic.train --help`` lists); a key whose
+    field has no docstring entry gets ``""``."""
+    described = {}
+    for f_schema, prefix in _schemas(schema):
+        entries = _documented_fields(f_schema)
+        for f in dataclasses.fields(f_schema):
+            if _sub_schema(f) is None:
+                text = entries.get(f.name, "")
+                described[prefix + f.name] = _one_line(text) if text else ""
+    return described
+
+
+def _schemas(schema: type, prefix: str = "") -> list[tuple[type, str]]:
+    """``schema`` and every nested schema below it, each with its key prefix."""
+    found = [(schema, prefix)]
+    for f in dataclasses.fields(schema):
+        sub = _sub_schema(f)
+        if sub is not None:
+            found.extend(_schemas(sub, f"{prefix}{f.name}."))
+    return found
 
 
 def _field_default(f: dataclasses.Field) -> Any:

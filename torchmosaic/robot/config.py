@@ -40,7 +40,8 @@ class RobotConfig:
     physics_dt : float
         MuJoCo timestep (s): 0.001 (1 kHz) or 0.002 (500 Hz).
     control_rate_hz : float
-        Controller rate (Hz); the mixer and the Jacobian run at this rate.
+        Controller rate (Hz); the mixer and the Jacobian run at this rate (in the app:
+        ``data.rate``, the rate the models were trained at; ``conf/robot/default.yaml``).
     cycles : int
         Turning-releasing cycles before LIFTCAP is first tried (Algorithm 2 uses 4).
     max_cycles : int
