@@ -34,7 +34,7 @@ import shutil
 import signal
 import sys
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from torchmosaic._io import atomic_write_json, remove_stale_temporaries
@@ -405,24 +405,22 @@ def check_group_choices(argv: list[str], conf: Path = _CONF) -> None:
                 else f"remove {arg}")
 
 
-def preflight(app: str, argv: list[str] | None = None) -> None:
+def preflight(app: str, argv: list[str] | None = None, *,
+              help_text: Callable[[str, str], str] | None = None) -> None:
     """Check the command line before Hydra composes (and makes a run folder): the override
     keys against the schema, the group options against ``conf/``.
 
-    ``--help`` (``-h``) prints every group and key with its default, allowed values and
-    description (:func:`torchmosaic._hydra.config_help`) and exits; ``--hydra-help`` is
-    left to Hydra.
+    With ``help_text`` (:func:`torchmosaic._hydra.config_help`), ``--help`` (``-h``)
+    prints ``help_text(app, summary)``, the summary being the first paragraph of the app's
+    docstring, and exits; ``--hydra-help`` is left to Hydra.
     """
     argv = sys.argv[1:] if argv is None else argv
-    if "--help" in argv or "-h" in argv:
-        from torchmosaic._hydra import config_help
-
+    if help_text is not None and ("--help" in argv or "-h" in argv):
         main = sys.modules.get("__main__")
         spec = getattr(main, "__spec__", None)
         module = main if spec is not None and spec.name == app else importlib.import_module(app)
         summary = (module.__doc__ or "").strip().split("\n\n")[0]
-        summary = summary.replace("\n", " ").replace("``", "")
-        sys.stdout.write(config_help(app, summary))
+        sys.stdout.write(help_text(app, summary.replace("\n", " ").replace("``", "")))
         raise SystemExit(0)
     with user_errors(app):
         check_override_keys(argv, config_groups())

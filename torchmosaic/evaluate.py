@@ -28,6 +28,7 @@ from omegaconf import DictConfig
 from torchmosaic._hydra import (
     CONFIG_NAME,
     CONFIG_PATH,
+    config_help,
     hydra_run_dir,
     job_errors,
     robot_arguments,
@@ -92,5 +93,5 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
-    preflight("torchmosaic.evaluate")
+    preflight("torchmosaic.evaluate", help_text=config_help)
     main()

@@ -15,7 +15,7 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, hydra_run_dir
+from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, config_help, hydra_run_dir
 from torchmosaic.bottle import bottle_from_dict
 from torchmosaic.checkpoint import load_checkpoint, load_controllers
 from torchmosaic.cli import preflight, remove_unused_run_dir, user_errors
@@ -129,5 +129,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    preflight("torchmosaic.play")
+    preflight("torchmosaic.play", help_text=config_help)
     main()

@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchmosaic._hydra import (
     CONFIG_NAME,
     CONFIG_PATH,
+    config_help,
     hydra_run_dir,
     job_errors,
     register_configs,
@@ -356,5 +357,5 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
-    preflight("torchmosaic.train")
+    preflight("torchmosaic.train", help_text=config_help)
     main()
