@@ -550,14 +550,17 @@ def test_step_follows_in_place_and_optimizer_changes():
 
 
 def test_python_defaults_are_the_apps():
-    """MosaicMixer()'s defaults equal MixerConfig's and conf/mixer/default.yaml's."""
+    """MosaicMixer()'s defaults equal MixerConfig's (conf/mixer/default.yaml holds none:
+    tests/test_config.py), and its period dt is the app's 1 / data.rate."""
+    from torchmosaic.config import DataConfig
+
     signature = inspect.signature(MosaicMixer.__init__).parameters
     conf = yaml.safe_load((Path(__file__).parents[1] / "conf" / "mixer" / "default.yaml")
                           .read_text())
-    schema = MixerConfig()
-    assert set(conf) == set(vars(schema))
-    for key, value in vars(schema).items():
-        assert signature[key].default == value == conf[key], key
+    assert conf is None
+    for key, value in vars(MixerConfig()).items():
+        assert signature[key].default == value, key
+    assert signature["dt"].default == 1.0 / DataConfig().rate
 
 
 # ---------------------------------------------------------------------------------------

@@ -20,10 +20,15 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # -- config ---------------------------------------------------------------------------------
 
-def test_default_yaml_mirrors_the_dataclass():
+def test_default_yaml_holds_only_the_derived_rate():
+    """The robot group's values are RobotConfig's defaults; its file sets only the control
+    rate, from the one rate data.rate (docs/configuration.md)."""
+    from torchmosaic.config import DataConfig
+
     data = yaml.safe_load((ROOT / "conf/robot/default.yaml").read_text())
-    assert data == dataclasses.asdict(RobotConfig())
-    assert robot_config_from_dict(data) == RobotConfig()
+    assert data == {"control_rate_hz": "${data.rate}"}
+    assert RobotConfig().control_rate_hz == DataConfig().rate
+    assert robot_config_from_dict({"control_rate_hz": 100.0}) == RobotConfig()
 
 
 @pytest.mark.parametrize("key,value", [("physics_dt", -0.001), ("control_rate_hz", 300.0),
