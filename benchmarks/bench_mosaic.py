@@ -57,7 +57,7 @@ def build_mixer(rng, d_s: int = 1, d_a: int = 2, inputs: str = "chain") -> Mosai
                            d_s=d_s, inputs=inputs)
         reference = torch.from_numpy(np.cumsum(rng.random((200, d_s + d_a)) * 0.01, 0))
         modules.append(InternalModel(fwd, inv, reference))
-    # the app's default filter (conf/mixer/default.yaml)
+    # the app's default filter (MixerConfig's default)
     return MosaicMixer(modules, smoothing=0.95, filter_domain="log_likelihood",
                        desired="reference")
 
