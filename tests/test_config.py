@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
@@ -41,9 +42,8 @@ def test_every_group_option_composes_and_instantiates(group, option):
     assert isinstance(obj.robot, RobotConfig)
     if group == "bottle":
         # the bottle group is the same bottle torchmosaic.bottle loads without Hydra
-        bottle = load_bottle(option)
-        assert obj.bottle.name == bottle.name == option
-        assert obj.bottle.seal_torque == bottle.seal_torque
+        # and every field of it: a field the file leaves out is Bottle's default, not b4's
+        assert obj.bottle == load_bottle(option) and obj.bottle.name == option
 
 
 def test_default_bottle_is_b4():
@@ -106,7 +106,7 @@ INVALID = [
     ("mixer.responsibility=posterior", "mixer.responsibility", "one of"),
     ("mixer.filter_domain=posterior", "mixer.filter_domain", "one of"),
     ("mixer.desired=oracle", "mixer.desired", "one of"),
-    ("mixer.dt=0", "mixer.dt", "> 0"),
+    ("robot.control_rate_hz=50", "robot.control_rate_hz", "data.rate"),
     ("model.reg_covar=0", "model.reg_covar", "> 0"),
     ("model.inverse_reg_per_demo=-1", "model.inverse_reg_per_demo", ">= 0"),
     ("model.forward_reg_per_demo=-1", "model.forward_reg_per_demo", ">= 0"),
@@ -135,8 +135,10 @@ INVALID = [
     ("episodes=0", "episodes", "integer >= 1"),
     ("data.feature_scale=minmax", "data.feature_scale", "one of"),
     ("objective=''", "objective", "dotted"),
-    ("bottle.seal_torque=-1", "bottle.seal_torque", "> 0"),
-    ("bottle.open_angle=0", "bottle.open_angle", "> 0"),
+    ("bottle.seal_torque=-1", "bottle.seal_torque", "positive"),
+    ("bottle.open_angle=0", "bottle.open_angle", "positive"),
+    ("bottle.seal_drag=2", "bottle.seal_drag", "[0, 1]"),
+    ("bottle.kinetic_torque=2", "bottle", "kinetic_torque <= restiction_torque"),
     ("robot.physics_dt=0.1", "robot", "physics_dt"),
     ("robot.cap=c9", "robot", "robot.cap"),
 ]
@@ -171,9 +173,8 @@ def test_train_refuses_a_checkpoint_and_names_evaluate(tmp_path):
     assert "never reads a checkpoint" in str(info.value)
     assert info.value.fix.startswith(f"python -m torchmosaic.evaluate checkpoint={checkpoint}")
     assert not (tmp_path / "run").exists() and not (tmp_path / "cache").exists()
-    comment = next(line for line in (CONF / "config.yaml").read_text().splitlines()
-                   if line.startswith("checkpoint:"))
-    assert "train refuses" in comment and "instead of training" not in comment
+    described = Config.__doc__.split("checkpoint : str or None", 1)[1].split(" : ", 1)[0]
+    assert "refuses it" in described and "instead of training" not in described
 
 
 @pytest.mark.parametrize("override, nearest", [
@@ -223,3 +224,174 @@ def test_override_keys_are_checked_before_composition():
     with pytest.raises(ConfigError, match="did you mean mixer.smoothing") as info:
         check_override_keys(["mixer.smothing=0.5"], groups)
     assert info.value.fix == "mixer.smoothing=0.5"
+
+
+# ---- one source for each value (issue 20, part 3) -------------------------------------------
+
+def _schema_default(parts: list[str], schema: type = Config):
+    """The schema class's own default at a dotted key: (True, value), or (False, None) for a
+    field without one. A nested group descends by its type, so the bottle group's default is
+    :class:`~torchmosaic.bottle.Bottle`'s, not the default bottle's."""
+    import dataclasses
+    import typing
+
+    f = {f.name: f for f in dataclasses.fields(schema)}[parts[0]]
+    sub = typing.get_type_hints(schema)[parts[0]]
+    if dataclasses.is_dataclass(sub) and len(parts) > 1:
+        return _schema_default(parts[1:], sub)
+    if f.default is not dataclasses.MISSING:
+        return True, f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return True, f.default_factory()
+    return False, None
+
+
+def _repeated_values(conf: Path) -> list[str]:
+    """``file: key`` for every value in a config file that repeats the schema's default."""
+    import json
+
+    import yaml
+
+    repeated = []
+    for path in sorted(conf.rglob("*.yaml")):
+        group = path.relative_to(conf).parts[0]
+        if group in ("hydra", "hparams_search"):      # Hydra's own nodes, the sweep's pins
+            continue
+        text = path.read_text()
+        data = yaml.safe_load(text) or {}
+        data.pop("defaults", None)
+        glob = path.name == "config.yaml" or text.startswith("# @package _global_")
+
+        def walk(node, parts, where):
+            known, default = _schema_default(parts)
+            if isinstance(node, dict) and not isinstance(default, dict):
+                for name, value in node.items():
+                    walk(value, parts + [str(name)], where)
+            elif known and node != "???" and json.dumps(node, sort_keys=True) == json.dumps(
+                    default, sort_keys=True):
+                repeated.append(f"{where}: {'.'.join(parts)}")
+
+        for name, value in data.items():
+            walk(value, ([] if glob else [group]) + [str(name)], path.relative_to(conf))
+    return repeated
+
+
+def test_config_files_hold_only_what_differs_from_the_schema():
+    """The schema's dataclasses hold the defaults; a YAML value that repeats one would be a
+    second source that can drift (docs/configuration.md)."""
+    assert _repeated_values(CONF) == []
+
+
+def test_the_default_composition_is_the_schema():
+    """Composing the default config adds nothing to the schema's defaults (its bottle is b4,
+    loaded from conf/bottle/b4.yaml)."""
+    composed = OmegaConf.to_container(_compose(), resolve=True)
+    schema = OmegaConf.to_container(OmegaConf.structured(Config()), resolve=True)
+    assert composed == schema
+
+
+#: str options that take free text (paths, names, addresses), so no list of choices
+FREE_TEXT = {"checkpoint", "objective", "data.folder", "data.setups", "data.cache_dir",
+             "cluster.scheduler_address", "robot.model_path", "bottle.name",
+             "bottle.description", "lasa.shapes"}
+
+
+def test_every_str_option_declares_its_choices():
+    import typing
+
+    from torchmosaic.config import option_choices, schema_fields
+
+    stringy = {key for key, f in schema_fields().items()
+               if "str" in str(f.type) and "dict" not in str(f.type)}
+    assert stringy - FREE_TEXT == set(option_choices()), \
+        "a str option without metadata['choices'] (or one that should be in FREE_TEXT)"
+    for key, (options, default) in option_choices().items():
+        assert isinstance(options, tuple) and options and all(isinstance(o, str)
+                                                              for o in options), key
+        assert set(default if isinstance(default, list) else [default]) <= set(options), key
+    assert typing.get_type_hints(Config)["bottle"].__name__ == "Bottle"
+
+
+def test_the_code_checks_the_same_declaration_as_validate():
+    """One tuple per option: the field's metadata is the object the using module checks."""
+    from torchmosaic import cluster, dtw
+    from torchmosaic.config import option_choices
+    from torchmosaic.data import recording
+    from torchmosaic.mosaic import mixer, models
+    from torchmosaic.robot import config as robot_config
+
+    owners = {
+        "data.format": recording.FORMATS, "data.on_error": recording.ON_ERROR,
+        "cluster.method": dtw.METHODS, "cluster.normalize": dtw.NORMALIZATIONS,
+        "cluster.algorithm": cluster.ALGORITHMS,
+        "model.inverse_inputs": models.INVERSE_INPUTS,
+        "mixer.filter_domain": mixer.FILTER_DOMAINS,
+        "mixer.responsibility": mixer.RESPONSIBILITIES, "mixer.desired": mixer.DESIRED,
+        "robot.cap": robot_config.CAP_NAMES,
+        "robot.previous_action": robot_config.PREVIOUS_ACTIONS,
+        "robot.controllers": robot_config.CONTROLLERS,
+    }
+    choices = option_choices()
+    for key, owned in owners.items():
+        assert choices[key][0] is owned, f"{key}: validate reads another list than the code"
+    # the using code rejects a value outside its tuple, and says which values it allows
+    checks = {
+        "cluster.method": lambda v: dtw.pairwise([torch.zeros(3, 1)] * 2, method=v),
+        "cluster.normalize": lambda v: dtw.pairwise([torch.zeros(3, 1)] * 2, normalize=v),
+        "cluster.algorithm": lambda v: cluster.agglomerative(torch.zeros(2, 2), 1.0, method=v),
+        "data.on_error": lambda v: recording.read_dataset("nowhere", on_error=v),
+        "robot.cap": lambda v: RobotConfig(cap=v),
+        "robot.previous_action": lambda v: RobotConfig(previous_action=v),
+        "robot.controllers": lambda v: RobotConfig(controllers=[v]),
+    }
+    for key, check in checks.items():
+        with pytest.raises(ValueError) as info:
+            check("nothing-of-the-kind")
+        message = str(info.value)
+        assert all(option in message for option in choices[key][0]), (key, message)
+    # and validate's message names the key, the choices and the default as the fix
+    cfg = _compose(["mixer.filter_domain=posterior"])
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    assert str(list(mixer.FILTER_DOMAINS)) in str(info.value)
+    assert info.value.fix == "set mixer.filter_domain=log_likelihood"
+
+
+@pytest.mark.parametrize("old, new", [("task.shapes=[Angle]", "lasa.shapes=[Angle]"),
+                                      ("task.rate=10", "lasa.rate=10")])
+def test_a_moved_key_names_its_new_place(old, new):
+    from torchmosaic.cli import config_groups
+    from torchmosaic.config import check_override_keys
+
+    with pytest.raises(ConfigError, match=f"is now {new.split('=')[0]}") as info:
+        check_override_keys([old], config_groups())
+    assert info.value.key == old.split("=")[0] and info.value.fix == new
+
+
+def test_help_lists_every_key_with_its_description_choices_and_default():
+    """``--help`` is generated from the one source: the schema's docstrings, choices and
+    the composed defaults (issue 20, part 3, item 5)."""
+    from torchmosaic._hydra import config_help
+    from torchmosaic.config import key_descriptions, option_choices, schema_keys
+
+    text = config_help("torchmosaic.train", "the training app")
+    described = key_descriptions()
+    leaves = [k for k in schema_keys() if not any(o.startswith(k + ".") for o in schema_keys())]
+    assert sorted(described) == sorted(leaves)
+    lines = text.splitlines()
+    for key in leaves:
+        assert described[key], f"{key} has no docstring entry in its schema"
+        at = next(i for i, line in enumerate(lines) if line.strip().startswith(f"{key} = "))
+        assert described[key].split()[0] in lines[at + 1], key      # the description follows
+        if key in option_choices():
+            assert "{" + ", ".join(option_choices()[key][0]) + "}" in lines[at], key
+    composed = _compose()
+    for key, shown in [("mixer.smoothing", "0.95"), ("bottle.seal_torque", "3.0"),
+                       ("robot.control_rate_hz", "${data.rate}"), ("data.folder", "null"),
+                       ("robot.compensation", "true"), ("lasa.rate", "25.0")]:
+        assert f"    {key} = {shown}" in text
+        assert str(OmegaConf.select(composed, key)).lower() in (shown, "none", "100.0")
+    for group, options in [("bottle=", "b1 b2 b3 b4* b5 b6"), ("+exp=", "b1 b4 b5 b6 lasa"),
+                           ("task=", "bottle* lasa"), ("model=", "default* fast gradient")]:
+        assert f"  {group:<18} {options}" in lines
+    assert "--hydra-help" in text

@@ -57,7 +57,7 @@ def test_series_groups_of_the_lasa_demonstrations():
     from torchmosaic.tasks.lasa import TASK
 
     cfg = Config()
-    cfg.task.name, cfg.task.shapes = "lasa", ["JShape", "JShape_2", "Multi_Models_1"]
+    cfg.task.name, cfg.lasa.shapes = "lasa", ["JShape", "JShape_2", "Multi_Models_1"]
     groups = TASK.load(cfg).group_names     # a pattern, underscores and all (not a cycle)
     assert groups == [d.label for d in demos]
     assert groups[:7] == ["JShape"] * 7 and groups[7:14] == ["JShape_2"] * 7

@@ -6,7 +6,8 @@ ConfigStore, so a typo in a key fails at composition; each entry point calls
 ``mixer.smoothing`` outside ``[0, 1)``, ...) fails at start-up with a message naming the key.
 
 Groups (``conf/<group>/*.yaml``): ``data``, ``cluster``, ``model``, ``mixer``, ``robot``
-(schema :class:`torchmosaic.robot.config.RobotConfig`), ``bottle``, ``logger``, ``task``
+(schema :class:`torchmosaic.robot.config.RobotConfig`), ``bottle`` (schema
+:class:`torchmosaic.bottle.Bottle`), ``logger``, ``task``
 (``bottle`` or ``lasa``), ``exp`` (experiments, ``# @package _global_``) and ``hydra``.
 """
 
@@ -22,8 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from torchmosaic.bottle import Bottle, bottle_from_dict, load_bottle
+from torchmosaic.cluster import ALGORITHMS
+from torchmosaic.data.recording import DEFAULT_SETUPS, FORMATS, ON_ERROR
 from torchmosaic.data.rosbag import DEFAULT_TOPICS
+from torchmosaic.dtw import METHODS, NORMALIZATIONS
 from torchmosaic.gmm.selection import N_FOLDS, PATIENCE
+from torchmosaic.mosaic.mixer import DESIRED, FILTER_DOMAINS, RESPONSIBILITIES
 from torchmosaic.mosaic.models import INVERSE_INPUTS
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
@@ -34,22 +40,36 @@ __all__ = [
     "ClusterConfig",
     "ModelConfig",
     "MixerConfig",
-    "BottleConfig",
+    "Bottle",
     "LoggerConfig",
     "TaskConfig",
+    "LasaConfig",
     "Config",
     "RobotConfig",
     "validate",
     "check_known_keys",
     "check_override_keys",
     "schema_keys",
+    "schema_fields",
+    "option_choices",
+    "key_descriptions",
     "GROUP_SCHEMAS",
 ]
 
-_SETUPS = ["b1c3", "b2c1", "b2c2", "b2c3", "b2c4", "b3c3", "b4c3"]
+#: the bottle of ``conf/config.yaml``'s defaults list, which the schema's default loads
+DEFAULT_BOTTLE = "b4"
 _CANDIDATES = [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
-SELECTIONS = ("bic", "bic_effective", "heldout")
+
+# The allowed values of each str option (scikit-learn's ``_parameter_constraints``): one
+# tuple per option, in the module whose code branches on it (imported above) or, for the
+# options only this app's stages read, here. Each field names its tuple in
+# ``metadata["choices"]``; :func:`validate` and ``--help`` read them from there.
+SOURCES = ("synthetic", "folder")
 FEATURE_SCALES = ("physical", "zscore")
+REFERENCES = ("barycenter", "medoid")
+BACKENDS = ("local", "dask")
+SELECTIONS = ("bic", "bic_effective", "heldout")   # of gmm.selection.CRITERIA: no AIC here
+TRAININGS = ("em", "gradient")
 
 
 class ConfigError(ValueError):
@@ -100,7 +120,9 @@ class DataConfig:
     seed : int
         Seed of the synthetic demonstrator.
     rate : float
-        Resampling rate (Hz) of the preprocessing.
+        Resampling rate (Hz) of the preprocessing: the one rate of the bottle task. The
+        mixer's control period is ``1 / rate``, and ``robot.control_rate_hz`` follows it
+        (``${data.rate}`` in ``conf/robot/default.yaml``).
     cutoff_hz : float or None
         Low-pass cutoff (Hz); ``None`` keeps the preprocessing's default.
     n_cycles : int
@@ -131,20 +153,20 @@ class DataConfig:
         dotted field path); :data:`torchmosaic.data.rosbag.DEFAULT_TOPICS` by default.
     """
 
-    source: str = "synthetic"
+    source: str = field(default="synthetic", metadata={"choices": SOURCES})
     folder: str | None = None
-    setups: list[str] = field(default_factory=lambda: list(_SETUPS))
+    setups: list[str] = field(default_factory=lambda: list(DEFAULT_SETUPS))
     repetitions: int = 3
     seed: int = 0
     rate: float = 100.0
     cutoff_hz: float | None = None
     n_cycles: int = 4
     heldout_repetitions: list[int] = field(default_factory=lambda: [3])
-    feature_scale: str = "physical"
+    feature_scale: str = field(default="physical", metadata={"choices": FEATURE_SCALES})
     cache_dir: str = "outputs/.cache"
-    on_error: str = "raise"
+    on_error: str = field(default="raise", metadata={"choices": ON_ERROR})
     accept_out_of_range: bool = False
-    format: str = "csv"
+    format: str = field(default="csv", metadata={"choices": FORMATS})
     topics: dict[str, Any] = field(default_factory=lambda: copy.deepcopy(DEFAULT_TOPICS))
 
 
@@ -191,17 +213,17 @@ class ClusterConfig:
         busy. The matrix does not depend on it.
     """
 
-    method: str = "divergence"
+    method: str = field(default="divergence", metadata={"choices": METHODS})
     gamma: float = 0.1
-    normalize: str = "path"
+    normalize: str = field(default="path", metadata={"choices": NORMALIZATIONS})
     band: int | None = None
-    algorithm: str = "algorithm1"
+    algorithm: str = field(default="algorithm1", metadata={"choices": ALGORITHMS})
     margin: float = 0.10
     threshold: Any = None  # float | "auto" | None (OmegaConf has no float-or-str union)
-    reference: str = "barycenter"
+    reference: str = field(default="barycenter", metadata={"choices": REFERENCES})
     barycenter_gamma: float = 0.1
     barycenter_max_iter: int = 30
-    backend: str = "local"
+    backend: str = field(default="local", metadata={"choices": BACKENDS})
     scheduler_address: str | None = None
     tile_size: int = 256
 
@@ -282,7 +304,7 @@ class ModelConfig:
         Segments per fine-tuning step.
     """
 
-    selection: str = "heldout"
+    selection: str = field(default="heldout", metadata={"choices": SELECTIONS})
     forward_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     inverse_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
     single_candidates: list[int] = field(default_factory=lambda: list(_CANDIDATES))
@@ -295,8 +317,8 @@ class ModelConfig:
     inverse_reg_per_demo: float = 0.02
     forward_reg_per_demo: float = 0.02
     differences: bool = True
-    inverse_inputs: str = "chain"
-    training: str = "em"
+    inverse_inputs: str = field(default="chain", metadata={"choices": INVERSE_INPUTS})
+    training: str = field(default="em", metadata={"choices": TRAININGS})
     gradient_steps: int = 100
     gradient_lr: float = 3e-3
     gradient_batch: int = 16
@@ -333,36 +355,19 @@ class MixerConfig:
         held-out metrics give the models the demonstrated ``s_{t+1}``.
     desired_velocity : float
         Cap velocity (rad/s) of ``desired="constant"``.
-    dt : float
-        Control period (s) used by ``desired="constant"``.
+
+    The mixer's control period (``desired="constant"``'s step) is not a key of its own: it
+    is ``1 / data.rate`` (``1 / lasa.rate`` for ``task=lasa``), the rate the models were
+    trained at, and the robot's ``robot.control_rate_hz`` is ``data.rate`` too.
     """
 
     smoothing: float = 0.95
-    filter_domain: str = "log_likelihood"
-    responsibility: str = "joint"
+    filter_domain: str = field(default="log_likelihood",
+                               metadata={"choices": FILTER_DOMAINS})
+    responsibility: str = field(default="joint", metadata={"choices": RESPONSIBILITIES})
     compensation_torque: float = 0.0
-    desired: str = "progress"
+    desired: str = field(default="progress", metadata={"choices": DESIRED})
     desired_velocity: float = 1.0
-    dt: float = 0.01
-
-
-@dataclass
-class BottleConfig:
-    """The evaluation bottle (``conf/bottle/*.yaml``; see :class:`torchmosaic.bottle.Bottle`)."""
-
-    name: str = "b4"
-    seal_torque: float = 3.0
-    kinetic_torque: float = 1.0
-    restiction_torque: float = 1.3
-    open_angle: float = 8.7
-    kinetic_slope: float = -0.03
-    thread_pitch: float = 0.0027
-    seal_drag: float = 0.85
-    seal_release_angle: float = 1.9
-    seal_spread: float = 0.35
-    seal_spread_share: float = 0.35
-    thread_spread: float = 0.08
-    description: str = ""
 
 
 @dataclass
@@ -396,6 +401,8 @@ def known_tasks() -> tuple[str, ...]:
     folder = Path(__file__).resolve().parent / "tasks"
     shipped = {p.name for p in folder.iterdir() if (p / "__init__.py").is_file()}
     return tuple(sorted(shipped | set(TASKS) | _REGISTERED_TASKS))
+
+
 _LASA_SHAPES = ["Angle", "CShape", "Sine", "Worm", "Multi_Models_1"]
 
 
@@ -407,8 +414,19 @@ class TaskConfig:
     ----------
     name : str
         ``"bottle"`` (the paper's task; the ``data``, ``bottle`` and ``robot`` groups apply)
-        or ``"lasa"`` (LASA handwriting, :mod:`torchmosaic.tasks.lasa`; the fields below apply,
+        or ``"lasa"`` (LASA handwriting, :mod:`torchmosaic.tasks.lasa`; the ``lasa`` keys apply,
         the ``data`` group and the robot stage do not).
+    """
+
+    name: str = field(default="bottle", metadata={"choices": TASKS})
+
+
+@dataclass
+class LasaConfig:
+    """The LASA handwriting task's own keys (``task=lasa``; docs/lasa.md).
+
+    Parameters
+    ----------
     shapes : list of str
         LASA files whose demonstrations form the pool (module discovery runs on all of
         them, without labels).
@@ -417,12 +435,12 @@ class TaskConfig:
         is held out for the reproduction: its index among that pattern's demonstrations
         (``-1``: the last). The models train on the others.
     rate : float
-        Resampling rate (Hz) of the demonstrations (:mod:`torchmosaic.data.lasa`).
+        Resampling rate (Hz) of the demonstrations (:mod:`torchmosaic.data.lasa`), and so
+        the rate of the reproduction's control loop: the mixer's period is ``1 / rate``.
     scale : list of float
         What the clustering divides ``[x, y, vx, vy]`` (mm, mm/s) by before soft-DTW.
     """
 
-    name: str = "bottle"
     shapes: list[str] = field(default_factory=lambda: list(_LASA_SHAPES))
     heldout_index: int = -1
     rate: float = 25.0
@@ -460,9 +478,10 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     mixer: MixerConfig = field(default_factory=MixerConfig)
     robot: RobotConfig = field(default_factory=RobotConfig)
-    bottle: BottleConfig = field(default_factory=BottleConfig)
+    bottle: Bottle = field(default_factory=lambda: load_bottle(DEFAULT_BOTTLE))
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    lasa: LasaConfig = field(default_factory=LasaConfig)
 
 
 #: group name -> schema, for the ConfigStore
@@ -472,10 +491,104 @@ GROUP_SCHEMAS = {
     "model": ModelConfig,
     "mixer": MixerConfig,
     "robot": RobotConfig,
-    "bottle": BottleConfig,
+    "bottle": Bottle,
     "logger": LoggerConfig,
     "task": TaskConfig,
 }
+
+
+def schema_fields(schema: type = Config, prefix: str = "") -> dict[str, dataclasses.Field]:
+    """Every leaf field of ``schema`` by its dotted key (``"mixer.smoothing"``), in order."""
+    leaves = {}
+    for f in dataclasses.fields(schema):
+        sub = _sub_schema(f)
+        if sub is None:
+            leaves[prefix + f.name] = f
+        else:
+            leaves.update(schema_fields(sub, f"{prefix}{f.name}."))
+    return leaves
+
+
+def option_choices(schema: type = Config) -> dict[str, tuple[tuple, Any]]:
+    """``{key: (allowed values, default)}`` of every option that declares its choices.
+
+    The choices are the field's ``metadata["choices"]``: the very tuple that the code using
+    the option checks (:data:`torchmosaic.mosaic.mixer.FILTER_DOMAINS`, ...). For a list
+    option (``robot.controllers``) they are the allowed entries.
+    """
+    return {key: (f.metadata["choices"], _field_default(f))
+            for key, f in schema_fields(schema).items() if "choices" in f.metadata}
+
+
+def _documented_fields(schema: type) -> dict[str, str]:
+    """``{field: description}`` from the ``Parameters`` section of ``schema``'s numpy-style
+    docstring (the one place a field is described)."""
+    import inspect
+
+    lines = inspect.cleandoc(schema.__doc__ or "").splitlines()
+    if "Parameters" not in lines:
+        return {}
+    described, name = {}, None
+    for line in lines[lines.index("Parameters") + 2:]:
+        entry = re.match(r"^(\w+) : ", line)
+        if entry:
+            name = entry.group(1)
+            described[name] = ""
+        elif line.startswith("    ") and name is not None:
+            described[name] = f"{described[name]} {line.strip()}".strip()
+        elif line.strip():                 # unindented prose: the section has ended
+            break
+    return described
+
+
+def _one_line(text: str) -> str:
+    """The first sentence of a docstring entry, its reST markup turned to plain text."""
+    text = re.sub(r":\w+:`~?([^`<]*?)(?: <[^>]*>)?`", r"\1", text)   # :class:`~a.B` -> a.B
+    text = text.replace("``", "")
+    for end in re.finditer(r"\.\s+(?=[A-Z(])", text):    # not after "e.g", "sec", "eq"...
+        if not re.search(r"(\be\.g|\bi\.e|\bsec|\beq|\bFig|\bcf)$", text[:end.start()]):
+            text = text[:end.start()]
+            break
+    return text.rstrip(".") + "."
+
+
+def key_descriptions(schema: type = Config) -> dict[str, str]:
+    """``{dotted key: one-line description}`` of every leaf key of ``schema``, read from the
+    dataclasses' docstrings (what ``python -m torchmosaic.train --help`` lists); a key whose
+    field has no docstring entry gets ``""``."""
+    described = {}
+    for f_schema, prefix in _schemas(schema):
+        entries = _documented_fields(f_schema)
+        for f in dataclasses.fields(f_schema):
+            if _sub_schema(f) is None:
+                text = entries.get(f.name, "")
+                described[prefix + f.name] = _one_line(text) if text else ""
+    return described
+
+
+def _schemas(schema: type, prefix: str = "") -> list[tuple[type, str]]:
+    """``schema`` and every nested schema below it, each with its key prefix."""
+    found = [(schema, prefix)]
+    for f in dataclasses.fields(schema):
+        sub = _sub_schema(f)
+        if sub is not None:
+            found.extend(_schemas(sub, f"{prefix}{f.name}."))
+    return found
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
+def _cli(value: Any) -> str:
+    """``value`` as it is typed on the command line (``[a,b]``, ``null``, ``true``)."""
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(_cli(v) for v in value) + "]"
+    if value is None:
+        return "null"
+    return str(value).lower() if isinstance(value, bool) else str(value)
 
 
 def _get(cfg: Any, dotted: str) -> Any:
@@ -518,9 +631,15 @@ def validate(cfg: Any) -> Any:
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             fail(key, f"must be an integer >= {low}", f"set {key}=<an integer >= {low}>")
 
-    def choice(key: str, options: tuple[str, ...]) -> None:
-        if _get(cfg, key) not in options:
-            fail(key, f"must be one of {list(options)}", f"set {key}={options[0]}")
+    for key, (options, default) in option_choices().items():
+        if key == "task.name":         # the shipped tasks and the registered ones
+            options = known_tasks()
+        value = _get(cfg, key)
+        for item in (value if isinstance(value, (list, tuple)) or type(value).__name__ ==
+                     "ListConfig" else [value]):
+            if item not in options:
+                fail(key, f"must be one of {list(options)}" if item is value else
+                     f"has {item!r}, not one of {list(options)}", f"set {key}={_cli(default)}")
 
     def candidates(key: str) -> None:
         value = list(_get(cfg, key))
@@ -528,8 +647,6 @@ def validate(cfg: Any) -> Any:
             fail(key, "must be a non-empty list of integers >= 1", f"set {key}=[2,4,8]")
 
     # data
-    choice("data.source", ("synthetic", "folder"))
-    choice("data.format", ("csv", "rosbag"))
     topics = _get(cfg, "data.topics") or {}
     unknown = sorted(set(topics) - set(DEFAULT_TOPICS))
     if unknown:
@@ -563,15 +680,10 @@ def validate(cfg: Any) -> Any:
         fail("data.heldout_repetitions",
              f"must be a non-empty list of repetitions in 1..{reps} that leaves at least one "
              "for training", "set data.heldout_repetitions=[3]")
-    choice("data.on_error", ("raise", "skip"))
-    choice("data.feature_scale", FEATURE_SCALES)
     # cluster
-    choice("cluster.method", ("divergence", "soft", "dtw"))
     positive("cluster.gamma")
-    choice("cluster.normalize", ("path", "none"))
     if _get(cfg, "cluster.band") is not None:
         integer("cluster.band", 1)
-    choice("cluster.algorithm", ("algorithm1", "average"))
     if number("cluster.margin") < 0:
         fail("cluster.margin", "must be >= 0", "set cluster.margin=0.10")
     if _get(cfg, "cluster.threshold") is not None and _get(cfg, "cluster.threshold") != "auto":
@@ -579,17 +691,14 @@ def validate(cfg: Any) -> Any:
             fail("cluster.threshold", "must be a positive number, auto, or null (the paper's "
                  "rule)", "set cluster.threshold=auto")
         positive("cluster.threshold")
-    choice("cluster.reference", ("barycenter", "medoid"))
     positive("cluster.barycenter_gamma")
     integer("cluster.barycenter_max_iter", 1)
-    choice("cluster.backend", ("local", "dask"))
     address = _get(cfg, "cluster.scheduler_address")
     if address is not None and (not isinstance(address, str) or not address.strip()):
         fail("cluster.scheduler_address", "must be a Dask scheduler address or null",
              "set cluster.scheduler_address=tcp://host:8786 (null: a local cluster)")
     integer("cluster.tile_size", 1)
     # model
-    choice("model.selection", SELECTIONS)
     for key in ("model.forward_candidates", "model.inverse_candidates", "model.single_candidates"):
         candidates(key)
     integer("model.heldout_folds", 2)
@@ -603,8 +712,6 @@ def validate(cfg: Any) -> Any:
     for key in ("model.inverse_reg_per_demo", "model.forward_reg_per_demo"):
         if number(key) < 0:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
-    choice("model.inverse_inputs", INVERSE_INPUTS)
-    choice("model.training", ("em", "gradient"))
     if _get(cfg, "model.training") == "gradient" and _get(cfg, "task.name") == "lasa":
         fail("model.training", "the LASA task has no fine-tuning stage (only the bottle's "
              "learning half fine-tunes), so it would be ignored", "set model.training=em")
@@ -616,55 +723,47 @@ def validate(cfg: Any) -> Any:
     if not 0.0 <= smoothing < 1.0:
         fail("mixer.smoothing", "the low-pass filter coefficient must lie in [0, 1)",
              "set mixer.smoothing=0.95 (0 disables the filter)")
-    choice("mixer.filter_domain", ("log_likelihood", "responsibility"))
-    choice("mixer.responsibility", ("joint", "conditional"))
     number("mixer.compensation_torque")
-    choice("mixer.desired", ("reference", "progress", "constant"))
     number("mixer.desired_velocity")
-    positive("mixer.dt")
-    # task
-    choice("task.name", known_tasks())
-    if _get(cfg, "task.name") == "lasa":
-        shapes = _get(cfg, "task.shapes")
-        if isinstance(shapes, str) or not list(shapes) or \
-                not all(isinstance(x, str) and x for x in shapes):
-            fail("task.shapes", "must be a non-empty list of LASA file names",
-                 "set task.shapes=[Angle,Sine]")
-        twice = [name for i, name in enumerate(shapes) if name in list(shapes)[:i]]
-        if twice:
-            unique = list(dict.fromkeys(shapes))
-            fail("task.shapes", f"lists {twice[0]!r} more than once: its demonstrations would "
-                 "be loaded twice, and a copy of each held-out one would be trained on",
-                 f"set task.shapes=[{','.join(unique)}]")
-        from torchmosaic.data.lasa import LasaUnavailableError, shape_names
-
-        try:
-            known = shape_names()
-        except LasaUnavailableError as error:
-            fail("task.name", str(error), 'pip install "torchmosaic[lasa]"')
-        for name in shapes:
-            if name not in known:
-                close = difflib.get_close_matches(name, known, n=1)
-                fail("task.shapes", f"LASA has no file {name!r} (its 30 files: {known})",
-                     f"set task.shapes=[{close[0] if close else known[0]}]")
-        index = _get(cfg, "task.heldout_index")
-        if isinstance(index, bool) or not isinstance(index, int):
-            fail("task.heldout_index", "must be an integer (-1: the last demonstration)",
-                 "set task.heldout_index=-1")
-        positive("task.rate")
-        scale = list(_get(cfg, "task.scale"))
-        if len(scale) != 4 or any(isinstance(v, bool) or not isinstance(v, (int, float))
-                                  or not math.isfinite(v) or v <= 0 for v in scale):
-            fail("task.scale", "must be 4 positive numbers (x, y in mm; vx, vy in mm/s)",
-                 "set task.scale=[10,10,10,10]")
+    # lasa (torchmosaic.tasks.lasa.check_shapes checks the file names, before the run)
+    shapes = _get(cfg, "lasa.shapes")
+    if isinstance(shapes, str) or not list(shapes) or \
+            not all(isinstance(x, str) and x for x in shapes):
+        fail("lasa.shapes", "must be a non-empty list of LASA file names",
+             "set lasa.shapes=[Angle,Sine]")
+    twice = [name for i, name in enumerate(shapes) if name in list(shapes)[:i]]
+    if twice:
+        unique = list(dict.fromkeys(shapes))
+        fail("lasa.shapes", f"lists {twice[0]!r} more than once: its demonstrations would "
+             "be loaded twice, and a copy of each held-out one would be trained on",
+             f"set lasa.shapes=[{','.join(unique)}]")
+    index = _get(cfg, "lasa.heldout_index")
+    if isinstance(index, bool) or not isinstance(index, int):
+        fail("lasa.heldout_index", "must be an integer (-1: the last demonstration)",
+             "set lasa.heldout_index=-1")
+    positive("lasa.rate")
+    scale = list(_get(cfg, "lasa.scale"))
+    if len(scale) != 4 or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not math.isfinite(v) or v <= 0 for v in scale):
+        fail("lasa.scale", "must be 4 positive numbers (x, y in mm; vx, vy in mm/s)",
+             "set lasa.scale=[10,10,10,10]")
     # top level
     integer("episodes", 1)
     if not isinstance(_get(cfg, "objective"), str) or not _get(cfg, "objective"):
         fail("objective", "must be a dotted metrics.json key", "set objective=heldout_rmse.mosaic")
-    # bottle (the same checks as torchmosaic.bottle.Bottle)
-    for key in ("bottle.seal_torque", "bottle.kinetic_torque", "bottle.restiction_torque",
-                "bottle.open_angle"):
-        positive(key)
+    # bottle: Bottle's own checks
+    bottle = _get(cfg, "bottle")
+    try:
+        bottle_from_dict(dataclasses.asdict(bottle) if isinstance(bottle, Bottle)
+                         else dict(bottle), source="config group 'bottle'")
+    except ValueError as error:
+        # Bottle's messages name the field they are about
+        found = re.search(r"field '(\w+)'", str(error))
+        key = f"bottle.{found.group(1)}" if found else "bottle"
+        where = f"config key {key!r}" if found else "config group 'bottle'"
+        raise ConfigError(f"{where}: {error}", key=key,
+                          fix=f"{key}=<a valid value> (the bottles: conf/bottle/*.yaml)"
+                          ) from None
     # robot: RobotConfig validates itself
     robot = _get(cfg, "robot")
     try:
@@ -676,6 +775,15 @@ def validate(cfg: Any) -> Any:
         raise ConfigError(f"config group 'robot': {error}", key=key,
                           fix=f"{key}=<a valid value> (defaults: conf/robot/default.yaml)"
                           ) from None
+    if _get(cfg, "task.name") == "bottle" and robot.control_rate_hz != number("data.rate"):
+        # one rate: the robot runs the models at the rate they were trained at
+        raise ConfigError(
+            f"config key 'robot.control_rate_hz': the controller runs the models at the rate "
+            f"of their demonstrations, data.rate (got {robot.control_rate_hz:g} Hz and "
+            f"data.rate={number('data.rate'):g} Hz)", key="robot.control_rate_hz",
+            fix="on the command line set data.rate=<Hz> alone: robot.control_rate_hz follows "
+                "it (${data.rate} in conf/robot/default.yaml); in a Config built in Python, "
+                "give robot.control_rate_hz the value of data.rate")
     if robot.model_path is not None and not Path(robot.model_path).is_file():
         raise MissingPathError(
             f"config key 'robot.model_path': no MJCF file at {robot.model_path} (relative "
@@ -720,7 +828,25 @@ def nearest_key(key: str, known: list[str]) -> str | None:
     return close[0] if close else None
 
 
+#: keys that moved or went: old key -> (the key to set instead, why)
+MOVED_KEYS = {
+    **{f"task.{name}": (f"lasa.{name}", "LASA's keys have their own node, lasa")
+       for name in ("shapes", "heldout_index", "rate", "scale")},
+    "mixer.dt": ("data.rate", "the control period is derived from the one rate, 1 / data.rate "
+                 "(1 / lasa.rate for task=lasa)"),
+}
+
+
 def _unknown_key_error(key: str, where: str, value: str | None = None) -> ConfigError:
+    if key in MOVED_KEYS:
+        new, why = MOVED_KEYS[key]
+        if key == "mixer.dt":          # a period in s; the rate in Hz
+            try:
+                value = f"{1.0 / float(value):g}"
+            except (TypeError, ValueError, ZeroDivisionError):
+                value = None
+        return ConfigError(f"config key {key!r} ({where}) is now {new}: {why}", key=key,
+                           fix=f"{new}={'<value>' if value is None else value}")
     known = schema_keys()
     suggestion = nearest_key(key, known)
     parent = key.rpartition(".")[0]

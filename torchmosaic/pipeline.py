@@ -405,8 +405,8 @@ def episode_action_scale(episodes: Sequence, task: Task,
 
 def make_mixer(modules: Sequence[InternalModel], task: Task, mixer: MixerConfig | None = None,
                *, episodes: Sequence | None = None, action_scale: Tensor | None = None,
-               action_offset: Sequence[float] | None = None, hard_switch: bool = False
-               ) -> MosaicMixer:
+               action_offset: Sequence[float] | None = None, hard_switch: bool = False,
+               rate: float | None = None) -> MosaicMixer:
     """A :class:`MosaicMixer` of any task with the options of ``mixer``.
 
     Parameters
@@ -423,18 +423,22 @@ def make_mixer(modules: Sequence[InternalModel], task: Task, mixer: MixerConfig 
     action_offset : sequence of float, shape (d_a,), optional
         The task's constant added to every command (the bottle's compensation torque).
     hard_switch : bool
+    rate : float, optional
+        The episodes' sampling rate (Hz): the mixer's control period is ``1 / rate``
+        (default: :class:`~torchmosaic.mosaic.MosaicMixer`'s ``dt``).
     """
     from torchmosaic.config import MixerConfig as _MixerConfig
 
     mixer = _MixerConfig() if mixer is None else mixer
     if action_scale is None and episodes is not None:
         action_scale = episode_action_scale(episodes, task)
+    period = {} if rate is None else {"dt": 1.0 / float(rate)}
     return MosaicMixer(list(modules), smoothing=mixer.smoothing, task=task,
                        filter_domain=mixer.filter_domain,
                        responsibility=mixer.responsibility, action_offset=action_offset,
                        hard_switch=hard_switch, desired=mixer.desired,
-                       desired_velocity=mixer.desired_velocity, dt=mixer.dt,
-                       action_scale=action_scale)
+                       desired_velocity=mixer.desired_velocity, action_scale=action_scale,
+                       **period)
 
 
 # ----------------------------------------------------------------------------------------
@@ -546,6 +550,8 @@ class EpisodeSet:
     split_key, split_fix : str, optional
         The config key that chose the held-out episodes and what to type instead, for the
         message about a cluster with no training episode.
+    rate : float, optional
+        The episodes' sampling rate (Hz): the controllers' control period is ``1 / rate``.
     member_key : str
         The key under which metrics.json lists a cluster's members.
     kind : str
@@ -568,6 +574,7 @@ class EpisodeSet:
     action_offset: list | None = None
     split_key: str | None = None
     split_fix: str | None = None
+    rate: float | None = None
     member_key: str = "episodes"
     kind: str = "episodes"
     source: str = ""
@@ -663,7 +670,7 @@ def learn(data: EpisodeSet, task: Task, cfg: Config, *, progress: bool = True,
     (single_module,), (single_fit,) = fit_modules(episodes, None, task, cfg.model, single=True,
                                                   **fit)
     scale = episode_action_scale(episodes, task, data.train)
-    options = {"action_scale": scale, "action_offset": data.action_offset}
+    options = {"action_scale": scale, "action_offset": data.action_offset, "rate": data.rate}
     mosaic = make_mixer(modules, task, cfg.mixer, **options)
     single = make_mixer([single_module], task, cfg.mixer, **options)
     done("model", start)

@@ -545,18 +545,21 @@ def test_step_follows_in_place_and_optimizer_changes():
 
 
 def test_python_defaults_are_the_apps():
-    """MosaicMixer()'s defaults equal MixerConfig's and conf/mixer/default.yaml's (the
-    compensation torque is the bottle task's action offset, none by default)."""
+    """MosaicMixer()'s defaults equal MixerConfig's (conf/mixer/default.yaml holds none:
+    tests/test_config.py), its period dt is the app's 1 / data.rate, and the compensation
+    torque is the bottle task's action offset, none by default."""
+    from torchmosaic.config import DataConfig
+
     signature = inspect.signature(MosaicMixer.__init__).parameters
     conf = yaml.safe_load((Path(__file__).resolve().parents[2] / "conf" / "mixer" / "default.yaml")
                           .read_text())
-    schema = MixerConfig()
-    assert set(conf) == set(vars(schema))
-    for key, value in vars(schema).items():
+    assert conf is None
+    for key, value in vars(MixerConfig()).items():
         if key == "compensation_torque":
-            assert value == conf[key] == 0.0 and signature["action_offset"].default is None
+            assert value == 0.0 and signature["action_offset"].default is None
             continue
-        assert signature[key].default == value == conf[key], key
+        assert signature[key].default == value, key
+    assert signature["dt"].default == 1.0 / DataConfig().rate
 
 
 # ---------------------------------------------------------------------------------------

@@ -52,6 +52,7 @@ class BottleTask(TaskPlugin):
             labels=[s.label for s in demos.segments], groups=demos.groups(),
             group_names=[group_name(s) for s in demos.segments],
             folds=[int(s.repetition) for s in demos.segments], scale=demos.feature_scale,
+            rate=float(cfg.data.rate),
             action_offset=offset, split_key="data.heldout_repetitions",
             split_fix="hold out another repetition (data.heldout_repetitions=[1]), or merge "
                       "clusters with a higher cluster.threshold",

@@ -7,14 +7,14 @@ checkpoint=PATH`` reruns its evaluation hook, the reproductions (:func:`evaluate
 With ``s`` = 2-D position (mm) and ``a`` = 2-D velocity (mm/s) of the LASA demonstrations
 (:mod:`torchmosaic.data.lasa`, the task :data:`LASA`):
 
-1. **module discovery** on the pool of all demonstrations of ``task.shapes``, without
-   labels: the pairwise soft-DTW matrix of ``[x, y, vx, vy] / task.scale`` and Algorithm 1
+1. **module discovery** on the pool of all demonstrations of ``lasa.shapes``, without
+   labels: the pairwise soft-DTW matrix of ``[x, y, vx, vy] / lasa.scale`` and Algorithm 1
    with ``cluster.threshold`` (``auto`` in ``conf/exp/lasa.yaml``:
    :func:`torchmosaic.cluster.threshold_auto`; a number; or ``null``, the paper's rule with
    each *file* as a setup). The adjusted Rand index against the pattern labels scores it;
 2. **models**: per cluster, a forward GMM over ``(s_t, s_{t-1}, a_{t-1})`` (6-D) and an
    inverse GMM over ``(s_t, s*_{t+1}, a_{t-1}, a_t)`` (8-D), on the training
-   demonstrations (all but ``task.heldout_index`` of each pattern), plus the cluster's
+   demonstrations (all but ``lasa.heldout_index`` of each pattern), plus the cluster's
    reference trajectory; and the single-module baseline, one pair over all patterns;
 3. **reproduction**: each held-out demonstration is reproduced online from its start
    point: :meth:`~torchmosaic.mosaic.MosaicMixer.step` in a loop that feeds back its own
@@ -47,7 +47,8 @@ from torchmosaic.tasks import TaskPlugin
 from torchmosaic.tasks.lasa.reproduction import dtw_distance, swept_error_area
 
 __all__ = ["LasaTask", "split_heldout", "reproduce", "reproduce_heldout",
-           "reproduction_metrics", "evaluate_reproductions", "load_demos", "Reproductions",
+           "reproduction_metrics", "evaluate_reproductions", "load_demos", "check_shapes",
+           "check_config", "Reproductions",
            "CONTROLLERS"]
 
 log = logging.getLogger("torchmosaic")
@@ -266,18 +267,57 @@ class Reproductions:
     responsibilities: dict = field(default_factory=dict)  # name -> list of (T-1, K) arrays
 
 
+def check_shapes(lasa_cfg) -> None:
+    """Check ``lasa.shapes`` against the LASA files, before a run writes anything.
+
+    :func:`torchmosaic.config.validate` checks the keys' form without importing the
+    loader; this names a missing optional dependency or a misspelt file (and the nearest
+    one) as a config error.
+    """
+    import difflib
+
+    from torchmosaic.config import ConfigError
+    from torchmosaic.data.lasa import LasaUnavailableError, shape_names
+
+    try:
+        known = shape_names()
+    except LasaUnavailableError as error:
+        raise ConfigError(f"config key 'task.name': {error}", key="task.name",
+                          fix='pip install "torchmosaic[lasa]"') from None
+    for name in lasa_cfg.shapes:
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=1)
+            fix = f"set lasa.shapes=[{close[0] if close else known[0]}]"
+            raise ConfigError(f"config key 'lasa.shapes': LASA has no file {name!r} (its 30 "
+                              f"files: {known}); {fix}", key="lasa.shapes", fix=fix)
+
+
+def check_config(config: dict) -> None:
+    """:func:`check_shapes` for a run config as plain containers (the task's pre-flight
+    check, :attr:`torchmosaic.tasks.TaskPlugin.preflight`)."""
+    from types import SimpleNamespace
+
+    check_shapes(SimpleNamespace(**config["lasa"]))
+
+
 def load_demos(config) -> tuple[list[LasaDemo], list[int], list[int]]:
-    """The demonstrations of ``config.task.shapes`` and their split (``task.heldout_index``);
-    an index out of range is a :class:`~torchmosaic.config.ConfigError`."""
+    """The demonstrations of ``config.lasa.shapes`` at ``lasa.rate`` and their split
+    (``lasa.heldout_index``); a bad file, rate or index is a
+    :class:`~torchmosaic.config.ConfigError`."""
     from torchmosaic.config import ConfigError
 
-    task = config.task
-    demos = load_shapes(list(task.shapes), rate=task.rate)
+    lasa_cfg = config.lasa
+    check_shapes(lasa_cfg)
     try:
-        train, held = split_heldout(demos, int(task.heldout_index))
+        demos = load_shapes(list(lasa_cfg.shapes), rate=lasa_cfg.rate)
+    except ValueError as error:        # the rate: (0, 1000] Hz
+        raise ConfigError(f"config key 'lasa.rate': {error}", key="lasa.rate",
+                          fix="set lasa.rate=25") from None
+    try:
+        train, held = split_heldout(demos, int(lasa_cfg.heldout_index))
     except IndexError as error:        # the library's check, in the command line's words
-        raise ConfigError(f"config key 'task.heldout_index': {error}", key="task.heldout_index",
-                          fix="set task.heldout_index=-1 (the last demonstration of each "
+        raise ConfigError(f"config key 'lasa.heldout_index': {error}", key="lasa.heldout_index",
+                          fix="set lasa.heldout_index=-1 (the last demonstration of each "
                               "pattern)") from None
     return demos, train, held
 
@@ -377,7 +417,7 @@ def evaluate_reproductions(checkpoint, config: dict, *, run_dir=None, writer=Non
     checkpoint : path or dict
         A LASA checkpoint (:func:`torchmosaic.checkpoint.load_checkpoint`).
     config : dict
-        The run config as plain containers: ``task`` (shapes, rate, heldout_index) and
+        The run config as plain containers: ``lasa`` (shapes, rate, heldout_index) and
         ``logger.figures``.
     run_dir : path, optional
         Where the figures ``reproductions.png`` and ``responsibilities.png`` go.
@@ -402,8 +442,7 @@ def evaluate_reproductions(checkpoint, config: dict, *, run_dir=None, writer=Non
         raise CheckpointError(f"{source}: not a LASA checkpoint (it has no 'gmr_policy')",
                               path=None if isinstance(source, dict) else source,
                               fix="pass a checkpoint of python -m torchmosaic.train +exp=lasa")
-    task = SimpleNamespace(**config["task"])
-    demos, train, held = load_demos(SimpleNamespace(task=task))
+    demos, train, held = load_demos(SimpleNamespace(lasa=SimpleNamespace(**config["lasa"])))
     labels = [int(v) for v in checkpoint["cluster_labels"]]
     mixers = {"mosaic": controllers["mosaic"], "single": controllers["single"],
               "hard_switch": controllers["hard_switch"],
@@ -438,6 +477,7 @@ class LasaTask(TaskPlugin):
     evaluation = "torchmosaic.tasks.lasa:evaluate_reproductions"
     evaluation_key = None
     train_command = "python -m torchmosaic.train +exp=lasa"
+    preflight = "torchmosaic.tasks.lasa:check_config"
     evaluation_stage = "reproduce"
 
     def log(self, writer, metrics: dict) -> None:
@@ -454,9 +494,10 @@ class LasaTask(TaskPlugin):
             names=[_demo_name(d) for d in demos], labels=[d.label for d in demos],
             groups=torch.as_tensor([files.index(d.shape) for d in demos]),
             group_names=[d.label for d in demos],
-            scale=torch.as_tensor(list(cfg.task.scale), dtype=torch.float64),
-            split_key="task.heldout_index",
-            split_fix="hold out another demonstration (task.heldout_index=0), or merge "
+            scale=torch.as_tensor(list(cfg.lasa.scale), dtype=torch.float64),
+            rate=float(cfg.lasa.rate),
+            split_key="lasa.heldout_index",
+            split_fix="hold out another demonstration (lasa.heldout_index=0), or merge "
                       "clusters with a higher cluster.threshold",
             member_key="demos", kind="demonstrations", source="LASA", raw=demos)
 
@@ -479,8 +520,8 @@ class LasaTask(TaskPlugin):
                                if threshold is not None else "paper (files as setups)"),
             "ari": adjusted_rand_index(labels, pattern_labels(demos)),
             "gmr_policy_n_components": fit.get("n_components"),
-            "shapes": list(cfg.task.shapes),
-            "rate": float(cfg.task.rate),
+            "shapes": list(cfg.lasa.shapes),
+            "rate": float(cfg.lasa.rate),
         }
 
     def figures(self, result: LearningResult, run_dir, writer=None) -> list[str]:
