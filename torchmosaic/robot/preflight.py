@@ -22,7 +22,7 @@ from torchmosaic.robot.errors import (
     version_fix,
 )
 
-__all__ = ["check_robot_stack", "check_config"]
+__all__ = ["check_robot_stack", "check_robot_config"]
 
 #: Physics steps of the check (0.02 s at the default 2 ms).
 STEPS = 10
@@ -113,7 +113,7 @@ def check_robot_stack(robot: RobotConfig, bottle: Bottle) -> dict:
     return {"seconds": time.perf_counter() - start, "versions": installed_versions()}
 
 
-def check_config(config: dict) -> None:
+def check_robot_config(config: dict) -> None:
     """:func:`check_robot_stack` for a run config as plain containers (the bottle task's
     pre-flight check, :attr:`torchmosaic.tasks.TaskPlugin.preflight`)."""
     from torchmosaic.robot.evaluation import robot_arguments

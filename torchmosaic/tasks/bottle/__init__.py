@@ -36,7 +36,7 @@ class BottleTask(TaskPlugin):
     evaluation_key = "robot"
     train_command = "python -m torchmosaic.train +exp=b4"
     evaluation_stage = "robot"
-    preflight = "torchmosaic.robot.preflight:check_config"
+    preflight = "torchmosaic.robot.preflight:check_robot_config"
     viewer = "torchmosaic.robot.viewer:view_episode"
 
     def load(self, cfg, *, progress: bool = False) -> EpisodeSet:

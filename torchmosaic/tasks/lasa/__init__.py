@@ -48,12 +48,12 @@ from torchmosaic.tasks.lasa.reproduction import dtw_distance, swept_error_area
 
 __all__ = ["LasaTask", "split_heldout", "reproduce", "reproduce_heldout",
            "reproduction_metrics", "evaluate_reproductions", "load_demos", "check_shapes",
-           "check_config", "Reproductions",
-           "CONTROLLERS"]
+           "check_lasa_config", "Reproductions",
+           "REPRODUCED"]
 
 log = logging.getLogger("torchmosaic")
 
-CONTROLLERS = ("mosaic", "single", "single_pooled", "hard_switch", "own_module", "gmr_policy")
+REPRODUCED = ("mosaic", "single", "single_pooled", "hard_switch", "own_module", "gmr_policy")
 """The reproductions compared: the MOSAIC blend, the single forward/inverse pair over all
 patterns (the bottle's single baseline: its desired next state follows its own reference,
 the barycenter of all patterns), ``single_pooled``: the same pair with MOSAIC's references
@@ -292,7 +292,7 @@ def check_shapes(lasa_cfg) -> None:
                               f"files: {known}); {fix}", key="lasa.shapes", fix=fix)
 
 
-def check_config(config: dict) -> None:
+def check_lasa_config(config: dict) -> None:
     """:func:`check_shapes` for a run config as plain containers (the task's pre-flight
     check, :attr:`torchmosaic.tasks.TaskPlugin.preflight`)."""
     from types import SimpleNamespace
@@ -323,7 +323,7 @@ def load_demos(config) -> tuple[list[LasaDemo], list[int], list[int]]:
 
 
 def reproduce_heldout(controllers: dict, demos, train, held, labels) -> Reproductions:
-    """Reproduce each held-out demonstration with each controller of :data:`CONTROLLERS`.
+    """Reproduce each held-out demonstration with each controller of :data:`REPRODUCED`.
 
     Parameters
     ----------
@@ -341,7 +341,7 @@ def reproduce_heldout(controllers: dict, demos, train, held, labels) -> Reproduc
                        **_options(mosaic)) for i in held]
     run = Reproductions(demos=list(demos), train=list(train), heldout=list(held),
                         labels=[int(v) for v in labels])
-    for name in CONTROLLERS:
+    for name in REPRODUCED:
         run.paths[name], run.responsibilities[name] = [], []
         with torch.no_grad():
             for b, i in enumerate(held):
@@ -368,7 +368,7 @@ def reproduction_metrics(run: Reproductions) -> dict:
         d = run.demos[i]
         entry = {"demo": _demo_name(d), "label": d.label, "cluster": run.labels[i] + 1,
                  "samples": len(d), "sea": {}, "dtw": {}, "end_distance": {}}
-        for name in CONTROLLERS:
+        for name in REPRODUCED:
             path = run.paths[name][b]
             entry["sea"][name] = swept_error_area(path, d.states)
             entry["dtw"][name] = dtw_distance(path, d.states)
@@ -379,7 +379,7 @@ def reproduction_metrics(run: Reproductions) -> dict:
 
     def mean(key):
         return {name: float(np.mean([e[key][name] for e in per_demo]))
-                for name in CONTROLLERS}
+                for name in REPRODUCED}
 
     return {"heldout": per_demo, "sea_mean": mean("sea"), "dtw_mean": mean("dtw"),
             "end_distance_mean": mean("end_distance")}
@@ -463,7 +463,7 @@ def evaluate_reproductions(checkpoint, config: dict, *, run_dir=None, writer=Non
         }, run_dir, writer)
     if writer is not None:
         _log_tensorboard(writer, metrics)
-    for name in CONTROLLERS:
+    for name in REPRODUCED:
         log.info("lasa: %-11s SEA %.0f mm^2, DTW %.2f mm (mean over %d held-out demos)", name,
                  metrics["sea_mean"][name], metrics["dtw_mean"][name], len(held))
     return metrics
@@ -477,7 +477,7 @@ class LasaTask(TaskPlugin):
     evaluation = "torchmosaic.tasks.lasa:evaluate_reproductions"
     evaluation_key = None
     train_command = "python -m torchmosaic.train +exp=lasa"
-    preflight = "torchmosaic.tasks.lasa:check_config"
+    preflight = "torchmosaic.tasks.lasa:check_lasa_config"
     evaluation_stage = "reproduce"
 
     def log(self, writer, metrics: dict) -> None:
