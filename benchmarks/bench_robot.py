@@ -24,7 +24,7 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torchmosaic.bottle import load_bottle  # noqa: E402
+from torchmosaic.data.bottle import load_bottle  # noqa: E402
 from torchmosaic.robot.config import RobotConfig  # noqa: E402
 from torchmosaic.robot.episodes import (  # noqa: E402
     make_episodes,

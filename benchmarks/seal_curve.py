@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> dict:
     if any(b not in TRAINED for b in bottles):
         raise SystemExit(f"only the trained bottles {TRAINED}: the unseen ones stay unseen")
 
-    from torchmosaic.bottle import load_bottle
+    from torchmosaic.data.bottle import load_bottle
     from torchmosaic.robot.config import RobotConfig
     from torchmosaic.robot.evaluation import success_versus_seal
 

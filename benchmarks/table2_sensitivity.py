@@ -63,7 +63,7 @@ def table2_labels(demos) -> torch.Tensor:
 
 
 def _defaults() -> dict:
-    from torchmosaic.bottle import load_bottle
+    from torchmosaic.data.bottle import load_bottle
 
     return {name: load_bottle(name) for name in TRAINED}
 

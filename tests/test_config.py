@@ -11,8 +11,8 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 import torchmosaic.train  # noqa: F401  (registers the schemas in the ConfigStore)
-from torchmosaic.bottle import load_bottle
 from torchmosaic.config import Config, ConfigError, RobotConfig, validate
+from torchmosaic.data.bottle import load_bottle
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
@@ -41,7 +41,7 @@ def test_every_group_option_composes_and_instantiates(group, option):
     assert isinstance(obj, Config)
     assert isinstance(obj.robot, RobotConfig)
     if group == "bottle":
-        # the bottle group is the same bottle torchmosaic.bottle loads without Hydra
+        # the bottle group is the same bottle torchmosaic.data.bottle loads without Hydra
         # and every field of it: a field the file leaves out is Bottle's default, not b4's
         assert obj.bottle == load_bottle(option) and obj.bottle.name == option
 
@@ -231,7 +231,7 @@ def test_override_keys_are_checked_before_composition():
 def _schema_default(parts: list[str], schema: type = Config):
     """The schema class's own default at a dotted key: (True, value), or (False, None) for a
     field without one. A nested group descends by its type, so the bottle group's default is
-    :class:`~torchmosaic.bottle.Bottle`'s, not the default bottle's."""
+    :class:`~torchmosaic.data.bottle.Bottle`'s, not the default bottle's."""
     import dataclasses
     import typing
 
@@ -358,7 +358,9 @@ def test_the_code_checks_the_same_declaration_as_validate():
 
 
 @pytest.mark.parametrize("old, new", [("task.shapes=[Angle]", "lasa.shapes=[Angle]"),
-                                      ("task.rate=10", "lasa.rate=10")])
+                                      ("task.rate=10", "lasa.rate=10"),
+                                      ("mixer.compensation_torque=0.3",
+                                       "mixer.action_offset=[0.3,0]")])
 def test_a_moved_key_names_its_new_place(old, new):
     from torchmosaic.cli import config_groups
     from torchmosaic.config import check_override_keys
@@ -366,6 +368,37 @@ def test_a_moved_key_names_its_new_place(old, new):
     with pytest.raises(ConfigError, match=f"is now {new.split('=')[0]}") as info:
         check_override_keys([old], config_groups())
     assert info.value.key == old.split("=")[0] and info.value.fix == new
+
+
+def test_an_action_offset_of_the_wrong_length_names_the_channels(tmp_path):
+    """mixer.action_offset is one value per action channel of the task: a bad list is a
+    config error at validation (not numbers) or before any model is fitted (its length)."""
+    from torchmosaic.config import Config, DataConfig
+    from torchmosaic.pipeline import fit_modules
+    from torchmosaic.tasks import learn_from_config
+
+    cfg = Config()
+    cfg.mixer.action_offset = ["a"]
+    with pytest.raises(ConfigError) as info:
+        validate(cfg)
+    assert info.value.key == "mixer.action_offset"
+    cfg = Config(data=DataConfig(setups=["b1c3", "b4c3"], repetitions=2,
+                                 heldout_repetitions=[2], n_cycles=2,
+                                 cache_dir=str(tmp_path)))
+    cfg.mixer.action_offset = [0.1, 0.0, 0.0]
+    validate(cfg)
+    fitted = []
+    with pytest.MonkeyPatch.context() as patch:
+        import torchmosaic.pipeline as pipeline
+
+        patch.setattr(pipeline, "fit_modules", lambda *a, **k: fitted.append(1) or
+                      fit_modules(*a, **k))
+        with pytest.raises(ConfigError, match=r"bottle' has 2 action channels "
+                                              r"\['torque', 'grip'\]") as info:
+            learn_from_config(cfg, progress=False)
+    assert info.value.key == "mixer.action_offset" and info.value.fix == \
+        "mixer.action_offset=[0,0]"
+    assert not fitted
 
 
 def test_help_lists_every_key_with_its_description_choices_and_default():

@@ -26,7 +26,6 @@ import pytest
 import torch
 
 from torchmosaic import pipeline
-from torchmosaic.bottle import Bottle
 from torchmosaic.config import (
     ClusterConfig,
     Config,
@@ -38,6 +37,7 @@ from torchmosaic.config import (
     TaskConfig,
     validate,
 )
+from torchmosaic.data.bottle import Bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.tasks import learn_from_config
 from torchmosaic.tasks.bottle import demonstrations
@@ -123,7 +123,7 @@ MIXER_CASES = {  # make_mixer -> MosaicMixer forward / step
     "mixer.smoothing": 0.5,
     "mixer.filter_domain": "responsibility",
     "mixer.responsibility": "conditional",
-    "mixer.compensation_torque": 0.3,
+    "mixer.action_offset": [0.3, 0.0],
     "mixer.desired": "constant",
     "mixer.desired_velocity": 3.0,
 }
@@ -670,11 +670,8 @@ def test_learn_key(key, folders, demos, monkeypatch):
 def _mixer_fingerprint(modules, demos, mixer_cfg: MixerConfig) -> dict:
     from torchmosaic.mosaic import Sequences
 
-    # the bottle task turns mixer.compensation_torque into its action offset
-    offset = [mixer_cfg.compensation_torque if name == "torque" else 0.0
-              for name in demos.task.action_names]
     mixer = pipeline.make_mixer(modules, demos.task, mixer_cfg, episodes=demos.episodes(),
-                                action_offset=offset)
+                                action_offset=mixer_cfg.action_offset)
     seq = Sequences.from_episodes(demos.episodes())
     with torch.no_grad():
         out = mixer(seq.s_t, seq.s_prev, seq.a_prev, seq.s_next)
@@ -702,7 +699,7 @@ def test_mixer_key(key, modules, demos):
 
 def _bottle_fingerprint(bottle_cfg: Bottle) -> dict:
     from torchmosaic._hydra import robot_arguments
-    from torchmosaic.bottle import CAPS, CapFriction
+    from torchmosaic.data.bottle import CAPS, CapFriction
     from torchmosaic.robot.evaluation import bottle_record
     from torchmosaic.robot.scene import Scene
 
@@ -733,7 +730,7 @@ def _robot(**changes) -> RobotConfig:
 
 
 def _episode_fingerprint(cfg: RobotConfig) -> dict:
-    from torchmosaic.bottle import load_bottle
+    from torchmosaic.data.bottle import load_bottle
     from torchmosaic.robot.episodes import _make_policy, make_episodes, ramp_policy_source
 
     specs = make_episodes(load_bottle("b4"), cfg, 3, seed=0)
@@ -798,7 +795,7 @@ def arm_file(tmp_path_factory):
 
 
 def _turn_fingerprint(cfg: RobotConfig, monkeypatch) -> dict:
-    from torchmosaic.bottle import load_bottle
+    from torchmosaic.data.bottle import load_bottle
     from torchmosaic.robot.controller import Episode
     from torchmosaic.robot.episodes import make_episodes, run_episode
 
@@ -922,7 +919,7 @@ def _evaluation_fingerprint(cfg: RobotConfig, monkeypatch, tmp_path) -> dict:
     # the video recorder's frame rate (no GL context needed to read it)
     import mujoco
 
-    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.data.bottle import CAPS, load_bottle
     from torchmosaic.robot.scene import Scene
 
     with monkeypatch.context() as patch:

@@ -41,7 +41,6 @@ LAYER_OF = {
     "torchmosaic.config": "tasks",
     "torchmosaic.robot.config": "tasks",
     "torchmosaic.data.*": "data",
-    "torchmosaic.bottle": "data",                # the cap physics the demonstrations come from
     "torchmosaic.dtw": "dtw/cluster",
     "torchmosaic._dtw_ext": "dtw/cluster",       # dtw's C++ kernel, built at run time
     "torchmosaic.distributed": "dtw/cluster",    # dtw's pairwise tiles on Dask

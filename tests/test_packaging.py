@@ -65,7 +65,7 @@ def test_an_unpacked_wheel_finds_its_own_configs_and_assets(wheel, tmp_path):
     work = tmp_path / "work"
     work.mkdir()
     env = {**os.environ, "PYTHONPATH": str(site)}
-    code = ("import torchmosaic, torchmosaic._resources as r, torchmosaic.bottle as b\n"
+    code = ("import torchmosaic, torchmosaic._resources as r, torchmosaic.data.bottle as b\n"
             "from torchmosaic.robot.scene import ARM_FILE, SCENE_FILE\n"
             "print(torchmosaic.__file__, r.CONF_DIR, b.BOTTLE_DIR, ARM_FILE, SCENE_FILE)\n"
             "assert b.load_bottle('b4').name == 'b4'\n"

@@ -17,7 +17,6 @@ Exact DTW is ``torchmosaic.dtw.dtw``; it is not re-exported here, so that the na
 """
 
 from torchmosaic._version import __version__
-from torchmosaic.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
 from torchmosaic.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -31,6 +30,7 @@ from torchmosaic.cluster import (
     threshold_from_groups,
 )
 from torchmosaic.data import BOTTLE, DemoSet, RecordingError, Segment, preprocess, read_dataset
+from torchmosaic.data.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
 from torchmosaic.dtw import barycenter, pairwise, soft_dtw, soft_dtw_divergence
 from torchmosaic.gmm import GaussianMixture, GaussianMixtureRegression, select_n_components
 from torchmosaic.mosaic import ForwardModel, InternalModel, InverseModel, MosaicMixer

@@ -7,7 +7,7 @@ ConfigStore, so a typo in a key fails at composition; each entry point calls
 
 Groups (``conf/<group>/*.yaml``): ``data``, ``cluster``, ``model``, ``mixer``, ``robot``
 (schema :class:`torchmosaic.robot.config.RobotConfig`), ``bottle`` (schema
-:class:`torchmosaic.bottle.Bottle`), ``logger``, ``task``
+:class:`torchmosaic.data.bottle.Bottle`), ``logger``, ``task``
 (``bottle`` or ``lasa``), ``exp`` (experiments, ``# @package _global_``) and ``hydra``.
 """
 
@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from torchmosaic.bottle import Bottle, bottle_from_dict, load_bottle
 from torchmosaic.cluster import ALGORITHMS
+from torchmosaic.data.bottle import Bottle, bottle_from_dict, load_bottle
 from torchmosaic.data.recording import DEFAULT_SETUPS, FORMATS, ON_ERROR
 from torchmosaic.data.rosbag import DEFAULT_TOPICS
 from torchmosaic.dtw import METHODS, NORMALIZATIONS
@@ -342,8 +342,10 @@ class MixerConfig:
     responsibility : str
         ``"joint"``: eq. 13, the joint likelihood ``p(s_t, s_{t-1}, a_{t-1})``;
         ``"conditional"``: ``p(s_t | s_{t-1}, a_{t-1})`` as in the original MOSAIC.
-    compensation_torque : float
-        Constant torque (N·m) added to the blended command (Algorithm 2, line 16).
+    action_offset : list of float or None
+        A constant added to the blended command, one value per action channel of the task
+        (the bottle: ``[torque N·m, grip N]``; a torque offset is Algorithm 2 line 16's
+        compensation). None (the default): no offset.
     desired : str
         Source of ``s*_{t+1}`` when the caller gives none (the paper names none, so this is
         a choice of ours): ``"progress"`` (the default: the responsibility-weighted velocity
@@ -365,7 +367,7 @@ class MixerConfig:
     filter_domain: str = field(default="log_likelihood",
                                metadata={"choices": FILTER_DOMAINS})
     responsibility: str = field(default="joint", metadata={"choices": RESPONSIBILITIES})
-    compensation_torque: float = 0.0
+    action_offset: list[float] | None = None
     desired: str = field(default="progress", metadata={"choices": DESIRED})
     desired_velocity: float = 1.0
 
@@ -723,7 +725,13 @@ def validate(cfg: Any) -> Any:
     if not 0.0 <= smoothing < 1.0:
         fail("mixer.smoothing", "the low-pass filter coefficient must lie in [0, 1)",
              "set mixer.smoothing=0.95 (0 disables the filter)")
-    number("mixer.compensation_torque")
+    offset = _get(cfg, "mixer.action_offset")
+    if offset is not None:
+        values = [offset] if isinstance(offset, (int, float, str)) else list(offset)
+        if not values or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                             or not math.isfinite(v) for v in values):
+            fail("mixer.action_offset", "must be a list of finite numbers, one per action "
+                 "channel (the bottle: [torque, grip])", "set mixer.action_offset=[0.1,0]")
     number("mixer.desired_velocity")
     # lasa (torchmosaic.tasks.lasa.check_shapes checks the file names, before the run)
     shapes = _get(cfg, "lasa.shapes")
@@ -834,6 +842,8 @@ MOVED_KEYS = {
        for name in ("shapes", "heldout_index", "rate", "scale")},
     "mixer.dt": ("data.rate", "the control period is derived from the one rate, 1 / data.rate "
                  "(1 / lasa.rate for task=lasa)"),
+    "mixer.compensation_torque": ("mixer.action_offset", "the offset is one value per action "
+                                  "channel of the task (the bottle: [torque, grip])"),
 }
 
 
@@ -845,6 +855,8 @@ def _unknown_key_error(key: str, where: str, value: str | None = None) -> Config
                 value = f"{1.0 / float(value):g}"
             except (TypeError, ValueError, ZeroDivisionError):
                 value = None
+        elif key == "mixer.compensation_torque" and value is not None:   # the torque channel
+            value = f"[{value},0]"
         return ConfigError(f"config key {key!r} ({where}) is now {new}: {why}", key=key,
                            fix=f"{new}={'<value>' if value is None else value}")
     known = schema_keys()

@@ -546,7 +546,8 @@ class EpisodeSet:
         What the series are divided by for soft-DTW and the barycenters (default: the
         task's ``scale``).
     action_offset : list of float, shape (d_a,), optional
-        A constant the controllers add to every command (the bottle's compensation torque).
+        The task's own constant added to every command (``mixer.action_offset`` overrides
+        it).
     split_key, split_fix : str, optional
         The config key that chose the held-out episodes and what to type instead, for the
         message about a cluster with no training episode.
@@ -644,6 +645,14 @@ def learn(data: EpisodeSet, task: Task, cfg: Config, *, progress: bool = True,
         log.info("stage %-8s %.2f s", name, seconds[name])
 
     episodes, names = data.episodes, data.names
+    offset = cfg.mixer.action_offset if cfg.mixer.action_offset is not None else \
+        data.action_offset
+    if offset is not None and len(offset) != task.d_a:
+        raise ConfigError(f"mixer.action_offset has {len(offset)} value(s); the task "
+                          f"{task.name!r} has {task.d_a} action channels "
+                          f"{list(task.action_names)}, one value each",
+                          key="mixer.action_offset",
+                          fix=f"mixer.action_offset=[{','.join(['0'] * task.d_a)}]")
     start = time.perf_counter()
     distances, threshold, clustering = discover_modules(
         episodes, task, cfg.cluster, groups=data.groups, scale=data.scale, names=names,
@@ -670,7 +679,7 @@ def learn(data: EpisodeSet, task: Task, cfg: Config, *, progress: bool = True,
     (single_module,), (single_fit,) = fit_modules(episodes, None, task, cfg.model, single=True,
                                                   **fit)
     scale = episode_action_scale(episodes, task, data.train)
-    options = {"action_scale": scale, "action_offset": data.action_offset, "rate": data.rate}
+    options = {"action_scale": scale, "action_offset": offset, "rate": data.rate}
     mosaic = make_mixer(modules, task, cfg.mixer, **options)
     single = make_mixer([single_module], task, cfg.mixer, **options)
     done("model", start)

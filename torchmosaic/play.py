@@ -16,10 +16,10 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, config_help, hydra_run_dir
-from torchmosaic.bottle import bottle_from_dict
 from torchmosaic.checkpoint import load_checkpoint, load_controllers
 from torchmosaic.cli import preflight, remove_unused_run_dir, user_errors
 from torchmosaic.config import validate
+from torchmosaic.data.bottle import bottle_from_dict
 from torchmosaic.tasks import get_task, task_names
 
 __all__ = ["has_display", "display_works", "play", "main"]

@@ -157,7 +157,7 @@ def _log_tensorboard(writer, result: LearningResult, cfg: DictConfig, metrics: d
         "mixer.smoothing": cfg.mixer.smoothing,
         "mixer.filter_domain": cfg.mixer.filter_domain,
         "mixer.responsibility": cfg.mixer.responsibility,
-        "mixer.compensation_torque": cfg.mixer.compensation_torque,
+        "mixer.action_offset": str(cfg.mixer.action_offset),
         "task": plugin.name,
         "model.training": cfg.model.training,
         "model.reg_covar": cfg.model.reg_covar,

@@ -6,7 +6,7 @@
 # kinetic_torque: CALIBRATED, 0.4 x seal (an estimate: the lubricant lowers the running
 #   friction less than the breakaway; Dulal et al. 2018 is qualitative).
 # restiction_torque: estimate, ~1.3 x kinetic (no source measured re-stiction).
-# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# Fields not given here keep the schema's defaults (torchmosaic.data.bottle.Bottle: open_angle
 # 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
 defaults:
   - bottle_schema

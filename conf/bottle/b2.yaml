@@ -5,7 +5,7 @@
 #   a seal that breaks once, but the factor is an estimate; the reference note suggests
 #   0.35 x seal).
 # restiction_torque: estimate, 1.3 x kinetic.
-# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# Fields not given here keep the schema's defaults (torchmosaic.data.bottle.Bottle: open_angle
 # 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
 defaults:
   - bottle_schema

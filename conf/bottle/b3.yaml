@@ -4,7 +4,7 @@
 #   (Voorbij & Steenbekkers 2002); the reference note suggests 2.0 N·m.
 # kinetic_torque: CALIBRATED, ~0.27 x seal ("dry surfaces run a little harder than b2's").
 # restiction_torque: estimate, 1.3 x kinetic.
-# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# Fields not given here keep the schema's defaults (torchmosaic.data.bottle.Bottle: open_angle
 # 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
 defaults:
   - bottle_schema

@@ -7,7 +7,7 @@
 #   with which Table 2 appears on 2 of 5 seeds.
 # kinetic_slope: estimate (no source), the adhesive wearing off along the thread.
 # restiction_torque: estimate, 1.3 x kinetic.
-# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# Fields not given here keep the schema's defaults (torchmosaic.data.bottle.Bottle: open_angle
 # 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
 defaults:
   - bottle_schema

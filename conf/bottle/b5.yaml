@@ -1,5 +1,5 @@
 # Unseen bottle for the robot tests: friction between b2 and b3.
-# Fields not given here keep the schema's defaults (torchmosaic.bottle.Bottle: open_angle
+# Fields not given here keep the schema's defaults (torchmosaic.data.bottle.Bottle: open_angle
 # 8.7 rad, thread_pitch 2.7 mm, kinetic_slope 0, the seal drag and the spreads).
 defaults:
   - bottle_schema

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 
-from torchmosaic.bottle import CAPS, load_bottle
 from torchmosaic.cluster import adjusted_rand_index, agglomerative, threshold_from_groups
 from torchmosaic.data import (
     DEFAULT_SETUPS,
@@ -27,6 +26,7 @@ from torchmosaic.data import (
     write_dataset,
     write_recording,
 )
+from torchmosaic.data.bottle import CAPS, load_bottle
 from torchmosaic.data.recording import TACTILE_COLUMNS
 from torchmosaic.data.synthesize import main as synthesize_main
 from torchmosaic.dtw import pairwise

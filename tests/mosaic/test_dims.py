@@ -546,8 +546,7 @@ def test_step_follows_in_place_and_optimizer_changes():
 
 def test_python_defaults_are_the_apps():
     """MosaicMixer()'s defaults equal MixerConfig's (conf/mixer/default.yaml holds none:
-    tests/test_config.py), its period dt is the app's 1 / data.rate, and the compensation
-    torque is the bottle task's action offset, none by default."""
+    tests/test_config.py), and its period dt is the app's 1 / data.rate."""
     from torchmosaic.config import DataConfig
 
     signature = inspect.signature(MosaicMixer.__init__).parameters
@@ -555,9 +554,6 @@ def test_python_defaults_are_the_apps():
                           .read_text())
     assert conf is None
     for key, value in vars(MixerConfig()).items():
-        if key == "compensation_torque":
-            assert value == 0.0 and signature["action_offset"].default is None
-            continue
         assert signature[key].default == value, key
     assert signature["dt"].default == 1.0 / DataConfig().rate
 

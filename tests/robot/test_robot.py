@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from tests import _forkserver
-from torchmosaic.bottle import CAPS, load_bottle
+from torchmosaic.data.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig, robot_config_from_dict
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -400,7 +400,7 @@ def test_model_path_loads_another_arm_file_and_names_a_missing_one(tmp_path):
 def test_offscreen_video_is_written_atomically(tmp_path):
     """render=true's recorder: offscreen frames (MUJOCO_GL=egl) to an MP4 (or GIF) via a
     temporary file, so no half-written video or temporary is left behind."""
-    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.data.bottle import CAPS, load_bottle
     from torchmosaic.robot.config import RobotConfig
     from torchmosaic.robot.episodes import _VideoRecorder
     from torchmosaic.robot.scene import Scene

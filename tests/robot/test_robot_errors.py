@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from tests import _forkserver
-from torchmosaic.bottle import CAPS, load_bottle
+from torchmosaic.data.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.robot.errors import EpisodeError, RobotModelError, RobotStackError
 

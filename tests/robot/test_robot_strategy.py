@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from torchmosaic.bottle import CAPS, load_bottle
+from torchmosaic.data.bottle import CAPS, load_bottle
 from torchmosaic.robot.config import RobotConfig
 
 

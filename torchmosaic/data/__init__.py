@@ -1,7 +1,7 @@
 """Demonstrations: the synthetic demonstrator, the on-disk recording format, preprocessing.
 
 - :mod:`.synthesize`: a human-like feedback policy on the cap physics of
-  :mod:`torchmosaic.bottle`, writing raw, unsynchronised sensor streams;
+  :mod:`torchmosaic.data.bottle`, writing raw, unsynchronised sensor streams;
 - :mod:`.recording`: the on-disk format (one folder per demonstration);
 - :mod:`.preprocess`: the paper's section 4.2 (synchronise, resample, filter, trim, label)
   into a :class:`DemoSet` of 100 Hz :class:`Segment` s.

@@ -2,7 +2,7 @@
 
 The paper's recordings (sec. 4.1) are not public, so this module stands in for the person and
 the three sensor rigs. It is *not* a template per cluster: a simulated hand and wrist turn the
-cap of :class:`torchmosaic.bottle.CapFriction` under a human-like feedback policy, and no code
+cap of :class:`torchmosaic.data.bottle.CapFriction` under a human-like feedback policy, and no code
 branches on a bottle, setup or cluster. The Table 2 membership, however, is a calibration
 target: several bottle parameters (b1's seal, the kinetic torques, the seal drag) were tuned
 until the clustering reproduced it, and with the sourced values it does not appear
@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from torchmosaic.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
+from torchmosaic.data.bottle import CAPS, Bottle, Cap, CapFriction, load_bottle
 from torchmosaic.progress import progress
 
 from .recording import (
@@ -346,7 +346,7 @@ def demonstrate(bottle, cap: Cap, rng: np.random.Generator, *,
     """The demonstrator opening one bottle, as physics only (no sensor streams).
 
     The same feedback policy and trial variability as :func:`synthesize_one`, on a given
-    (possibly unseen or randomized) :class:`~torchmosaic.bottle.Bottle`: the reference
+    (possibly unseen or randomized) :class:`~torchmosaic.data.bottle.Bottle`: the reference
     strategy ("the human") the robot evaluation compares its controllers with.
 
     Parameters

@@ -10,7 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-from torchmosaic.bottle import CAPS
+from torchmosaic.data.bottle import CAPS
 
 __all__ = ["RobotConfig", "robot_config_from_dict", "CONTROLLERS", "PREVIOUS_ACTIONS",
            "CAP_NAMES"]
@@ -58,7 +58,7 @@ class RobotConfig:
         Standard deviation (N·m) of the torque reading.
     friction_randomization : float or None
         None (the default): each episode's bottle is re-tightened as the demonstrator's was
-        (:meth:`torchmosaic.bottle.Bottle.retightened`, the bottle's ``seal_spread`` and
+        (:meth:`torchmosaic.data.bottle.Bottle.retightened`, the bottle's ``seal_spread`` and
         ``thread_spread``), so a trained bottle is evaluated on its demonstrated
         distribution. A number r scales every friction torque by one factor uniform in
         ``1 +- r`` instead (0.15 = +-15 %, the default of earlier versions).

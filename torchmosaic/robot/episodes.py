@@ -3,7 +3,7 @@
 Episode ``i`` of a bottle is the same for every controller: its bottle friction, wrist-angle
 noise level and grasp offset come from ``numpy.random.default_rng([seed, i])``, so the
 baselines run on exactly the episodes MOSAIC runs on. The friction is drawn as the
-demonstrator's was, by :meth:`torchmosaic.bottle.Bottle.retightened` (the bottle's
+demonstrator's was, by :meth:`torchmosaic.data.bottle.Bottle.retightened` (the bottle's
 ``seal_spread`` and ``thread_spread``): a trained bottle is evaluated on the distribution it
 was demonstrated on. ``robot.friction_randomization`` (a number) scales every friction torque
 by one factor uniform in ``1 +- r`` instead, as earlier versions did.
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from torchmosaic.bottle import CAPS, Bottle
+from torchmosaic.data.bottle import CAPS, Bottle
 from torchmosaic.progress import bar
 from torchmosaic.robot.config import RobotConfig
 
@@ -117,7 +117,7 @@ def _kinematics(model_path: str | None):
 @functools.lru_cache(maxsize=16)
 def _grasp_pose(model_path: str | None, cap_name: str, physics_dt: float) -> np.ndarray:
     """IK of the initial pose at the nominal cap position (the robot ignores the offset)."""
-    from torchmosaic.bottle import load_bottle
+    from torchmosaic.data.bottle import load_bottle
     from torchmosaic.robot.controller import Q7_START
     from torchmosaic.robot.scene import Scene
 
@@ -335,7 +335,7 @@ def tune_ramp(cfg: RobotConfig, *, bottles=("b1", "b4"), episodes: int = 10, see
         ``{"ramp_max_torque", "ramp_grip_ratio", "ramp_rate", "safety", "bottles",
         "episodes", "seed", "trials": [[safety, torque, {bottle: successes}], ...]}``.
     """
-    from torchmosaic.bottle import load_bottle
+    from torchmosaic.data.bottle import load_bottle
 
     cap = CAPS[cfg.cap]
     torques = np.round(np.arange(0.3, 5.01, 0.1), 2) if torques is None else np.asarray(torques)

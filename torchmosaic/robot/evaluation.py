@@ -11,7 +11,7 @@ of the MuJoCo iiwa scene and writes, into ``<run_dir>/robot/``:
 - ``episode_<controller>_0.mp4`` when ``robot.render`` is true (offscreen, ``MUJOCO_GL=egl``).
 
 It takes a checkpoint, a :class:`~torchmosaic.robot.config.RobotConfig` and a
-:class:`~torchmosaic.bottle.Bottle`, not a Hydra config: ``python -m torchmosaic.evaluate``
+:class:`~torchmosaic.data.bottle.Bottle`, not a Hydra config: ``python -m torchmosaic.evaluate``
 and ``python -m torchmosaic.train`` (``robot.evaluate=true``) both call it.
 """
 
@@ -29,7 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")      # offscreen rendering (render=tru
 import numpy as np  # noqa: E402
 
 from torchmosaic._io import atomic_write_json, write_png  # noqa: E402
-from torchmosaic.bottle import Bottle, load_bottle  # noqa: E402
+from torchmosaic.data.bottle import Bottle, load_bottle  # noqa: E402
 from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
 from torchmosaic.robot.config import RobotConfig  # noqa: E402
 
@@ -106,7 +106,7 @@ def run_human(specs, robot: RobotConfig) -> dict:
     dict
         ``{"summary": metrics.json entry, "profiles": per run, per cycle (T, 3) arrays}``.
     """
-    from torchmosaic.bottle import CAPS
+    from torchmosaic.data.bottle import CAPS
     from torchmosaic.data.synthesize import demonstrate
     from torchmosaic.robot.metrics import grip_statistics, human_profile
 
@@ -153,7 +153,7 @@ def robot_arguments(config: dict) -> dict:
     dict
         ``{"robot": RobotConfig, "bottle": Bottle, "episodes": int, "seed": int}``.
     """
-    from torchmosaic.bottle import bottle_from_dict
+    from torchmosaic.data.bottle import bottle_from_dict
     from torchmosaic.robot.config import robot_config_from_dict
 
     robot = robot_config_from_dict(dict(config.get("robot") or {}))
@@ -195,7 +195,7 @@ def _training_reference(checkpoint: dict, bottle: str, cap: str) -> dict:
     clustering's labels for a trained setup, else the nearest cluster by the clustering's
     distance to the human's cycles on the nominal bottle).
     """
-    from torchmosaic.bottle import CAPS, load_bottle
+    from torchmosaic.data.bottle import CAPS, load_bottle
     from torchmosaic.data.synthesize import demonstrate
     from torchmosaic.dtw import pairwise
     from torchmosaic.robot.metrics import human_profile
@@ -580,7 +580,7 @@ def success_versus_seal(checkpoint, robot: RobotConfig, bottle: Bottle | str, *,
     re-tightening spread: ``friction_randomization=0``), and runs ``episodes`` randomized
     episodes (sensor noise, grasp offset) of every controller of ``robot.controllers``, the
     human included, on the same episodes. The demonstrations of a trained bottle span about
-    +-12 % around its nominal seal (:attr:`~torchmosaic.bottle.Bottle.seal_spread`), so the
+    +-12 % around its nominal seal (:attr:`~torchmosaic.data.bottle.Bottle.seal_spread`), so the
     points outside that measure generalization beyond what was shown.
 
     Parameters

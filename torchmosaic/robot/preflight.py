@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from torchmosaic.bottle import CAPS, Bottle
+from torchmosaic.data.bottle import CAPS, Bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.robot.errors import (
     RobotError,

@@ -2,7 +2,7 @@
 
 The arm and hand come from ``assets/iiwa14.xml`` (or ``RobotConfig.model_path``); the table,
 bottle and cap from ``assets/scene_bottle.xml``, which includes the arm file. The cap-bottle
-friction is the one model of :class:`torchmosaic.bottle.CapFriction`, applied on the cap
+friction is the one model of :class:`torchmosaic.data.bottle.CapFriction`, applied on the cap
 hinge every physics step by :class:`CapHinge`:
 
 - stuck (sealed, or re-stuck after a stop): the equality ``seal_lock`` holds the hinge at its
@@ -32,7 +32,7 @@ import mujoco
 import numpy as np
 
 from torchmosaic._resources import ASSET_DIR  # the shipped MJCF files
-from torchmosaic.bottle import Bottle, Cap, CapFriction
+from torchmosaic.data.bottle import Bottle, Cap, CapFriction
 from torchmosaic.robot.errors import RobotModelError
 
 __all__ = [

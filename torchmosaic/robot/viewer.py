@@ -13,7 +13,7 @@ import time
 import mujoco.viewer
 import numpy as np
 
-from torchmosaic.bottle import CAPS, Bottle
+from torchmosaic.data.bottle import CAPS, Bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.robot.controller import Episode
 from torchmosaic.robot.episodes import _grasp_pose, _kinematics, _make_policy, make_episodes

@@ -4,9 +4,8 @@ Episodes are the preprocessed turning cycles of the demonstrations (sec. 4.1-4.2
 :mod:`~torchmosaic.tasks.bottle.demonstrations`): state the cap angle, actions the torque
 and the grip force (:data:`torchmosaic.data.BOTTLE`). Same-setup groups are setup x cycle
 (the paper's threshold rule), the folds of held-out model selection are the repetitions,
-and ``data.heldout_repetitions`` are held out. The compensation torque
-(``mixer.compensation_torque``, Algorithm 2 line 16) is the task's action offset on the
-torque channel. Its evaluation hook is the MuJoCo robot
+and ``data.heldout_repetitions`` are held out. A compensation torque (Algorithm 2 line 16)
+is the generic ``mixer.action_offset=[torque,0]``. Its evaluation hook is the MuJoCo robot
 (:func:`torchmosaic.robot.evaluation.evaluate_checkpoint`, when ``robot.evaluate``).
 """
 
@@ -44,8 +43,6 @@ class BottleTask(TaskPlugin):
         train, heldout = demonstrations.split_repetitions(demos, cfg.data.heldout_repetitions)
         from torchmosaic.tasks.bottle.figures import group_name
 
-        offset = [float(cfg.mixer.compensation_torque) if name == "torque" else 0.0
-                  for name in BOTTLE.action_names]
         return EpisodeSet(
             episodes=demos.episodes(), train=train, heldout=heldout,
             names=[f"{s.label} r{s.repetition}" for s in demos.segments],
@@ -53,7 +50,7 @@ class BottleTask(TaskPlugin):
             group_names=[group_name(s) for s in demos.segments],
             folds=[int(s.repetition) for s in demos.segments], scale=demos.feature_scale,
             rate=float(cfg.data.rate),
-            action_offset=offset, split_key="data.heldout_repetitions",
+            split_key="data.heldout_repetitions",
             split_fix="hold out another repetition (data.heldout_repetitions=[1]), or merge "
                       "clusters with a higher cluster.threshold",
             member_key="segments", kind="segments", source=source, raw=demos)

@@ -29,7 +29,7 @@ __all__ = ["data_hash", "load_demonstrations", "zscore_feature_scale", "split_re
 log = logging.getLogger("torchmosaic")
 
 _PACKAGE = Path(__file__).resolve().parents[2]
-_SYNTH_FILES = ("data/synthesize.py", "data/recording.py", "bottle.py")
+_SYNTH_FILES = ("data/synthesize.py", "data/recording.py", "data/bottle.py")
 
 
 def data_hash(data: DataConfig) -> str:
