@@ -16,19 +16,13 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, config_help, hydra_run_dir
-from torchmosaic.checkpoint import load_checkpoint, load_controllers
 from torchmosaic.cli import preflight, remove_unused_run_dir, user_errors
 from torchmosaic.config import validate
-from torchmosaic.data.bottle import bottle_from_dict
 from torchmosaic.tasks import get_task, task_names
 
 __all__ = ["has_display", "display_works", "play", "main"]
 
 log = logging.getLogger("torchmosaic")
-
-#: Turning angle per cycle (rad) when neither the config nor the checkpoint gives one (the
-#: value of torchmosaic.robot.evaluation, not imported here: it sets MUJOCO_GL=egl).
-DEFAULT_CYCLE_ANGLE = 1.6
 
 NO_DISPLAY = (
     "no display found (DISPLAY / WAYLAND_DISPLAY unset), so MuJoCo's interactive viewer cannot "
@@ -100,29 +94,17 @@ def play(cfg: DictConfig, log_dir=None) -> int:
         print(STALE_DISPLAY.format(display=f"DISPLAY={display}" if display else "(none)"),
               file=sys.stderr)
         return 2
-    from torchmosaic.robot.config import robot_config_from_dict
-    from torchmosaic.robot.episodes import mixer_policy_source, ramp_policy_source
-    from torchmosaic.robot.evaluation import check_bottle_task
-    from torchmosaic.robot.viewer import view_episode
-
-    robot = robot_config_from_dict(OmegaConf.to_container(cfg.robot, resolve=True))
-    bottle = bottle_from_dict(OmegaConf.to_container(cfg.bottle, resolve=True))
-    cycle_angle = robot.cycle_angle or DEFAULT_CYCLE_ANGLE
-    if cfg.get("checkpoint"):
-        checkpoint = load_checkpoint(cfg.checkpoint)
-        name = next(c for c in robot.controllers if c != "ramp") if any(
-            c != "ramp" for c in robot.controllers) else "mosaic"
-        controllers = load_controllers(checkpoint, source=cfg.checkpoint)
-        check_bottle_task(controllers, cfg.checkpoint)
-        source = mixer_policy_source(controllers[name])
-        cycle_angle = robot.cycle_angle or float(checkpoint.get("cycle_angle")
-                                                 or DEFAULT_CYCLE_ANGLE)
-    else:
-        log.info("no checkpoint given: playing the torque-ramp baseline")
-        source = ramp_policy_source(robot)
-    view_episode(source, robot, bottle, cycle_angle=cycle_angle, seed=int(cfg.seed),
-                 log_dir=log_dir)
+    # the task's viewer (the bottle's: torchmosaic.robot.viewer.play_config)
+    viewer = _resolve_viewer(plugin.viewer)
+    viewer(OmegaConf.to_container(cfg, resolve=True), log_dir=log_dir)
     return 0
+
+
+def _resolve_viewer(target: str):
+    import importlib
+
+    module, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module), attribute)
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name=CONFIG_NAME)

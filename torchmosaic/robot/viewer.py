@@ -19,7 +19,7 @@ from torchmosaic.robot.controller import Episode
 from torchmosaic.robot.episodes import _grasp_pose, _kinematics, _make_policy, make_episodes
 from torchmosaic.robot.scene import Scene
 
-__all__ = ["view_episode"]
+__all__ = ["play_config", "view_episode"]
 
 
 @contextlib.contextmanager
@@ -88,3 +88,48 @@ def view_episode(source: tuple, robot: RobotConfig, bottle: Bottle, *, cycle_ang
         while viewer.is_running():
             time.sleep(0.05)
     return result
+
+
+def play_config(config: dict, *, log_dir=None) -> None:
+    """The bottle task's viewer (:attr:`torchmosaic.tasks.TaskPlugin.viewer`): one episode of
+    ``config``'s first configured controller (or the ramp without a checkpoint) on its bottle,
+    in MuJoCo's interactive viewer.
+
+    Parameters
+    ----------
+    config : dict
+        The run config as plain containers: ``robot``, ``bottle``, ``checkpoint``, ``seed``.
+    log_dir : path, optional
+        Where MuJoCo may write ``MUJOCO_LOG.TXT``.
+    """
+    import logging
+
+    from torchmosaic.checkpoint import check_task, load_checkpoint, load_controllers
+    from torchmosaic.data import BOTTLE
+    from torchmosaic.data.bottle import bottle_from_dict
+    from torchmosaic.robot.config import robot_config_from_dict
+    from torchmosaic.robot.episodes import mixer_policy_source, ramp_policy_source
+
+    # torchmosaic.robot.evaluation's default, not imported here: it sets MUJOCO_GL=egl,
+    # which the interactive viewer must not get
+    default_cycle_angle = 1.6
+
+    robot = robot_config_from_dict(dict(config.get("robot") or {}))
+    bottle = bottle_from_dict(dict(config["bottle"]))
+    cycle_angle = robot.cycle_angle or default_cycle_angle
+    path = config.get("checkpoint")
+    if path:
+        checkpoint = load_checkpoint(path)
+        name = next((c for c in robot.controllers if c != "ramp"), "mosaic")
+        controllers = load_controllers(checkpoint, source=path)
+        check_task(controllers, BOTTLE, path,
+                   fix="pass a checkpoint of a bottle run (python -m torchmosaic.train +exp=b4)")
+        source = mixer_policy_source(controllers[name])
+        cycle_angle = robot.cycle_angle or float(checkpoint.get("cycle_angle")
+                                                 or default_cycle_angle)
+    else:
+        logging.getLogger("torchmosaic").info("no checkpoint given: playing the torque-ramp "
+                                              "baseline")
+        source = ramp_policy_source(robot)
+    view_episode(source, robot, bottle, cycle_angle=cycle_angle, seed=int(config.get("seed", 0)),
+                 log_dir=log_dir)

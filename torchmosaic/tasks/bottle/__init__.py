@@ -36,7 +36,7 @@ class BottleTask(TaskPlugin):
     train_command = "python -m torchmosaic.train +exp=b4"
     evaluation_stage = "robot"
     preflight = "torchmosaic.robot.preflight:check_robot_config"
-    viewer = "torchmosaic.robot.viewer:view_episode"
+    viewer = "torchmosaic.robot.viewer:play_config"
 
     def load(self, cfg, *, progress: bool = False) -> EpisodeSet:
         demos, source = demonstrations.load_demonstrations(cfg.data, progress=progress)
