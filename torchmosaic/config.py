@@ -294,8 +294,8 @@ class ModelConfig:
         behind the default.
     training : str
         ``"em"`` (EM per module, the default) or ``"gradient"`` (EM, then joint gradient
-        fine-tuning of every GMM through the mixer on the action-prediction loss; the bottle
-        task only: ``task=lasa`` has no fine-tuning stage and rejects ``gradient``).
+        fine-tuning of every GMM through the mixer on the action-prediction loss; every task,
+        in the learning half they share).
     gradient_steps : int
         Optimizer steps of the fine-tuning.
     gradient_lr : float
@@ -714,9 +714,6 @@ def validate(cfg: Any) -> Any:
     for key in ("model.inverse_reg_per_demo", "model.forward_reg_per_demo"):
         if number(key) < 0:
             fail(key, "must be >= 0", f"set {key}=0 (off) or e.g. 0.02")
-    if _get(cfg, "model.training") == "gradient" and _get(cfg, "task.name") == "lasa":
-        fail("model.training", "the LASA task has no fine-tuning stage (only the bottle's "
-             "learning half fine-tunes), so it would be ignored", "set model.training=em")
     integer("model.gradient_steps", 1)
     positive("model.gradient_lr")
     integer("model.gradient_batch", 1)
