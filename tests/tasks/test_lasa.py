@@ -417,6 +417,17 @@ def test_train_lasa_end_to_end(tmp_path):
     assert metrics["robot"] is None
     ckpt = load_checkpoint(run / "checkpoint.pt")
     assert ckpt is not None
+    # the evaluation hook from the checkpoint alone (python -m torchmosaic.evaluate
+    # +exp=lasa checkpoint=...): the same reproductions as the training run's
+    from torchmosaic.evaluate import evaluate
+
+    with initialize_config_dir(config_dir=str(conf), version_base="1.3"):
+        again = compose("config", overrides=[*overrides, f"checkpoint={run / 'checkpoint.pt'}"])
+    evaluated = evaluate(again, run_dir=tmp_path / "evaluate")
+    assert evaluated["task"] == "lasa"
+    for key in ("sea_mean", "dtw_mean", "end_distance_mean", "heldout"):
+        assert evaluated[key] == metrics[key], key
+    assert {"reproductions.png", "responsibilities.png"} <= set(evaluated["figures"])
 
 
 def test_reproduce_feeds_back_its_own_state():
