@@ -555,6 +555,8 @@ class EpisodeSet:
         The episodes' sampling rate (Hz): the controllers' control period is ``1 / rate``.
     member_key : str
         The key under which metrics.json lists a cluster's members.
+    member_names : list of str, optional
+        How metrics.json and the checkpoint name each episode (default: ``names``).
     kind : str
         What the task calls its episodes, for messages (``"segments"``).
     source : str
@@ -577,6 +579,7 @@ class EpisodeSet:
     split_fix: str | None = None
     rate: float | None = None
     member_key: str = "episodes"
+    member_names: list | None = None
     kind: str = "episodes"
     source: str = ""
     raw: object = None

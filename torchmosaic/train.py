@@ -71,13 +71,14 @@ def metrics_from_result(result: LearningResult, plugin: TaskPlugin | None = None
     task's own entries (``plugin.metrics``) over the learning half's."""
     data = result.data
     labels = result.clustering.labels.tolist()
+    members_named = _member_names(data)
     clusters = []
     for j in range(result.clustering.n_clusters):
         members = [i for i, c in enumerate(labels) if c == j]
         clusters.append({
             "size": len(members),
             "labels": sorted({data.labels[i] for i in members}) if data.labels else [],
-            data.member_key: [data.names[i] if data.names else str(i) for i in members],
+            data.member_key: [members_named[i] for i in members],
         })
     n_components = [{"forward": f["n_components"]["forward"],
                      "inverse": f["n_components"]["inverse"]} for f in result.module_fits]
@@ -118,6 +119,11 @@ def metrics_from_result(result: LearningResult, plugin: TaskPlugin | None = None
     if plugin is not None:
         metrics.update(plugin.metrics(result, cfg))
     return metrics
+
+
+def _member_names(data) -> list[str]:
+    """How metrics.json and the checkpoint name each episode."""
+    return list(data.member_names or data.names or [str(i) for i in range(len(data.episodes))])
 
 
 def _write_figures(result: LearningResult, run_dir: Path, writer, plugin: TaskPlugin
@@ -276,7 +282,7 @@ def _run_task(cfg: DictConfig, plain: Config, plugin: TaskPlugin, run_dir: Path,
             config=config, cluster_labels=result.clustering.labels.clone(),
             metrics={k: v for k, v in metrics.items() if k in ("n_modules", "heldout_rmse",
                                                                  "n_components")},
-            **{"segment_labels": list(data.names or []), **extras})
+            **{"segment_labels": _member_names(data), **extras})
         if cfg.logger.figures:
             metrics["figures"] = _write_figures(result, run_dir, writer, plugin)
         metrics["stage_seconds"]["save"] = time.perf_counter() - start

@@ -53,28 +53,19 @@ class BottleTask(TaskPlugin):
             split_key="data.heldout_repetitions",
             split_fix="hold out another repetition (data.heldout_repetitions=[1]), or merge "
                       "clusters with a higher cluster.threshold",
-            member_key="segments", kind="segments", source=source, raw=demos)
+            member_key="segments", kind="segments",
+            member_names=[f"{s.label}_r{s.repetition}" for s in demos.segments],
+            source=source, raw=demos)
 
     def extras(self, result: LearningResult, cfg, *, progress: bool = False) -> dict:
         demos = result.demos
         return {"cycle_angle": cycle_angle(demos, result.train_indices),
                 "robot_reference": robot_reference(demos, result.clustering.labels,
                                                    result.train_indices, result.single,
-                                                   cfg.cluster),
-                "segment_labels": [f"{s.label}_r{s.repetition}" for s in demos.segments]}
+                                                   cfg.cluster)}
 
     def metrics(self, result: LearningResult, cfg) -> dict:
-        demos = result.demos
-        labels = result.clustering.labels.tolist()
-        clusters = []
-        for j in range(result.clustering.n_clusters):
-            members = [i for i, c in enumerate(labels) if c == j]
-            clusters.append({
-                "size": len(members),
-                "labels": sorted({demos[i].label for i in members}),
-                "segments": [f"{demos[i].label}_r{demos[i].repetition}" for i in members],
-            })
-        return {"clusters": clusters, "cycle_angle": cycle_angle(demos, result.train_indices)}
+        return {"cycle_angle": cycle_angle(result.demos, result.train_indices)}
 
     def hparams(self, cfg) -> dict:
         return {"bottle": cfg.bottle.name}
