@@ -51,7 +51,7 @@ from torchmosaic.robot.evaluation import (  # noqa: F401  (the library half, re-
     run_robot_evaluation,
     summarize,
 )
-from torchmosaic.tasks import evaluation_hook, get_task, preflight_check, task_names
+from torchmosaic.tasks import get_task, task_hook, task_names
 
 __all__ = ["run_robot_evaluation", "summarize", "evaluate", "main"]
 
@@ -65,14 +65,14 @@ def evaluate(cfg: DictConfig, run_dir: str | Path | None = None) -> dict:
     if run_dir is None:
         run_dir = hydra_run_dir() or "outputs/evaluate"
     plugin = get_task(cfg.task.name)
-    hook = evaluation_hook(plugin)
+    hook = task_hook(plugin, "evaluation")
     if hook is None:
         having = [name for name in task_names() if get_task(name).evaluation is not None]
         raise ConfigError(f"task.name={plugin.name}: this task has no evaluation hook; the "
                           f"tasks that have one are {having}", key="task.name",
                           fix=f"task.name={having[0]}" if having else None)
     config = OmegaConf.to_container(cfg, resolve=True)
-    check = preflight_check(plugin)
+    check = task_hook(plugin, "preflight")
     if check is not None:     # e.g. a broken robot stack stops here, in seconds
         check(config)
     source = cfg.get("checkpoint")

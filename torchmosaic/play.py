@@ -18,7 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, config_help, hydra_run_dir
 from torchmosaic.cli import preflight, remove_unused_run_dir, user_errors
 from torchmosaic.config import validate
-from torchmosaic.tasks import get_task, task_names
+from torchmosaic.tasks import get_task, task_hook, task_names
 
 __all__ = ["has_display", "display_works", "play", "main"]
 
@@ -95,16 +95,9 @@ def play(cfg: DictConfig, log_dir=None) -> int:
               file=sys.stderr)
         return 2
     # the task's viewer (the bottle's: torchmosaic.robot.viewer.play_config)
-    viewer = _resolve_viewer(plugin.viewer)
+    viewer = task_hook(plugin, "viewer")
     viewer(OmegaConf.to_container(cfg, resolve=True), log_dir=log_dir)
     return 0
-
-
-def _resolve_viewer(target: str):
-    import importlib
-
-    module, _, attribute = target.partition(":")
-    return getattr(importlib.import_module(module), attribute)
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_PATH, config_name=CONFIG_NAME)

@@ -45,9 +45,9 @@ from torchmosaic._version import __version__
 from torchmosaic.checkpoint import save_checkpoint
 from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, tensorboard_writer
 from torchmosaic.config import Config, ConfigError, validate
-from torchmosaic.pipeline import LearningResult, learn
+from torchmosaic.pipeline import LearningResult
 from torchmosaic.progress import bar
-from torchmosaic.tasks import TaskPlugin, evaluation_hook, get_task, preflight_check
+from torchmosaic.tasks import TaskPlugin, get_task, learn_from_config, task_hook
 
 __all__ = ["train", "main", "register_configs", "metrics_from_result", "prepare_run_dir",
            "release_run_dir", "hydra_run_dir"]
@@ -213,7 +213,7 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
     plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
     plugin = get_task(plain.task.name)
     config = OmegaConf.to_container(cfg, resolve=True)
-    check = preflight_check(plugin) if plugin.evaluates(config) else None
+    check = task_hook(plugin, "preflight") if plugin.evaluates(config) else None
     if check is not None:
         # e.g. the bottle's: MuJoCo imports, the scene compiles and steps, before any
         # learning; a broken robot stack stops the run in seconds, not after the learning
@@ -252,7 +252,7 @@ def _run_task(cfg: DictConfig, plain: Config, plugin: TaskPlugin, run_dir: Path,
     checkpoint, metrics and figures, then the task's evaluation hook (if it runs)."""
     progress = bool(cfg.logger.progress)
     config = OmegaConf.to_container(cfg, resolve=True)
-    hook = evaluation_hook(plugin) if plugin.evaluates(config) else None
+    hook = task_hook(plugin, "evaluation") if plugin.evaluates(config) else None
     hook_stage = getattr(plugin, "evaluation_stage", plugin.evaluation_key or "evaluation")
     stages = ["data", "cluster", "model"] + (["gradient"] if cfg.model.training == "gradient"
                                              else []) + ["evaluate", "save"]
@@ -265,15 +265,9 @@ def _run_task(cfg: DictConfig, plain: Config, plugin: TaskPlugin, run_dir: Path,
         overall.update(1)
 
     try:
-        start = time.perf_counter()
-        data = plugin.load(plain, progress=progress)
-        log.info("data: %d episodes (%d train, %d held out)", len(data.episodes),
-                 len(data.train), len(data.heldout))
-        data_seconds = time.perf_counter() - start
-        stage_done("data", data_seconds)
-        log.info("stage %-8s %.2f s", "data", data_seconds)
-        result = learn(data, plugin.task, plain, progress=progress, on_stage=stage_done)
-        result.stage_seconds = {"data": data_seconds, **result.stage_seconds}
+        result = learn_from_config(plain, plugin=plugin, progress=progress,
+                                   on_stage=stage_done)
+        data = result.data
         start = time.perf_counter()
         extras = plugin.extras(result, plain, progress=progress)
         metrics = metrics_from_result(result, plugin, plain)

@@ -28,8 +28,8 @@ from pathlib import Path
 from torchmosaic.pipeline import EpisodeSet, LearningResult, learn
 from torchmosaic.task import Task
 
-__all__ = ["TaskPlugin", "get_task", "register_task", "task_names", "evaluation_hook",
-           "preflight_check", "learn_from_config", "TaskNotFoundError"]
+__all__ = ["TaskPlugin", "get_task", "register_task", "task_names", "task_hook",
+           "learn_from_config", "TaskNotFoundError"]
 
 
 class TaskNotFoundError(ValueError):
@@ -146,7 +146,7 @@ def get_task(name: str) -> TaskPlugin:
     return plugin() if isinstance(plugin, type) else plugin
 
 
-def learn_from_config(cfg, *, progress: bool = True,
+def learn_from_config(cfg, *, plugin: TaskPlugin | None = None, progress: bool = True,
                       on_stage: Callable[[str, float], None] | None = None) -> LearningResult:
     """The learning half of ``cfg.task.name`` on the episodes of ``cfg``: the task's
     :meth:`~TaskPlugin.load`, then :func:`torchmosaic.pipeline.learn`.
@@ -155,28 +155,32 @@ def learn_from_config(cfg, *, progress: bool = True,
     ----------
     cfg : Config
         A validated config (dataclasses).
+    plugin : TaskPlugin, optional
+        The task (default: ``get_task(cfg.task.name)``).
     progress : bool
     on_stage : callable(name, seconds), optional
         Called after each stage (``data`` first).
     """
+    import logging
     import time
 
-    plugin = get_task(cfg.task.name)
+    plugin = get_task(cfg.task.name) if plugin is None else plugin
     start = time.perf_counter()
     data = plugin.load(cfg, progress=progress)
     seconds = time.perf_counter() - start
+    log = logging.getLogger("torchmosaic")
+    log.info("data: %d episodes (%d train, %d held out)", len(data.episodes), len(data.train),
+             len(data.heldout))
     if on_stage is not None:
         on_stage("data", seconds)
+    log.info("stage %-8s %.2f s", "data", seconds)
     result = learn(data, plugin.task, cfg, progress=progress, on_stage=on_stage)
     result.stage_seconds = {"data": seconds, **result.stage_seconds}
     return result
 
 
-def evaluation_hook(plugin: TaskPlugin) -> Callable | None:
-    """The task's evaluation function, imported (None if it has none)."""
-    return None if plugin.evaluation is None else _resolve(plugin.evaluation)
-
-
-def preflight_check(plugin: TaskPlugin) -> Callable | None:
-    """The task's pre-flight check, imported (None if it has none)."""
-    return None if plugin.preflight is None else _resolve(plugin.preflight)
+def task_hook(plugin: TaskPlugin, name: str) -> Callable | None:
+    """The plug-in's hook ``name`` (``"evaluation"``, ``"preflight"`` or ``"viewer"``),
+    imported from its ``"module:function"``; None if the task has none."""
+    target = getattr(plugin, name)
+    return None if target is None else _resolve(target)
