@@ -420,7 +420,7 @@ class TaskConfig:
         the ``data`` group and the robot stage do not).
     """
 
-    name: str = field(default="bottle", metadata={"choices": TASKS})
+    name: str = field(default="bottle", metadata={"choices": known_tasks})
 
 
 @dataclass
@@ -515,10 +515,14 @@ def option_choices(schema: type = Config) -> dict[str, tuple[tuple, Any]]:
     """``{key: (allowed values, default)}`` of every option that declares its choices.
 
     The choices are the field's ``metadata["choices"]``: the very tuple that the code using
-    the option checks (:data:`torchmosaic.mosaic.mixer.FILTER_DOMAINS`, ...). For a list
+    the option checks (:data:`torchmosaic.mosaic.mixer.FILTER_DOMAINS`, ...), or a function
+    that returns it when the choices can grow (``task.name``: :func:`known_tasks`). For a list
     option (``robot.controllers``) they are the allowed entries.
     """
-    return {key: (f.metadata["choices"], _field_default(f))
+    def resolved(choices):
+        return tuple(choices()) if callable(choices) else choices
+
+    return {key: (resolved(f.metadata["choices"]), _field_default(f))
             for key, f in schema_fields(schema).items() if "choices" in f.metadata}
 
 
@@ -634,8 +638,6 @@ def validate(cfg: Any) -> Any:
             fail(key, f"must be an integer >= {low}", f"set {key}=<an integer >= {low}>")
 
     for key, (options, default) in option_choices().items():
-        if key == "task.name":         # the shipped tasks and the registered ones
-            options = known_tasks()
         value = _get(cfg, key)
         for item in (value if isinstance(value, (list, tuple)) or type(value).__name__ ==
                      "ListConfig" else [value]):
