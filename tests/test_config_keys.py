@@ -955,13 +955,13 @@ def learned(folders):
 
 
 def _app_fingerprint(cfg, learned, monkeypatch, run_dir: Path, capsys) -> dict:
-    from torchmosaic import tasks, train
+    from torchmosaic import train
     from torchmosaic.robot import evaluation, preflight
     from torchmosaic.tasks import bottle, lasa
 
     seen = {"learn": [], "robot": [], "lasa": []}
     with monkeypatch.context() as patch:
-        patch.setattr(tasks, "learn", lambda data, task, plain, progress, on_stage: seen[
+        patch.setattr(pipeline, "learn", lambda data, task, plain, progress, on_stage: seen[
             "learn"].append(progress) or learned)
         patch.setattr(bottle.BottleTask, "load", lambda self, plain, progress: learned.data)
         patch.setattr(preflight, "check_robot_stack", lambda robot, bottle: {})

@@ -25,7 +25,8 @@ import pkgutil
 from collections.abc import Callable
 from pathlib import Path
 
-from torchmosaic.pipeline import EpisodeSet, LearningResult, learn
+from torchmosaic import pipeline
+from torchmosaic.pipeline import EpisodeSet, LearningResult
 from torchmosaic.task import Task
 
 __all__ = ["TaskPlugin", "get_task", "register_task", "task_names", "task_hook",
@@ -174,7 +175,7 @@ def learn_from_config(cfg, *, plugin: TaskPlugin | None = None, progress: bool =
     if on_stage is not None:
         on_stage("data", seconds)
     log.info("stage %-8s %.2f s", "data", seconds)
-    result = learn(data, plugin.task, cfg, progress=progress, on_stage=on_stage)
+    result = pipeline.learn(data, plugin.task, cfg, progress=progress, on_stage=on_stage)
     result.stage_seconds = {"data": seconds, **result.stage_seconds}
     return result
 
