@@ -11,8 +11,9 @@ from hydra.errors import ConfigCompositionException
 from omegaconf import OmegaConf
 
 import torchmosaic.train  # noqa: F401  (registers the schemas in the ConfigStore)
-from torchmosaic.config import Config, ConfigError, RobotConfig, validate
+from torchmosaic.config import Config, ConfigError, validate
 from torchmosaic.data.bottle import load_bottle
+from torchmosaic.robot.config import RobotConfig
 
 CONF = Path(__file__).resolve().parent.parent / "conf"
 
@@ -373,9 +374,10 @@ def test_a_moved_key_names_its_new_place(old, new):
 def test_an_action_offset_of_the_wrong_length_names_the_channels(tmp_path):
     """mixer.action_offset is one value per action channel of the task: a bad list is a
     config error at validation (not numbers) or before any model is fitted (its length)."""
-    from torchmosaic.config import Config, DataConfig
+    from torchmosaic.config import Config
     from torchmosaic.pipeline import fit_modules
     from torchmosaic.tasks import learn_from_config
+    from torchmosaic.tasks.bottle.config import DataConfig
 
     cfg = Config()
     cfg.mixer.action_offset = ["a"]

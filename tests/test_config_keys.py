@@ -30,8 +30,6 @@ from torchmosaic.config import (
     ClusterConfig,
     Config,
     ConfigError,
-    DataConfig,
-    LasaConfig,
     MixerConfig,
     ModelConfig,
     TaskConfig,
@@ -41,6 +39,8 @@ from torchmosaic.data.bottle import Bottle
 from torchmosaic.robot.config import RobotConfig
 from torchmosaic.tasks import learn_from_config
 from torchmosaic.tasks.bottle import demonstrations
+from torchmosaic.tasks.bottle.config import DataConfig
+from torchmosaic.tasks.lasa.config import LasaConfig
 
 HERE = "tests/test_config_keys.py"
 

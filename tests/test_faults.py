@@ -78,7 +78,7 @@ def test_stale_temporaries_go_and_a_live_writers_stay(tmp_path):
 
 
 def test_a_damaged_cache_entry_is_rebuilt(tmp_path, caplog):
-    from torchmosaic.config import DataConfig
+    from torchmosaic.tasks.bottle.config import DataConfig
     from torchmosaic.tasks.bottle.demonstrations import _synthesize_cached
 
     data = DataConfig(setups=["b1c3"], repetitions=2, cache_dir=str(tmp_path / "cache"))

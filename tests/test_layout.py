@@ -38,7 +38,8 @@ LAYER_OF = {
     # the dataclass schemas of every stage and validate(): read by the learning stages and
     # the entry points, so they sit with the stages (the robot's schema is plain dataclasses
     # without MuJoCo, composed into the run's config)
-    "torchmosaic.config": "tasks",
+    "torchmosaic._config": "tasks",              # the shared nodes, below the plug-ins
+    "torchmosaic.config": "tasks",               # the shared nodes and the plug-ins' (above them)
     "torchmosaic.robot.config": "tasks",
     "torchmosaic.data.*": "data",
     "torchmosaic.dtw": "dtw/cluster",

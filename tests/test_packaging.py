@@ -69,13 +69,13 @@ def test_an_unpacked_wheel_finds_its_own_configs_and_assets(wheel, tmp_path):
             "from torchmosaic.robot.scene import ARM_FILE, SCENE_FILE\n"
             "print(torchmosaic.__file__, r.CONF_DIR, b.BOTTLE_DIR, ARM_FILE, SCENE_FILE)\n"
             "assert b.load_bottle('b4').name == 'b4'\n"
-            "from torchmosaic.config import DataConfig\n"
+            "from torchmosaic.tasks.bottle.config import DataConfig\n"
             "from torchmosaic.tasks.bottle.demonstrations import data_hash\n"
             "print(data_hash(DataConfig()))\n")
     out = subprocess.run([sys.executable, "-c", code], cwd=work, env=env, check=True,
                          capture_output=True, text=True, timeout=120).stdout.split()
     package = site / "torchmosaic"
-    from torchmosaic.config import DataConfig
+    from torchmosaic.tasks.bottle.config import DataConfig
     from torchmosaic.tasks.bottle.demonstrations import data_hash
 
     # the synthesized-data cache key reads the same bottle files in both layouts

@@ -290,11 +290,11 @@ def test_heldout_study_script(tmp_path, cache_dir):
 def test_every_task_has_a_plugin():
     """train() runs the plug-in of task.name: each name the config accepts has one, named
     as the config names it, with the channels of its episodes."""
-    from torchmosaic.config import TASKS
+    from torchmosaic.config import known_tasks
     from torchmosaic.tasks import TaskPlugin, get_task, task_names
 
-    assert set(TASKS) <= set(task_names())
-    for name in TASKS:
+    assert {"bottle", "lasa"} <= set(known_tasks()) == set(task_names())
+    for name in known_tasks():
         plugin = get_task(name)
         assert isinstance(plugin, TaskPlugin) and plugin.name == name
         assert plugin.task.d_s >= 1 and plugin.task.d_a >= 1

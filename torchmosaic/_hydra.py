@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 from torchmosaic._io import atomic_write_text
 from torchmosaic._resources import CONF_DIR
 from torchmosaic.cli import summarize_failed_points, user_errors
-from torchmosaic.config import GROUP_SCHEMAS, Config
+from torchmosaic.config import config_schema, group_schemas
 
 __all__ = ["CONFIG_PATH", "CONFIG_NAME", "register_configs", "config_help", "hydra_run_dir",
            "robot_arguments", "sweep_job", "job_errors", "ConfigCopies", "FailedPoints"]
@@ -41,11 +41,15 @@ CONFIG_NAME = "config"
 
 
 def register_configs() -> None:
-    """Register the dataclass schemas: ``config_schema`` and ``<group>/<group>_schema``."""
+    """Register the dataclass schemas: ``config_schema`` (the shared nodes and every known
+    task's, :func:`torchmosaic.config.config_schema`) and ``<group>/<group>_schema`` for each
+    node that is a config group (a folder of ``conf/``). Call it again after
+    :func:`torchmosaic.tasks.register_task` to compose the new task's nodes."""
     store = ConfigStore.instance()
-    store.store(name="config_schema", node=Config)
-    for group, schema in GROUP_SCHEMAS.items():
-        store.store(group=group, name=f"{group}_schema", node=schema)
+    store.store(name="config_schema", node=config_schema())
+    for group, schema in group_schemas().items():
+        if (CONF_DIR / group).is_dir():
+            store.store(group=group, name=f"{group}_schema", node=schema)
 
 
 register_configs()
@@ -66,7 +70,7 @@ def config_help(app: str, summary: str = "") -> str:
     from hydra import compose, initialize_config_dir
 
     from torchmosaic.cli import config_groups, group_options
-    from torchmosaic.config import key_descriptions, option_choices
+    from torchmosaic.config import key_descriptions, node_tasks, option_choices
 
     with initialize_config_dir(config_dir=CONFIG_PATH, version_base="1.3"):
         cfg = compose(CONFIG_NAME, return_hydra_config=True)
@@ -86,13 +90,15 @@ def config_help(app: str, summary: str = "") -> str:
         lines.append(f"  {prefix:<18} {marked}")
     lines += ["", "Keys (KEY=VALUE): default, {allowed values}, what it does:"]
     choices = option_choices()
+    owners = node_tasks()
     node = None
     for key, text in key_descriptions().items():
         head = key.split(".")[0] if "." in key else ""
         if head != node:
             node = head
             option = f" ({head}={chosen[head]})" if head in chosen else ""
-            lines.append(f"  {head or 'top level'}{option}")
+            owner = f", the {owners[head]} task's" if head in owners else ""
+            lines.append(f"  {head or 'top level'}{option}{owner}")
         value = defaults
         for part in key.split("."):
             value = value[part]

@@ -26,14 +26,14 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from torchmosaic.cluster import Clustering, agglomerative, threshold_auto, threshold_from_groups
-from torchmosaic.config import (
+from torchmosaic._config import (
+    AppConfig,
     ClusterConfig,
-    Config,
     ConfigError,
     MixerConfig,
     ModelConfig,
 )
+from torchmosaic.cluster import Clustering, agglomerative, threshold_auto, threshold_from_groups
 from torchmosaic.dtw import barycenter, pairwise
 from torchmosaic.mosaic import (
     InternalModel,
@@ -366,8 +366,8 @@ def fit_modules(episodes: Sequence, labels, task: Task, model: ModelConfig | Non
     >>> modules, fits = fit_modules(episodes, clustering.labels, task, ModelConfig())
     >>> mixer = make_mixer(modules, task, MixerConfig(), episodes=episodes)
     """
-    from torchmosaic.config import ClusterConfig as _ClusterConfig
-    from torchmosaic.config import ModelConfig as _ModelConfig
+    from torchmosaic._config import ClusterConfig as _ClusterConfig
+    from torchmosaic._config import ModelConfig as _ModelConfig
 
     episodes = task.episodes(episodes, names)   # a bad episode is named before any fitting
     model = _ModelConfig() if model is None else model
@@ -427,7 +427,7 @@ def make_mixer(modules: Sequence[InternalModel], task: Task, mixer: MixerConfig 
         The episodes' sampling rate (Hz): the mixer's control period is ``1 / rate``
         (default: :class:`~torchmosaic.mosaic.MosaicMixer`'s ``dt``).
     """
-    from torchmosaic.config import MixerConfig as _MixerConfig
+    from torchmosaic._config import MixerConfig as _MixerConfig
 
     mixer = _MixerConfig() if mixer is None else mixer
     if action_scale is None and episodes is not None:
@@ -620,7 +620,7 @@ class LearningResult:
         return self.data.heldout
 
 
-def learn(data: EpisodeSet, task: Task, cfg: Config, *, progress: bool = True,
+def learn(data: EpisodeSet, task: Task, cfg: AppConfig, *, progress: bool = True,
           on_stage: Callable[[str, float], None] | None = None) -> LearningResult:
     """Run the learning half on a task's episodes: discover the modules, fit them and the
     single baseline, mix them, and score the controllers on the held-out episodes.

@@ -44,7 +44,7 @@ from torchmosaic._io import atomic_write_json
 from torchmosaic._version import __version__
 from torchmosaic.checkpoint import save_checkpoint
 from torchmosaic.cli import preflight, prepare_run_dir, release_run_dir, tensorboard_writer
-from torchmosaic.config import Config, ConfigError, validate
+from torchmosaic.config import AppConfig, ConfigError, config_schema, validate
 from torchmosaic.pipeline import LearningResult
 from torchmosaic.progress import bar
 from torchmosaic.tasks import TaskPlugin, get_task, learn_from_config, task_hook
@@ -66,7 +66,7 @@ def _lookup(metrics: dict, dotted: str):
 
 
 def metrics_from_result(result: LearningResult, plugin: TaskPlugin | None = None,
-                        cfg: Config | None = None) -> dict:
+                        cfg: AppConfig | None = None) -> dict:
     """The metrics.json content of a learning run (without the evaluation hook's), with the
     task's own entries (``plugin.metrics``) over the learning half's."""
     data = result.data
@@ -210,7 +210,7 @@ def train(cfg: DictConfig, run_dir: str | Path | None = None) -> float:
             key="checkpoint",
             fix=f"python -m torchmosaic.evaluate checkpoint={cfg.checkpoint} (and the same "
                 "+exp=...), or leave checkpoint unset to train")
-    plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(Config), cfg))
+    plain = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(config_schema()), cfg))
     plugin = get_task(plain.task.name)
     config = OmegaConf.to_container(cfg, resolve=True)
     check = task_hook(plugin, "preflight") if plugin.evaluates(config) else None
@@ -246,7 +246,7 @@ def _stage_done(writer, name: str, seconds: float) -> None:
         writer.flush()
 
 
-def _run_task(cfg: DictConfig, plain: Config, plugin: TaskPlugin, run_dir: Path,
+def _run_task(cfg: DictConfig, plain: AppConfig, plugin: TaskPlugin, run_dir: Path,
               writer) -> dict:
     """Every task's stages: the task's data, :func:`~torchmosaic.pipeline.learn`, the
     checkpoint, metrics and figures, then the task's evaluation hook (if it runs)."""

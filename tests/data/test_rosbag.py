@@ -11,7 +11,6 @@ import torch
 pytest.importorskip("rosbags")
 
 from torchmosaic import Task  # noqa: E402
-from torchmosaic.config import DataConfig  # noqa: E402
 from torchmosaic.data import (  # noqa: E402
     RecordingError,
     preprocess,
@@ -28,6 +27,7 @@ from torchmosaic.data.rosbag import (  # noqa: E402
 )
 from torchmosaic.data.synthesize import main as synthesize_main  # noqa: E402
 from torchmosaic.data.synthesize import synthesize  # noqa: E402
+from torchmosaic.tasks.bottle.config import DataConfig  # noqa: E402
 
 _ROTATION = [c for c in MOCAP_COLUMNS if c.startswith("r")]
 #: the quaternion <-> rotation-matrix conversion of a PoseStamped rounds: the matrices come

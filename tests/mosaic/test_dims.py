@@ -547,7 +547,7 @@ def test_step_follows_in_place_and_optimizer_changes():
 def test_python_defaults_are_the_apps():
     """MosaicMixer()'s defaults equal MixerConfig's (conf/mixer/default.yaml holds none:
     tests/test_config.py), and its period dt is the app's 1 / data.rate."""
-    from torchmosaic.config import DataConfig
+    from torchmosaic.tasks.bottle.config import DataConfig
 
     signature = inspect.signature(MosaicMixer.__init__).parameters
     conf = yaml.safe_load((Path(__file__).resolve().parents[2] / "conf" / "mixer" / "default.yaml")

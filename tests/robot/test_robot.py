@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def test_default_yaml_holds_only_the_derived_rate():
     """The robot group's values are RobotConfig's defaults; its file sets only the control
     rate, from the one rate data.rate (docs/configuration.md)."""
-    from torchmosaic.config import DataConfig
+    from torchmosaic.tasks.bottle.config import DataConfig
 
     data = yaml.safe_load((ROOT / "conf/robot/default.yaml").read_text())
     assert data == {"control_rate_hz": "${data.rate}"}

@@ -6,9 +6,15 @@ The state is the cart's position and velocity ``(x, v)``, the action the pushing
 ``k = 2``; stiff, ``k = 12``) are the two setups, so the modules to find are two: the same
 rule with the force level of each spring. Each setup has 6 episodes of 90 steps at 50 Hz, the
 last one of each held out.
+
+The task has its own config node, ``cart`` (:class:`CartConfig`): the plug-in declares it in
+``config_nodes`` and checks it in ``check_config``, so ``cart.episodes=8`` composes, shows in
+``--help`` and fails with the key's name when it is bad, as the shared keys do.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 
@@ -16,10 +22,27 @@ from torchmosaic.pipeline import EpisodeSet
 from torchmosaic.task import Task
 from torchmosaic.tasks import TaskPlugin
 
-SPRINGS = {"soft": 2.0, "stiff": 12.0}
 DT = 0.02
 STEPS = 90
-EPISODES = 6
+
+
+@dataclass
+class CartConfig:
+    """The cart task's own keys (``task.name=cart``).
+
+    Parameters
+    ----------
+    episodes : int
+        Demonstrations per spring; the last one of each is held out.
+    soft : float
+        Stiffness (N/m) of the soft spring.
+    stiff : float
+        Stiffness (N/m) of the stiff spring.
+    """
+
+    episodes: int = 6
+    soft: float = 2.0
+    stiff: float = 12.0
 
 
 def demonstrate(k: float, target: float, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,15 +64,23 @@ def demonstrate(k: float, target: float, seed: int) -> tuple[torch.Tensor, torch
 class CartTask(TaskPlugin):
     name = "cart"
     task = Task("cart", ("x", "v"), ("force",), ("m", "m/s"), ("N",), (0.2, 0.5, 2.0))
+    config_nodes = {"cart": CartConfig}
+
+    def check_config(self, check) -> None:
+        check.integer("cart.episodes", 2)          # one to hold out, one to train on
+        check.positive("cart.soft")
+        check.positive("cart.stiff")
 
     def load(self, cfg, *, progress: bool = False) -> EpisodeSet:
+        own = CartConfig() if cfg is None else cfg.cart
         episodes, names, groups = [], [], []
-        for g, (spring, k) in enumerate(SPRINGS.items()):
-            for i in range(EPISODES):
+        for g, (spring, k) in enumerate({"soft": own.soft, "stiff": own.stiff}.items()):
+            for i in range(own.episodes):
                 episodes.append(demonstrate(k, 0.3 + 0.04 * i, seed=100 * g + i))
                 names.append(f"{spring} {i}")
                 groups.append(g)
-        heldout = [i for i in range(len(episodes)) if i % EPISODES == EPISODES - 1]
+        n = own.episodes
+        heldout = [i for i in range(len(episodes)) if i % n == n - 1]
         train = [i for i in range(len(episodes)) if i not in heldout]
         return EpisodeSet(episodes=episodes, train=train, heldout=heldout, names=names,
                           labels=[n.split()[0] for n in names],
@@ -57,7 +88,7 @@ class CartTask(TaskPlugin):
                           group_names=[n.split()[0] for n in names], source="toy_task.py")
 
     def metrics(self, result, cfg) -> dict:
-        return {"springs": sorted(SPRINGS)}
+        return {"springs": ["soft", "stiff"], "episodes_per_spring": cfg.cart.episodes}
 
 
 TASK = CartTask()

@@ -66,8 +66,8 @@ class Bottle:
     """Thread friction of one bottle; also the schema of the ``bottle`` config group.
 
     ``conf/bottle/*.yaml`` hold only the fields that differ from the defaults below (the
-    required ones and the bottle's own), and :class:`torchmosaic.config.Config` holds one
-    (b4 by default). The checks run on construction (``__post_init__``) and again in
+    required ones and the bottle's own), and the app's config holds one in its ``bottle``
+    node, which the bottle task owns (b4 by default, :mod:`torchmosaic.tasks.bottle.config`). The checks run on construction (``__post_init__``) and again in
     :meth:`replace`; :func:`torchmosaic.config.validate` runs them on a composed config.
 
     Parameters

@@ -176,7 +176,8 @@ def _legacy_reference(checkpoint: dict) -> dict:
     """:func:`robot_reference` rebuilt from the data config of a checkpoint written before
     checkpoints stored it (synthesizes the training data again)."""
     from torchmosaic.checkpoint import load_controllers
-    from torchmosaic.config import ClusterConfig, DataConfig
+    from torchmosaic.config import ClusterConfig
+    from torchmosaic.tasks.bottle.config import DataConfig
     from torchmosaic.tasks.bottle.demonstrations import load_demonstrations, split_repetitions
     from torchmosaic.tasks.bottle.reference import robot_reference
 

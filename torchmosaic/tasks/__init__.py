@@ -64,6 +64,16 @@ class TaskPlugin:
         ``"module:function"``, called as ``preflight(config)`` before any learning when the
         hook will run: a check that fails in seconds (the bottle's: MuJoCo imports and the
         scene steps).
+    config_nodes : dict
+        The nodes of the app's config that the task owns: ``{node: schema}``, each schema a
+        dataclass (or a function returning an instance, for a default read from a file).
+        :func:`torchmosaic.config.config_schema` adds them to the shared nodes, so their
+        keys compose, show in ``--help`` and are checked like the shared ones; the
+        documented fields of the schema's ``Parameters`` docstring are the help text. The
+        bottle's are ``data``, ``bottle`` and ``robot``, LASA's ``lasa``.
+    moved_keys : dict
+        The task's keys that moved: ``{old key: (new key, why)}``, so an old command names
+        the new key.
     """
 
     name: str = ""
@@ -74,6 +84,15 @@ class TaskPlugin:
     viewer: str | None = None
     train_command: str = "python -m torchmosaic.train"
     preflight: str | None = None
+    config_nodes: dict = {}
+    moved_keys: dict = {}
+
+    def check_config(self, check) -> None:
+        """Check the values of the task's own nodes; ``check`` is a
+        :class:`~torchmosaic.config.ConfigChecks` of the composed config (its ``fail``,
+        ``number``, ``positive`` and ``integer`` raise a :class:`~torchmosaic.config.ConfigError`
+        naming the key). Called for every known task, whichever task runs; ``check.get(
+        "task.name") == self.name`` says whether this one does."""
 
     def load(self, cfg, *, progress: bool = False) -> EpisodeSet:
         """The episodes of ``cfg`` (a validated plain config), split into training and
@@ -111,7 +130,7 @@ _REGISTERED: dict[str, str] = {}
 def register_task(name: str, target: str) -> None:
     """Make ``target`` (``"package.module:ATTRIBUTE"``, a :class:`TaskPlugin`) the task
     ``name``."""
-    from torchmosaic import config
+    from torchmosaic import _config as config
 
     if ":" not in target:
         raise ValueError(f"register_task({name!r}, {target!r}): give 'module:attribute'")

@@ -19,6 +19,7 @@ from torchmosaic._io import atomic_write_text
 from torchmosaic.data.preprocess import BOTTLE
 from torchmosaic.pipeline import EpisodeSet, LearningResult
 from torchmosaic.tasks import TaskPlugin
+from torchmosaic.tasks.bottle import config as bottle_config
 from torchmosaic.tasks.bottle import demonstrations
 from torchmosaic.tasks.bottle.demonstrations import cycle_angle
 from torchmosaic.tasks.bottle.reference import robot_reference
@@ -37,6 +38,10 @@ class BottleTask(TaskPlugin):
     evaluation_stage = "robot"
     preflight = "torchmosaic.robot.preflight:check_robot_config"
     viewer = "torchmosaic.robot.viewer:play_config"
+    config_nodes = bottle_config.BOTTLE_NODES
+
+    def check_config(self, check) -> None:
+        bottle_config.check_bottle_keys(check, active=check.get("task.name") == self.name)
 
     def load(self, cfg, *, progress: bool = False) -> EpisodeSet:
         demos, source = demonstrations.load_demonstrations(cfg.data, progress=progress)

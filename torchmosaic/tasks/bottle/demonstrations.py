@@ -1,7 +1,7 @@
 """The bottle's demonstrations: synthesize (cached) or read recordings, preprocess (sec. 4.2).
 
 What :class:`torchmosaic.tasks.bottle.BottleTask` loads, and what the robot evaluation reads
-for the human baseline. Plain functions of a :class:`~torchmosaic.config.DataConfig`.
+for the human baseline. Plain functions of a :class:`~torchmosaic.tasks.bottle.config.DataConfig`.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from torch import Tensor
 
 from torchmosaic._resources import CONF_DIR
 from torchmosaic._version import __version__
-from torchmosaic.config import DataConfig
 from torchmosaic.task import check_heldout_split
+from torchmosaic.tasks.bottle.config import DataConfig
 
 __all__ = ["data_hash", "load_demonstrations", "zscore_feature_scale", "split_repetitions",
            "cycle_angle"]
@@ -118,7 +118,7 @@ def load_demonstrations(data: DataConfig, *, progress: bool = False):
     source : str
         The folder the recordings came from (the cache folder when synthesized).
     """
-    from torchmosaic.config import MissingPathError
+    from torchmosaic._config import MissingPathError
     from torchmosaic.data import preprocess, read_dataset
 
     if data.source == "folder":

@@ -44,6 +44,7 @@ from torchmosaic.mosaic import MosaicMixer
 from torchmosaic.pipeline import EpisodeSet, LearningResult
 from torchmosaic.task import check_heldout_split
 from torchmosaic.tasks import TaskPlugin
+from torchmosaic.tasks.lasa import config as lasa_config
 from torchmosaic.tasks.lasa.reproduction import dtw_distance, swept_error_area
 
 __all__ = ["LasaTask", "split_heldout", "reproduce", "reproduce_heldout",
@@ -276,7 +277,7 @@ def check_shapes(lasa_cfg) -> None:
     """
     import difflib
 
-    from torchmosaic.config import ConfigError
+    from torchmosaic._config import ConfigError
     from torchmosaic.data.lasa import LasaUnavailableError, shape_names
 
     try:
@@ -304,7 +305,7 @@ def load_demos(config) -> tuple[list[LasaDemo], list[int], list[int]]:
     """The demonstrations of ``config.lasa.shapes`` at ``lasa.rate`` and their split
     (``lasa.heldout_index``); a bad file, rate or index is a
     :class:`~torchmosaic.config.ConfigError`."""
-    from torchmosaic.config import ConfigError
+    from torchmosaic._config import ConfigError
 
     lasa_cfg = config.lasa
     check_shapes(lasa_cfg)
@@ -479,6 +480,11 @@ class LasaTask(TaskPlugin):
     train_command = "python -m torchmosaic.train +exp=lasa"
     preflight = "torchmosaic.tasks.lasa:check_lasa_config"
     evaluation_stage = "reproduce"
+    config_nodes = lasa_config.LASA_NODES
+    moved_keys = lasa_config.LASA_MOVED_KEYS
+
+    def check_config(self, check) -> None:
+        lasa_config.check_lasa_keys(check, active=check.get("task.name") == self.name)
 
     def log(self, writer, metrics: dict) -> None:
         for key, tag in (("ari", "cluster/ari"), ("n_modules", "cluster/n_modules"),
