@@ -13,8 +13,9 @@ A checkpoint is a plain dict::
 It holds no pickled classes, so :func:`load_checkpoint` can use ``torch.load(...,
 weights_only=True)``, which never executes code from the file. Each controller's ``spec``
 names its task (``spec["task"]``: state/action channel names, units, scales) and each
-module's ``d_s`` and ``d_a``; a spec written before they existed is read as the bottle's
-(``d_s = 1``, ``d_a = 2``).
+module's ``d_s`` and ``d_a``. A spec written before they existed, when the bottle was the only
+task, is upgraded on load to the bottle's (``d_s = 1``, ``d_a = 2``): the one place that
+knows the format's history.
 """
 
 from __future__ import annotations
@@ -72,9 +73,27 @@ def mixer_to_dict(mixer: MosaicMixer) -> dict:
     return {"spec": mixer.spec(), "state_dict": state}
 
 
+def _upgraded(spec: dict) -> dict:
+    """``spec`` in the current format. A spec written before tasks existed (no ``task``, no
+    module ``d_s``/``d_a``) comes from the only task there was then, the bottle (``d_s = 1``,
+    ``d_a = 2``, :data:`torchmosaic.data.BOTTLE`); one with ``compensation_torque`` (before
+    the task's action offset) offsets the bottle's first channel, the torque."""
+    if "task" in spec and all("d_s" in m and "d_a" in m for m in spec["modules"]):
+        return spec
+    from torchmosaic.data.preprocess import BOTTLE
+
+    spec = dict(spec)
+    spec.setdefault("task", BOTTLE.spec())
+    spec["modules"] = [{"d_s": BOTTLE.d_s, "d_a": BOTTLE.d_a, **m} for m in spec["modules"]]
+    if "compensation_torque" in spec:
+        torque = float(spec.pop("compensation_torque"))                   # N·m
+        spec.setdefault("action_offset", [torque] + [0.0] * (BOTTLE.d_a - 1))
+    return spec
+
+
 def mixer_from_dict(entry: dict, **overrides) -> MosaicMixer:
     """Rebuild a mixer saved by :func:`mixer_to_dict` (``overrides`` change its options)."""
-    mixer = MosaicMixer.from_spec(entry["spec"], **overrides)
+    mixer = MosaicMixer.from_spec(_upgraded(entry["spec"]), **overrides)
     mixer.load_state_dict(entry["state_dict"])
     return mixer
 

@@ -3,6 +3,7 @@ step()) against gmr/scipy, fitting, checkpoints, and the online snapshot's stale
 
 from __future__ import annotations
 
+import copy
 import inspect
 import itertools
 import math
@@ -653,6 +654,12 @@ def test_bottle_checkpoint_without_dims_loads_and_a_wrong_spec_fails(tmp_path):
     torch.save(raw, tmp_path / "old.pt")
     loaded = load_controllers(tmp_path / "old.pt")["mosaic"]
     assert loaded.task == BOTTLE
+    older = copy.deepcopy(raw)          # before the action offset: the bottle's torque alone
+    for entry in older["controllers"].values():
+        entry["spec"].pop("action_offset", None)
+        entry["spec"]["compensation_torque"] = 0.3
+    torch.save(older, tmp_path / "older.pt")
+    assert load_controllers(tmp_path / "older.pt")["mosaic"].action_offset == [0.3, 0.0]
     s, sp, ap, sn = queries(1, 2, 1, 6, seed=2)
     with torch.no_grad():
         torch.testing.assert_close(loaded(s, sp, ap).actions, mosaic(s, sp, ap).actions,

@@ -37,7 +37,6 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from torchmosaic.data.preprocess import BOTTLE
 from torchmosaic.mosaic.models import InternalModel, as_states
 from torchmosaic.mosaic.online import _FastPath, interp_float
 from torchmosaic.task import Task
@@ -231,20 +230,15 @@ class MosaicMixer(nn.Module):
     def from_spec(cls, spec: dict, **overrides) -> MosaicMixer:
         """An unfitted mixer with the shapes of ``spec``; fill it with ``load_state_dict``.
 
-        A spec written before the dimensions were stored is the bottle's (``d_s = 1``,
-        ``d_a = 2``, :data:`torchmosaic.data.BOTTLE`); one written before ``filter_domain``
-        existed gets the paper's filter on the responsibilities.
+        A spec written before ``filter_domain`` existed gets the paper's filter on the
+        responsibilities; one written before tasks existed is upgraded by
+        :mod:`torchmosaic.checkpoint`, which reads the files.
         """
         modules = [InternalModel.from_spec(s) for s in spec["modules"]]
         options = {k: v for k, v in spec.items() if k != "modules"}
         options.setdefault("filter_domain", "responsibility")  # checkpoints before the option
-        if "compensation_torque" in options:   # checkpoints before action_offset: the bottle's
-            torque = float(options.pop("compensation_torque"))      # first channel, N·m
-            options.setdefault("action_offset", [torque] + [0.0] * (modules[0].d_a - 1))
         if "task" in options:
             options["task"] = Task.from_spec(options["task"])
-        elif (modules[0].d_s, modules[0].d_a) == (BOTTLE.d_s, BOTTLE.d_a):
-            options["task"] = BOTTLE       # checkpoints before tasks: only the bottle existed
         options.update(overrides)
         return cls(modules, **options)
 

@@ -583,11 +583,11 @@ class InternalModel(nn.Module):
     def from_spec(cls, spec: dict, dtype: torch.dtype = torch.float64) -> InternalModel:
         """An unfitted module with the shapes of ``spec`` (fill with ``load_state_dict``).
 
-        A spec without ``d_s``/``d_a`` (written before they existed) is the bottle's 1 and 2;
-        one without ``inverse_inputs`` was trained and evaluated with the paper's GMR
-        (``"all"``).
+        A spec without ``inverse_inputs`` was trained and evaluated with the paper's GMR
+        (``"all"``); one without ``d_s``/``d_a`` (written before tasks) is upgraded by
+        :mod:`torchmosaic.checkpoint`.
         """
-        d_s, d_a = int(spec.get("d_s", 1)), int(spec.get("d_a", 2))
+        d_s, d_a = int(spec["d_s"]), int(spec["d_a"])
 
         def empty(k: int, d: int) -> GaussianMixture:
             return GaussianMixture(int(k), d, dtype=dtype)
