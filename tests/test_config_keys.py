@@ -513,7 +513,14 @@ def test_model_key(key, demos):
     changed = _set(_BASE_MODEL, _field(key), MODEL_CASES[key])
     validate(_set(Config(), key, MODEL_CASES[key]))
     single = key == "model.single_candidates"
-    before = _model_fingerprint(_fit(demos, _BASE_MODEL, single=single))
+    base = _BASE_MODEL
+    if key == "model.n_init":
+        # with one Gaussian every start reaches the same optimum (the first E-step gives
+        # every row weight 1), so only rounding could tell the starts apart: the restarts
+        # are compared on two Gaussians, where they can find another optimum
+        base = dataclasses.replace(base, forward_candidates=[2], inverse_candidates=[2])
+        changed = _set(base, _field(key), MODEL_CASES[key])
+    before = _model_fingerprint(_fit(demos, base, single=single))
     after = _model_fingerprint(_fit(demos, changed, single=single))
     assert _differs(before, after), f"{key}={MODEL_CASES[key]!r} changed nothing"
 
