@@ -49,13 +49,31 @@ def assert_clean_error(proc, *expected: str) -> str:
     ("mixer.smothing=0.5", ["did you mean mixer.smoothing?", "fix:    mixer.smoothing=0.5"]),
     ("mixer.smoothing=1.5", ["field: mixer.smoothing", "mixer.smoothing=0.95"]),
     ("robot.physics_dt=0.1", ["field: robot.physics_dt", "<= 0.005"]),
-], ids=["plus-typo", "typo", "bad-value", "robot-key"])
+    # a value the schema's type refuses: ours, not OmegaConf's merge error (exit 1)
+    ("data.repetitions=abc", ["data.repetitions takes an integer", "gives 'abc'",
+                              "fix: data.repetitions=3"]),
+    ("data.seed=0,1,x", ["data.seed takes an integer", "gives 'x'", "fix: data.seed=0"]),
+    ("mixer.action_offset=[a,0]", ["mixer.action_offset takes a list of numbers",
+                                   "fix: mixer.action_offset=null"]),
+], ids=["plus-typo", "typo", "bad-value", "robot-key", "type", "sweep-type", "list-type"])
 def test_config_errors_are_one_block_and_leave_no_run_folder(tmp_path, override, expected):
     proc = run_cli("train", [override, f"data.cache_dir={tmp_path / 'cache'}"], tmp_path)
     err = assert_clean_error(proc, *expected)
     assert "+mixer.smothing" not in err.split("fix:")[1]   # not Hydra's advice
+    assert "could not be converted" not in err             # not OmegaConf's
     assert not (tmp_path / "outputs").exists()
     assert not (tmp_path / "cache").exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["data.repetitions=2", "model.tol=1e-3", "robot.cycle_angle=null",
+     "mixer.action_offset=[0.3,0]", "data.seed=0,1,2", "data.seed=range(3)",
+     "data.rate=${data.rate}", "+exp=b4", "hydra.run.dir=x", "data.topics.ft.topic=/ft"],
+])
+def test_well_typed_overrides_pass_the_type_check(argv):
+    from torchmosaic.cli import check_override_types
+
+    check_override_types(argv)          # raises ConfigError on a refused value
 
 
 @pytest.mark.parametrize("app", ["train", "evaluate", "play"])

@@ -405,6 +405,95 @@ def check_group_choices(argv: list[str], conf: Path = _CONF) -> None:
                 else f"remove {arg}")
 
 
+#: How a message names the kind of value a schema field takes.
+_KINDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+
+
+def _schema_node(key: str):
+    """The schema dataclass instance holding the leaf ``key`` and the leaf's name, or
+    ``(None, "")`` where ``key`` is not a schema leaf (a free-form mapping's entry)."""
+    import dataclasses
+
+    from torchmosaic.config import config_schema
+
+    node, parts = config_schema()(), key.split(".")
+    for part in parts[:-1]:
+        value = getattr(node, part, None)
+        if not dataclasses.is_dataclass(value):
+            return None, ""
+        node = value
+    names = {f.name for f in dataclasses.fields(node)}
+    return (node, parts[-1]) if parts[-1] in names else (None, "")
+
+
+def _kind(node, leaf: str) -> str:
+    """``"an integer"``, ``"a number or null"``, ``"a list of numbers, such as [1,2]"``."""
+    import types
+    import typing
+
+    hint = typing.get_type_hints(type(node)).get(leaf)
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    optional = (typing.get_origin(hint) in (typing.Union, types.UnionType)
+                and len(args) < len(typing.get_args(hint)))
+    base = args[0] if optional and len(args) == 1 else hint
+    if typing.get_origin(base) is list:
+        inner = (typing.get_args(base) or [None])[0]
+        what = {int: "integers", float: "numbers", bool: "true/false values",
+                str: "strings"}.get(inner, "values")
+        kind = f"a list of {what}, such as [1,2]"
+    else:
+        kind = _KINDS.get(base, f"a {getattr(base, '__name__', base)}")
+    return kind + (" or null" if optional else "")
+
+
+def check_override_types(argv: list[str]) -> None:
+    """Raise :class:`ConfigError` for an override whose value the schema's type refuses
+    (``data.repetitions=abc``), before Hydra composes: one message naming the key, the kind
+    of value it takes and the default, instead of OmegaConf's merge error (exit status 1).
+
+    Plain values and the choices of a sweep (``data.seed=0,1,x``) are checked; other sweeps
+    (``range(...)``), interpolations, Hydra's own keys and the entries of free-form mappings
+    are left to Hydra and to :func:`torchmosaic.config.validate`. A syntax error is Hydra's
+    to report.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    groups = config_groups()
+    parser = None
+    for arg in argv:
+        if arg.startswith(("-", "~")) or "=" not in arg:
+            continue
+        key = arg.split("=", 1)[0].lstrip("+").split("@", 1)[0].strip()
+        if not key or key.startswith("hydra") or key in groups or "/" in key:
+            continue
+        node, leaf = _schema_node(key)
+        if node is None:
+            continue
+        parser = parser or OverridesParser.create()
+        try:
+            override = parser.parse_overrides([arg])[0]
+        except Exception:       # Hydra's own grammar: its message names the argument
+            continue
+        if override.is_sweep_override() and not override.is_choice_sweep():
+            continue
+        values = override.value().list if override.is_choice_sweep() else [override.value()]
+        cfg = OmegaConf.structured(node)
+        for value in values:
+            if isinstance(value, str) and "${" in value:
+                continue
+            try:
+                cfg[leaf] = value
+            except OmegaConfBaseException:
+                default = getattr(node, leaf)
+                shown = ("null" if default is None else str(default).lower()
+                         if isinstance(default, bool) else str(default).replace(" ", ""))
+                raise ConfigError(
+                    f"{key} takes {_kind(node, leaf)}; the command-line argument {arg!r} "
+                    f"gives {value!r}", key=key, fix=f"{key}={shown}") from None
+
+
 def preflight(app: str, argv: list[str] | None = None, *,
               help_text: Callable[[str, str], str] | None = None) -> None:
     """Check the command line before Hydra composes (and makes a run folder): the override
@@ -425,6 +514,7 @@ def preflight(app: str, argv: list[str] | None = None, *,
     with user_errors(app):
         check_override_keys(argv, config_groups())
         check_group_choices(argv)
+        check_override_types(argv)
 
 
 _DATE_FOLDER = re.compile(r"^\d{4}-\d{2}-\d{2}$")
