@@ -12,7 +12,9 @@ depend on these options):
 - ``inputs=chain|state_gate|state|all``: what every inverse model's command is conditioned on
   (``model.inverse_inputs``; ``all`` is the paper's GMR);
 - ``desired=progress|reference|constant``, ``responsibility=joint|conditional``,
-  ``filter_domain=log_likelihood|responsibility``: the mixer's options.
+  ``filter_domain=log_likelihood|responsibility``: the mixer's options;
+- ``offset=X``: Algorithm 2 line 16's compensation torque, ``mixer.action_offset=[X,0]``
+  (X N·m added to the commanded torque).
 
 Several changes join with ``+`` (``inputs=all+desired=reference``). Only b1 and b4 (the
 trained bottles) are accepted: the unseen bottles stay unseen for every choice made here
@@ -48,9 +50,12 @@ def variant_checkpoint(checkpoint: dict, variant: str) -> dict:
                 module["inverse_inputs"] = value
         elif key in MIXER_OPTIONS:
             spec[key] = value
+        elif key == "offset":
+            d_a = spec["modules"][0]["d_a"]
+            spec["action_offset"] = [float(value)] + [0.0] * (d_a - 1) if float(value) else None
         else:
-            raise SystemExit(f"unknown variant key {key!r} in {variant!r}; use inputs= or "
-                             f"one of {MIXER_OPTIONS}")
+            raise SystemExit(f"unknown variant key {key!r} in {variant!r}; use inputs=, "
+                             f"offset= or one of {MIXER_OPTIONS}")
     return out
 
 
@@ -66,7 +71,9 @@ def row(label: str, bottle: str, robot: dict) -> dict:
         "agreement": (mosaic.get("module_agreement") or {}).get("share"),
         "torque_tracking": (mosaic.get("tracking") or {}).get("torque"),
         "distance_to_human": mosaic.get("distance_to_human"),
-        "cycles": mosaic.get("cycles_to_open"), "human_successes": human.get("successes"),
+        "cycles": mosaic.get("cycles_to_open"), "time_to_open": mosaic.get("time_to_open"),
+        "human_time_to_open": human.get("time_to_open"),
+        "human_successes": human.get("successes"),
         "human_mean_grip": human.get("turning_mean_grip"),
     }
 
@@ -102,8 +109,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = []
     print("| checkpoint | variant | bottle | opened | peak torque (N·m) | mean grip (N) | "
           "grip impulse / cycle (N·s) | outside the data | module agreement | "
-          "torque tracking | distance to the human |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "torque tracking | distance to the human | time to open (s) (human) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for path in args.checkpoints:
         base = load_checkpoint(path)
         for variant in args.variants.split(","):
@@ -119,7 +126,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
                       f"{r['successes']}/{r['episodes']} | {_fmt(r['peak_torque'])} | "
                       f"{_fmt(r['mean_grip'], 0)} | {_fmt(r['grip_impulse'], 0)} | "
                       f"{_fmt(r['out_of_data'], pct=True)} | {_fmt(r['agreement'], pct=True)} | "
-                      f"{_fmt(r['torque_tracking'], 3)} | {_fmt(r['distance_to_human'], 4)} |",
+                      f"{_fmt(r['torque_tracking'], 3)} | {_fmt(r['distance_to_human'], 4)} | "
+                      f"{_fmt(r['time_to_open'], 1)} ({_fmt(r['human_time_to_open'], 1)}) |",
                       flush=True)
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=1))
