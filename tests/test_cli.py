@@ -71,7 +71,7 @@ def test_config_errors_are_one_block_and_leave_no_run_folder(tmp_path, override,
      "data.rate=${data.rate}", "+exp=b4", "hydra.run.dir=x", "data.topics.ft.topic=/ft"],
 ])
 def test_well_typed_overrides_pass_the_type_check(argv):
-    from torchmosaic.cli import check_override_types
+    from torchmosaic._hydra import check_override_types
 
     check_override_types(argv)          # raises ConfigError on a refused value
 

@@ -28,11 +28,12 @@ from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
 from torchmosaic._io import atomic_write_text
 from torchmosaic._resources import CONF_DIR
-from torchmosaic.cli import summarize_failed_points, user_errors
-from torchmosaic.config import config_schema, group_schemas
+from torchmosaic.cli import _kind, _schema_node, config_groups, summarize_failed_points, user_errors
+from torchmosaic.config import ConfigError, config_schema, group_schemas
 
 __all__ = ["CONFIG_PATH", "CONFIG_NAME", "register_configs", "config_help", "hydra_run_dir",
-           "robot_arguments", "sweep_job", "job_errors", "ConfigCopies", "FailedPoints"]
+           "robot_arguments", "sweep_job", "job_errors", "ConfigCopies", "FailedPoints",
+           "check_override_types"]
 
 #: ``config_path`` of every ``@hydra.main``: an absolute path, right in a checkout and in a
 #: wheel install alike.
@@ -220,3 +221,50 @@ def robot_arguments(cfg) -> dict:
     for key in ("robot", "bottle"):
         config[key] = _plain(config[key]) if config[key] is not None else None
     return plain_arguments({k: v for k, v in config.items() if v is not None})
+
+
+def check_override_types(argv: list[str]) -> None:
+    """Raise :class:`ConfigError` for an override whose value the schema's type refuses
+    (``data.repetitions=abc``), before Hydra composes: one message naming the key, the kind
+    of value it takes and the default, instead of OmegaConf's merge error (exit status 1).
+
+    Plain values and the choices of a sweep (``data.seed=0,1,x``) are checked; other sweeps
+    (``range(...)``), interpolations, Hydra's own keys and the entries of free-form mappings
+    are left to Hydra and to :func:`torchmosaic.config.validate`. A syntax error is Hydra's
+    to report.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf.errors import OmegaConfBaseException
+
+    groups = config_groups()
+    parser = None
+    for arg in argv:
+        if arg.startswith(("-", "~")) or "=" not in arg:
+            continue
+        key = arg.split("=", 1)[0].lstrip("+").split("@", 1)[0].strip()
+        if not key or key.startswith("hydra") or key in groups or "/" in key:
+            continue
+        node, leaf = _schema_node(key)
+        if node is None:
+            continue
+        parser = parser or OverridesParser.create()
+        try:
+            override = parser.parse_overrides([arg])[0]
+        except Exception:       # Hydra's own grammar: its message names the argument
+            continue
+        if override.is_sweep_override() and not override.is_choice_sweep():
+            continue
+        values = override.value().list if override.is_choice_sweep() else [override.value()]
+        cfg = OmegaConf.structured(node)
+        for value in values:
+            if isinstance(value, str) and "${" in value:
+                continue
+            try:
+                cfg[leaf] = value
+            except OmegaConfBaseException:
+                default = getattr(node, leaf)
+                shown = ("null" if default is None else str(default).lower()
+                         if isinstance(default, bool) else str(default).replace(" ", ""))
+                raise ConfigError(
+                    f"{key} takes {_kind(node, leaf)}; the command-line argument {arg!r} "
+                    f"gives {value!r}", key=key, fix=f"{key}={shown}") from None

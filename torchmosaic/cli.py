@@ -446,62 +446,17 @@ def _kind(node, leaf: str) -> str:
     return kind + (" or null" if optional else "")
 
 
-def check_override_types(argv: list[str]) -> None:
-    """Raise :class:`ConfigError` for an override whose value the schema's type refuses
-    (``data.repetitions=abc``), before Hydra composes: one message naming the key, the kind
-    of value it takes and the default, instead of OmegaConf's merge error (exit status 1).
-
-    Plain values and the choices of a sweep (``data.seed=0,1,x``) are checked; other sweeps
-    (``range(...)``), interpolations, Hydra's own keys and the entries of free-form mappings
-    are left to Hydra and to :func:`torchmosaic.config.validate`. A syntax error is Hydra's
-    to report.
-    """
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    groups = config_groups()
-    parser = None
-    for arg in argv:
-        if arg.startswith(("-", "~")) or "=" not in arg:
-            continue
-        key = arg.split("=", 1)[0].lstrip("+").split("@", 1)[0].strip()
-        if not key or key.startswith("hydra") or key in groups or "/" in key:
-            continue
-        node, leaf = _schema_node(key)
-        if node is None:
-            continue
-        parser = parser or OverridesParser.create()
-        try:
-            override = parser.parse_overrides([arg])[0]
-        except Exception:       # Hydra's own grammar: its message names the argument
-            continue
-        if override.is_sweep_override() and not override.is_choice_sweep():
-            continue
-        values = override.value().list if override.is_choice_sweep() else [override.value()]
-        cfg = OmegaConf.structured(node)
-        for value in values:
-            if isinstance(value, str) and "${" in value:
-                continue
-            try:
-                cfg[leaf] = value
-            except OmegaConfBaseException:
-                default = getattr(node, leaf)
-                shown = ("null" if default is None else str(default).lower()
-                         if isinstance(default, bool) else str(default).replace(" ", ""))
-                raise ConfigError(
-                    f"{key} takes {_kind(node, leaf)}; the command-line argument {arg!r} "
-                    f"gives {value!r}", key=key, fix=f"{key}={shown}") from None
-
-
 def preflight(app: str, argv: list[str] | None = None, *,
-              help_text: Callable[[str, str], str] | None = None) -> None:
+              help_text: Callable[[str, str], str] | None = None,
+              check_types: Callable[[list[str]], None] | None = None) -> None:
     """Check the command line before Hydra composes (and makes a run folder): the override
     keys against the schema, the group options against ``conf/``.
 
     With ``help_text`` (:func:`torchmosaic._hydra.config_help`), ``--help`` (``-h``)
     prints ``help_text(app, summary)``, the summary being the first paragraph of the app's
-    docstring, and exits; ``--hydra-help`` is left to Hydra.
+    docstring, and exits; ``--hydra-help`` is left to Hydra. With ``check_types``
+    (:func:`torchmosaic._hydra.check_override_types`), each value is checked against its
+    key's type too.
     """
     argv = sys.argv[1:] if argv is None else argv
     if help_text is not None and ("--help" in argv or "-h" in argv):
@@ -514,7 +469,8 @@ def preflight(app: str, argv: list[str] | None = None, *,
     with user_errors(app):
         check_override_keys(argv, config_groups())
         check_group_choices(argv)
-        check_override_types(argv)
+        if check_types is not None:
+            check_types(argv)
 
 
 _DATE_FOLDER = re.compile(r"^\d{4}-\d{2}-\d{2}$")

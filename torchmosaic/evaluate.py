@@ -34,6 +34,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchmosaic._hydra import (
     CONFIG_NAME,
     CONFIG_PATH,
+    check_override_types,
     config_help,
     hydra_run_dir,
     job_errors,
@@ -125,5 +126,5 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
-    preflight("torchmosaic.evaluate", help_text=config_help)
+    preflight("torchmosaic.evaluate", help_text=config_help, check_types=check_override_types)
     main()

@@ -15,7 +15,13 @@ import warnings
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from torchmosaic._hydra import CONFIG_NAME, CONFIG_PATH, config_help, hydra_run_dir
+from torchmosaic._hydra import (
+    CONFIG_NAME,
+    CONFIG_PATH,
+    check_override_types,
+    config_help,
+    hydra_run_dir,
+)
 from torchmosaic.cli import preflight, remove_unused_run_dir, user_errors
 from torchmosaic.config import validate
 from torchmosaic.tasks import get_task, task_hook, task_names
@@ -113,5 +119,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
-    preflight("torchmosaic.play", help_text=config_help)
+    preflight("torchmosaic.play", help_text=config_help, check_types=check_override_types)
     main()

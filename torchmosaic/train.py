@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchmosaic._hydra import (
     CONFIG_NAME,
     CONFIG_PATH,
+    check_override_types,
     config_help,
     hydra_run_dir,
     job_errors,
@@ -313,5 +314,5 @@ def main(cfg: DictConfig) -> float | None:
 
 
 if __name__ == "__main__":
-    preflight("torchmosaic.train", help_text=config_help)
+    preflight("torchmosaic.train", help_text=config_help, check_types=check_override_types)
     main()
