@@ -26,10 +26,11 @@ from hydra.experimental.callback import Callback
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf, open_dict, read_write
 
+from torchmosaic._config import _field_default
 from torchmosaic._io import atomic_write_text
 from torchmosaic._resources import CONF_DIR
-from torchmosaic.cli import _kind, _schema_node, config_groups, summarize_failed_points, user_errors
-from torchmosaic.config import ConfigError, config_schema, group_schemas
+from torchmosaic.cli import config_groups, summarize_failed_points, user_errors
+from torchmosaic.config import ConfigError, config_schema, group_schemas, schema_field
 
 __all__ = ["CONFIG_PATH", "CONFIG_NAME", "register_configs", "config_help", "hydra_run_dir",
            "robot_arguments", "sweep_job", "job_errors", "ConfigCopies", "FailedPoints",
@@ -244,8 +245,8 @@ def check_override_types(argv: list[str]) -> None:
         key = arg.split("=", 1)[0].lstrip("+").split("@", 1)[0].strip()
         if not key or key.startswith("hydra") or key in groups or "/" in key:
             continue
-        node, leaf = _schema_node(key)
-        if node is None:
+        owner, found = schema_field(key)
+        if owner is None:
             continue
         parser = parser or OverridesParser.create()
         try:
@@ -255,16 +256,40 @@ def check_override_types(argv: list[str]) -> None:
         if override.is_sweep_override() and not override.is_choice_sweep():
             continue
         values = override.value().list if override.is_choice_sweep() else [override.value()]
-        cfg = OmegaConf.structured(node)
+        cfg, leaf = OmegaConf.structured(owner), found.name
         for value in values:
             if isinstance(value, str) and "${" in value:
                 continue
             try:
                 cfg[leaf] = value
             except OmegaConfBaseException:
-                default = getattr(node, leaf)
+                default = _field_default(found)
                 shown = ("null" if default is None else str(default).lower()
                          if isinstance(default, bool) else str(default).replace(" ", ""))
                 raise ConfigError(
-                    f"{key} takes {_kind(node, leaf)}; the command-line argument {arg!r} "
+                    f"{key} takes {_kind(owner, leaf)}; the command-line argument {arg!r} "
                     f"gives {value!r}", key=key, fix=f"{key}={shown}") from None
+
+
+#: How a message names the kind of value a schema field takes.
+_KINDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+
+
+def _kind(owner: type, leaf: str) -> str:
+    """``"an integer"``, ``"a number or null"``, ``"a list of numbers, such as [1,2]"``."""
+    import types
+    import typing
+
+    hint = typing.get_type_hints(owner).get(leaf)
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    optional = (typing.get_origin(hint) in (typing.Union, types.UnionType)
+                and len(args) < len(typing.get_args(hint)))
+    base = args[0] if optional and len(args) == 1 else hint
+    if typing.get_origin(base) is list:
+        inner = (typing.get_args(base) or [None])[0]
+        what = {int: "integers", float: "numbers", bool: "true/false values",
+                str: "strings"}.get(inner, "values")
+        kind = f"a list of {what}, such as [1,2]"
+    else:
+        kind = _KINDS.get(base, f"a {getattr(base, '__name__', base)}")
+    return kind + (" or null" if optional else "")

@@ -405,47 +405,6 @@ def check_group_choices(argv: list[str], conf: Path = _CONF) -> None:
                 else f"remove {arg}")
 
 
-#: How a message names the kind of value a schema field takes.
-_KINDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
-
-
-def _schema_node(key: str):
-    """The schema dataclass instance holding the leaf ``key`` and the leaf's name, or
-    ``(None, "")`` where ``key`` is not a schema leaf (a free-form mapping's entry)."""
-    import dataclasses
-
-    from torchmosaic.config import config_schema
-
-    node, parts = config_schema()(), key.split(".")
-    for part in parts[:-1]:
-        value = getattr(node, part, None)
-        if not dataclasses.is_dataclass(value):
-            return None, ""
-        node = value
-    names = {f.name for f in dataclasses.fields(node)}
-    return (node, parts[-1]) if parts[-1] in names else (None, "")
-
-
-def _kind(node, leaf: str) -> str:
-    """``"an integer"``, ``"a number or null"``, ``"a list of numbers, such as [1,2]"``."""
-    import types
-    import typing
-
-    hint = typing.get_type_hints(type(node)).get(leaf)
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    optional = (typing.get_origin(hint) in (typing.Union, types.UnionType)
-                and len(args) < len(typing.get_args(hint)))
-    base = args[0] if optional and len(args) == 1 else hint
-    if typing.get_origin(base) is list:
-        inner = (typing.get_args(base) or [None])[0]
-        what = {int: "integers", float: "numbers", bool: "true/false values",
-                str: "strings"}.get(inner, "values")
-        kind = f"a list of {what}, such as [1,2]"
-    else:
-        kind = _KINDS.get(base, f"a {getattr(base, '__name__', base)}")
-    return kind + (" or null" if optional else "")
-
-
 def preflight(app: str, argv: list[str] | None = None, *,
               help_text: Callable[[str, str], str] | None = None,
               check_types: Callable[[list[str]], None] | None = None) -> None:

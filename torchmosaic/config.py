@@ -391,17 +391,28 @@ def check_override_keys(overrides: list[str], groups: set[str]) -> None:
             raise _unknown_key_error(key, f"from the command-line argument {arg!r}", value)
 
 
+def schema_field(key: str) -> tuple[type | None, dataclasses.Field | None]:
+    """The schema dataclass that declares the leaf ``key`` and the leaf's field, or ``(None,
+    None)`` where ``key`` is no schema leaf (a free-form mapping's entry, an unknown key).
+    Only the nodes on the key's path are built (their defaults tell a sub-schema)."""
+    owner, parts = config_schema(), key.split(".")
+    for i, part in enumerate(parts):
+        found = {f.name: f for f in dataclasses.fields(owner)}.get(part)
+        if found is None:
+            return None, None
+        if i == len(parts) - 1:
+            return owner, found
+        value = _field_default(found)
+        if not dataclasses.is_dataclass(value):
+            return None, None
+        owner = type(value)
+    return None, None
+
+
 def _default(key: str) -> Any:
-    """The schema's default of a dotted key (None for a required one)."""
-    schema, value = config_schema(), None
-    for part in key.split("."):
-        if schema is None:
-            return None
-        f = {f.name: f for f in dataclasses.fields(schema)}[part]
-        value = f.default_factory() if f.default_factory is not dataclasses.MISSING else \
-            f.default
-        schema = type(value) if dataclasses.is_dataclass(value) else None
-    return value
+    """The schema's default of a dotted key (None where it is no schema leaf)."""
+    _, found = schema_field(key)
+    return None if found is None else _field_default(found)
 
 
 def to_dataclass(cfg: Any, schema: type | None = None) -> Any:
