@@ -220,3 +220,40 @@ def pytest_collection_modifyitems(config, items):
         while len(chunk) < size and rest:
             chunk.append(rest.pop(0))
     items[:] = [item for chunk in chunks for item in chunk] + rest
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def online_backend(request, monkeypatch):
+    """Run a test of ``MosaicMixer.step`` on both of its paths: the compiled step
+    (``csrc/online_step.cpp``) and the numpy one that stands in where it cannot be built.
+    Yields the backend's name; mixers snapshot their models at their first step, so build
+    them inside the test."""
+    from torchmosaic.mosaic import online
+
+    if request.param == "compiled":
+        if online.step_extension() is None:
+            pytest.skip("the C++ online step could not be built here")
+    else:
+        monkeypatch.setattr(online, "_compiled_step", lambda *args, **kwargs: None)
+    return request.param
+
+
+def _no_compiled_step(*args, **kwargs):
+    return None
+
+
+def online_backends(monkeypatch, *mixers):
+    """Iterate over the paths of ``MosaicMixer.step`` inside one test (for tests whose setup
+    costs more than their steps): yields "compiled" (where the C++ step is built) and then
+    "numpy", each time with the ``mixers``' snapshots dropped, so that their next
+    ``reset()`` or step takes one on that path."""
+    from torchmosaic.mosaic import online
+
+    compiled = online._compiled_step
+    names = (["compiled"] if online.step_extension() is not None else []) + ["numpy"]
+    for name in names:
+        monkeypatch.setattr(online, "_compiled_step",
+                            compiled if name == "compiled" else _no_compiled_step)
+        for mixer in mixers:
+            mixer._fast = None
+        yield name

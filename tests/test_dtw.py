@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 import warnings
@@ -674,7 +675,7 @@ def test_the_kernel_build_says_that_it_is_building(tmp_path, monkeypatch, capsys
     """The one-time build (about 30 s) announces itself; a cached build is silent."""
     import torch.utils.cpp_extension
 
-    from torchmosaic import _dtw_ext
+    from torchmosaic import _ext
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))
     monkeypatch.delenv("TORCHMOSAIC_NO_EXT", raising=False)
@@ -686,11 +687,11 @@ def test_the_kernel_build_says_that_it_is_building(tmp_path, monkeypatch, capsys
         return "module"
 
     monkeypatch.setattr(torch.utils.cpp_extension, "load", fake_load)
-    assert _dtw_ext.load_extension() == "module"
+    assert _ext.load_extension() == "module"
     err = capsys.readouterr().err
     assert "building the C++ DTW kernel" in err and calls[0] in err
     assert "DTW kernel built in" in err
-    assert _dtw_ext.load_extension() == "module"      # cached now: nothing to say
+    assert _ext.load_extension() == "module"      # cached now: nothing to say
     assert capsys.readouterr().err == ""
 
 
@@ -701,11 +702,11 @@ def test_a_built_kernel_is_reused_by_another_checkout_without_a_rebuild(tmp_path
     the first, without torch's ninja step; a changed kernel gets its own build."""
     import torch.utils.cpp_extension
 
-    from torchmosaic import _dtw_ext
+    from torchmosaic import _ext
 
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "cache"))
     monkeypatch.delenv("TORCHMOSAIC_NO_EXT", raising=False)
-    text = _dtw_ext._SOURCE.read_text(encoding="utf-8")
+    text = _ext.DTW.source.read_text(encoding="utf-8")
     checkouts = []
     for name, source in (("a", text), ("b", text), ("c", text + "\n// changed\n")):
         path = tmp_path / name / "dtw_kernel.cpp"
@@ -719,16 +720,15 @@ def test_a_built_kernel_is_reused_by_another_checkout_without_a_rebuild(tmp_path
         (Path(build_directory) / f"{name}.so").write_bytes(b"built")
         return "built"
 
-    def fake_import(build_dir):
+    def fake_import(build_dir, kernel):
         imports.append(str(build_dir))
         return "imported"
 
     monkeypatch.setattr(torch.utils.cpp_extension, "load", fake_load)
-    monkeypatch.setattr(_dtw_ext, "_import_built", fake_import)
+    monkeypatch.setattr(_ext, "_import_built", fake_import)
     results = []
     for path in checkouts:
-        monkeypatch.setattr(_dtw_ext, "_SOURCE", path)
-        results.append(_dtw_ext.load_extension())
+        results.append(_ext.load_extension(dataclasses.replace(_ext.DTW, source=path)))
     assert results == ["built", "imported", "built"]
     assert builds[0] == imports[0] != builds[1]
 
@@ -739,7 +739,7 @@ def test_a_build_lock_left_by_a_killed_build_is_cleared(tmp_path):
     import subprocess
     import sys
 
-    from torchmosaic._dtw_ext import _BuildLock
+    from torchmosaic._ext import _BuildLock
 
     stale = tmp_path / "lock"
     holder = subprocess.Popen(

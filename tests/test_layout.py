@@ -43,7 +43,7 @@ LAYER_OF = {
     "torchmosaic.robot.config": "tasks",
     "torchmosaic.data.*": "data",
     "torchmosaic.dtw": "dtw/cluster",
-    "torchmosaic._dtw_ext": "dtw/cluster",       # dtw's C++ kernel, built at run time
+    "torchmosaic._ext": "helpers",               # the C++ kernels (DTW, the online step), built at run time
     "torchmosaic.distributed": "dtw/cluster",    # dtw's pairwise tiles on Dask
     "torchmosaic.cluster": "dtw/cluster",
     "torchmosaic.gmm.*": "gmm",

@@ -42,6 +42,7 @@ def test_the_wheel_ships_configs_assets_and_the_kernel_source(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     assert "torchmosaic/conf/config.yaml" in names
     assert "torchmosaic/csrc/dtw_kernel.cpp" in names
+    assert "torchmosaic/csrc/online_step.cpp" in names
     # every file of the checkout's conf/ and assets/, and every module
     for folder in ("conf", "assets"):
         files = [p for p in (ROOT / folder).rglob("*") if p.is_file()]

@@ -10,7 +10,7 @@ Two implementations compute the same numbers:
   accumulated-cost matrix one anti-diagonal at a time through strided views, so every step
   is a handful of element-wise kernels over all pairs of the batch;
 * an optional C++ CPU kernel (``torchmosaic/csrc/dtw_kernel.cpp``), built on first use with
-  ``torch.utils.cpp_extension.load`` and cached (see ``torchmosaic/_dtw_ext.py``), that runs
+  ``torch.utils.cpp_extension.load`` and cached (see ``torchmosaic/_ext.py``), that runs
   groups of pairs in SIMD lanes (32 pairs per group in the forward pass, 8/16 in the
   backward). If the build fails, a warning is shown once and the pure-torch code is used.
   Set ``TORCHMOSAIC_NO_EXT=1`` to never build it.
@@ -391,7 +391,7 @@ def _extension():
     if not _EXT_TRIED:
         _EXT_TRIED = True
         try:
-            from torchmosaic._dtw_ext import load_extension
+            from torchmosaic._ext import load_extension
 
             _EXT = load_extension()
         except Exception as exc:  # noqa: BLE001 - any build problem means: fall back

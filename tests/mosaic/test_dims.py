@@ -16,7 +16,7 @@ import yaml
 from gmr import GMM as RefGMM
 from scipy.stats import multivariate_normal
 
-from tests.conftest import make_random_gmm
+from tests.conftest import make_random_gmm, online_backends
 from tests.mosaic.test_mosaic import physical_gmm
 from torchmosaic.checkpoint import CheckpointError, load_controllers, save_checkpoint
 from torchmosaic.config import MixerConfig, ModelConfig
@@ -364,7 +364,8 @@ def test_models_against_scipy_and_gmr(d_s, d_a, inputs):
     # modules 1 and 2), or one
     pytest.param("joint", ("state_gate", "chain", "chain"), id="joint-mixed_two_chain"),
     pytest.param("conditional", ("chain", "all", "state"), id="conditional-mixed_one_chain")])
-def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inputs):
+def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inputs,
+                                                  monkeypatch):
     """With no filter, the blend is eq. 14: sum_j lambda_j E_gmr[a_t | s_t, s*_{t+1}, a_{t-1}]
     with lambda_j the scipy densities of eq. 13 (joint) or their conditionals; the online
     step gives the same numbers (for each inverse conditioning, also mixed)."""
@@ -393,13 +394,14 @@ def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inpu
     np.testing.assert_allclose(out.raw_responsibilities[0].numpy(), lam, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(out.actions[0].numpy(), expected, rtol=1e-8, atol=1e-9)
     assert out.actions.shape == (1, 12, d_a) and out.module_actions.shape == (1, 12, 3, d_a)
-    mixer.reset()
-    for t in range(12):
-        state = (float(s[0, t, 0]), float(sp[0, t, 0])) if d_s == 1 else \
-            (s[0, t].numpy(), sp[0, t].numpy())
-        action, resp = mixer.step(*state, ap[0, t].tolist(), sn[0, t])
-        np.testing.assert_allclose(action.numpy(), expected[t], rtol=1e-8, atol=1e-9)
-        np.testing.assert_allclose(resp.numpy(), lam[t], rtol=1e-8, atol=1e-12)
+    for _ in online_backends(monkeypatch, mixer):        # the compiled step and numpy's
+        mixer.reset()
+        for t in range(12):
+            state = (float(s[0, t, 0]), float(sp[0, t, 0])) if d_s == 1 else \
+                (s[0, t].numpy(), sp[0, t].numpy())
+            action, resp = mixer.step(*state, ap[0, t].tolist(), sn[0, t])
+            np.testing.assert_allclose(action.numpy(), expected[t], rtol=1e-8, atol=1e-9)
+            np.testing.assert_allclose(resp.numpy(), lam[t], rtol=1e-8, atol=1e-12)
 
 
 @pytest.mark.parametrize("d_s, d_a", DIMS)
@@ -409,7 +411,7 @@ def test_eq14_against_gmr_and_step_equals_forward(d_s, d_a, responsibility, inpu
     {"filter_domain": "responsibility", "smoothing": 0.6, "responsibility": "conditional",
      "hard_switch": True},
 ])
-def test_step_equals_forward(d_s, d_a, desired, options):
+def test_step_equals_forward(d_s, d_a, desired, options, monkeypatch):
     modules = random_modules(d_s, d_a, seed=5 * d_s + d_a)
     mixer = MosaicMixer(modules, desired="progress" if desired == "given" else desired,
                         desired_velocity=0.7, action_offset=[0.1 - 0.05 * k for k in range(d_a)],
@@ -418,15 +420,16 @@ def test_step_equals_forward(d_s, d_a, desired, options):
     given = sn if desired == "given" else None
     with torch.no_grad():
         out = mixer(s, sp, ap, given)
-    for b in range(2):
-        mixer.reset()
-        for t in range(25):
-            action, resp = mixer.step(s[b, t], sp[b, t], ap[b, t],
-                                      None if given is None else given[b, t])
-            np.testing.assert_allclose(action.numpy(), out.actions[b, t].numpy(), rtol=1e-9,
-                                       atol=1e-10)
-            np.testing.assert_allclose(resp.numpy(), out.responsibilities[b, t].numpy(),
-                                       atol=1e-11)
+    for _ in online_backends(monkeypatch, mixer):        # the compiled step and numpy's
+        for b in range(2):
+            mixer.reset()
+            for t in range(25):
+                action, resp = mixer.step(s[b, t], sp[b, t], ap[b, t],
+                                          None if given is None else given[b, t])
+                np.testing.assert_allclose(action.numpy(), out.actions[b, t].numpy(),
+                                           rtol=1e-9, atol=1e-10)
+                np.testing.assert_allclose(resp.numpy(), out.responsibilities[b, t].numpy(),
+                                           atol=1e-11)
 
 
 @pytest.mark.parametrize("d_s", [1, 2, 3])
@@ -500,6 +503,7 @@ def test_modules_of_different_dims_are_rejected():
 # the online snapshot follows parameter changes
 # ---------------------------------------------------------------------------------------
 
+@pytest.mark.usefixtures("online_backend")
 def test_step_uses_parameters_loaded_after_reset():
     """load_state_dict after reset(): the next step uses the loaded parameters (the old code
     kept the snapshot of reset() until the next reset)."""
@@ -524,6 +528,7 @@ def test_step_uses_parameters_loaded_after_reset():
                                rtol=1e-9, atol=1e-10)
 
 
+@pytest.mark.usefixtures("online_backend")
 def test_step_follows_in_place_and_optimizer_changes():
     s, sp, ap, sn = queries(2, 2, 1, 4, seed=3)
     mixer = MosaicMixer(random_modules(2, 2, seed=30), smoothing=0.0)

@@ -8,7 +8,7 @@ import torch
 from gmr import GMM as RefGMM
 from scipy.stats import multivariate_normal
 
-from tests.conftest import make_random_gmm
+from tests.conftest import make_random_gmm, online_backends
 from torchmosaic.gmm import GaussianMixture
 from torchmosaic.mosaic import (
     ForwardModel,
@@ -287,6 +287,7 @@ def test_forward_model_likelihood_and_prediction_against_references():
 @pytest.mark.parametrize("hard_switch", [False, True])
 @pytest.mark.parametrize("desired_given", [True, False])
 @pytest.mark.parametrize("filter_domain", ["responsibility", "log_likelihood"])
+@pytest.mark.usefixtures("online_backend")
 def test_step_equals_batched_forward(responsibility, hard_switch, desired_given, filter_domain):
     modules = random_models(4)
     mixer = MosaicMixer(modules, smoothing=0.7, responsibility=responsibility,
@@ -318,7 +319,7 @@ def test_step_equals_batched_forward(responsibility, hard_switch, desired_given,
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 @pytest.mark.parametrize("filter_domain", ["responsibility", "log_likelihood"])
 def test_step_rejects_non_finite_input_and_keeps_its_state(argument, channel, bad,
-                                                           filter_domain):
+                                                           filter_domain, monkeypatch):
     """A NaN or inf in any argument raises a ValueError naming it and the channel, before
     the state changes: skipping the sample, the steps after it equal the batched torch path
     (and a mixer that never saw it) on the finite samples alone."""
@@ -334,32 +335,34 @@ def test_step_rejects_non_finite_input_and_keeps_its_state(argument, channel, ba
     sn = s + 0.05 if argument == "s_next_desired" else None
     with torch.no_grad():
         reference = mixer(s, sp, ap, sn)
-    mixer.reset()
-    clean.reset()
-    name = task.state_names[channel] if argument != "a_prev" else task.action_names[channel]
-    for n in range(t):
-        args = {"s_t": float(s[0, n]), "s_prev": float(sp[0, n]), "a_prev": ap[0, n].clone(),
-                "s_next_desired": None if sn is None else float(sn[0, n])}
-        if n in (0, 5):                                  # the first step, and one mid-way
-            poisoned = dict(args)
-            if argument == "a_prev":
-                poisoned["a_prev"] = args["a_prev"].clone()
-                poisoned["a_prev"][channel] = bad
-            else:
-                poisoned[argument] = bad
-            with pytest.raises(ValueError, match=rf"step: {argument} channel {channel} "
-                                                 rf"\('{name}'\) is -?(nan|inf).*unchanged"):
-                mixer.step(**poisoned)
-        action, resp = mixer.step(**args)
-        action_clean, resp_clean = clean.step(**args)
-        assert torch.equal(action, action_clean) and torch.equal(resp, resp_clean)
-        np.testing.assert_allclose(action.numpy(), reference.actions[0, n].numpy(),
-                                   rtol=1e-9, atol=1e-10)
-        np.testing.assert_allclose(resp.numpy(), reference.responsibilities[0, n].numpy(),
-                                   atol=1e-11)
+    for _ in online_backends(monkeypatch, mixer, clean):  # the compiled step and numpy's
+        mixer.reset()
+        clean.reset()
+        name = task.state_names[channel] if argument != "a_prev" else task.action_names[channel]
+        for n in range(t):
+            args = {"s_t": float(s[0, n]), "s_prev": float(sp[0, n]), "a_prev": ap[0, n].clone(),
+                    "s_next_desired": None if sn is None else float(sn[0, n])}
+            if n in (0, 5):                                  # the first step, and one mid-way
+                poisoned = dict(args)
+                if argument == "a_prev":
+                    poisoned["a_prev"] = args["a_prev"].clone()
+                    poisoned["a_prev"][channel] = bad
+                else:
+                    poisoned[argument] = bad
+                with pytest.raises(ValueError, match=rf"step: {argument} channel {channel} "
+                                                     rf"\('{name}'\) is -?(nan|inf).*unchanged"):
+                    mixer.step(**poisoned)
+            action, resp = mixer.step(**args)
+            action_clean, resp_clean = clean.step(**args)
+            assert torch.equal(action, action_clean) and torch.equal(resp, resp_clean)
+            np.testing.assert_allclose(action.numpy(), reference.actions[0, n].numpy(),
+                                       rtol=1e-9, atol=1e-10)
+            np.testing.assert_allclose(resp.numpy(), reference.responsibilities[0, n].numpy(),
+                                       atol=1e-11)
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")
+@pytest.mark.usefixtures("online_backend")
 def test_step_rejects_input_whose_square_overflows():
     """Finite, but too large for the quadratic features: rejected too, by channel."""
     mixer = MosaicMixer(random_models(6), smoothing=0.7, desired="constant")
@@ -470,6 +473,7 @@ def test_missing_reference_needs_desired():
 # numerics
 # ---------------------------------------------------------------------------------------
 
+@pytest.mark.usefixtures("online_backend")
 def test_underflowing_likelihoods_give_no_nan():
     mixer = two_module_mixer(smoothing=0.5)
     far = torch.tensor([[[1e4, -1e4, 1e3, 5e3]] * 3])            # every density underflows
@@ -488,6 +492,7 @@ def test_underflowing_likelihoods_give_no_nan():
         assert abs(float(resp.sum()) - 1.0) < 1e-12
 
 
+@pytest.mark.usefixtures("online_backend")
 def test_online_step_when_one_inverse_model_is_far_from_the_query():
     """Module 1's inverse components all underflow relative to module 0's: the online path
     must fall back to per-module normalization and still give module 1's GMR command."""
@@ -643,3 +648,43 @@ def test_heldout_breakdown_and_oracle_against_direct_commands():
         pooled = sum(c * per[j] ** 2 for c, j in zip(counts, (0, 2))) / sum(counts)
         assert result["rmse"][name] == pytest.approx(np.sqrt(pooled), rel=1e-10)
     assert set(result["module_accuracy"]) == {"mosaic", "hard_switch"}
+
+
+@pytest.mark.usefixtures("online_backend")
+@pytest.mark.parametrize("copy_with", ["pickle", "deepcopy"])
+def test_a_copied_mixer_steps_on_from_where_the_original_was(copy_with):
+    """Pickling or copying a mixer mid-episode (a worker process, a saved policy) carries
+    the filter and the step counter but not the compiled snapshot; the copy takes its own
+    and gives the original's next actions."""
+    import copy
+    import pickle
+
+    mixer = MosaicMixer(random_models(6), smoothing=0.9, desired="reference")
+    g = torch.Generator().manual_seed(6)
+    queries = torch.randn(12, 4, generator=g).tolist()
+    mixer.reset()
+    for q in queries[:5]:
+        mixer.step(q[0], q[1], q[2:])
+    twin = pickle.loads(pickle.dumps(mixer)) if copy_with == "pickle" else copy.deepcopy(mixer)
+    for q in queries[5:]:
+        a, r = mixer.step(q[0], q[1], q[2:])
+        b, s = twin.step(q[0], q[1], q[2:])
+        torch.testing.assert_close(b, a, rtol=0, atol=0)
+        torch.testing.assert_close(s, r, rtol=0, atol=0)
+
+
+def test_the_step_runs_compiled_where_the_kernel_builds_and_numpy_where_it_does_not(
+        monkeypatch):
+    """The snapshot holds the C++ step where it is built (a machine with a compiler, CI's),
+    and none under TORCHMOSAIC_NO_EXT=1 or a failed build; the numpy path then steps."""
+    from torchmosaic.mosaic import online
+
+    mixer = MosaicMixer(random_models(6))
+    paths = []
+    for backend in online_backends(monkeypatch, mixer):
+        mixer.reset()
+        paths.append((backend, mixer._fast.kernel is not None))
+        assert torch.isfinite(mixer.step(0.1, 0.0, (0.2, 1.0))[0]).all()
+    assert paths[-1] == ("numpy", False)
+    if online.step_extension() is not None:
+        assert paths[0] == ("compiled", True)

@@ -435,7 +435,7 @@ class MosaicMixer(nn.Module):
         (``load_state_dict``, an optimizer step, an in-place edit, ``.to(...)``)."""
         key = self._snapshot_key()
         if self._fast is None or key != self._fast_key:
-            self._fast = _FastPath(self)
+            self._fast = _FastPath(self, LOG_LIKELIHOOD_FLOOR)
             self._fast_key = key
             self._fast_parameters = list(self.parameters())
             self._fast_versions = sum(map(_VERSION, self._fast_parameters))
@@ -450,6 +450,13 @@ class MosaicMixer(nn.Module):
                 and self.responsibility == self._fast_key[2]):
             return fast
         return self._fast_path()
+
+    def __getstate__(self) -> dict:
+        """Pickle and deepcopy without the online snapshot (the compiled step is not
+        picklable); the copy takes its own at its first step."""
+        state = self.__dict__.copy()
+        state["_fast"] = state["_fast_key"] = None
+        return state
 
     def _apply(self, fn, *args, **kwargs):
         self._fast = None                     # .to(...), .double(), ...: new tensors
@@ -506,6 +513,30 @@ class MosaicMixer(nn.Module):
         given = s_next_desired is not None
         if given:
             _put(fast.s_next, s_next_desired, "s_next_desired")
+        kernel = fast.kernel
+        if kernel is not None:           # the whole step in compiled code (online.py)
+            if given:
+                code = 0
+            elif self.desired == "constant":
+                np.add(fast.s_t, self.desired_velocity * self.dt, out=fast.s_next)
+                code = 0
+            else:
+                code = 1 if self.desired == "reference" else 2
+            memory = self._memory
+            state = memory.state
+            if state is None or state.shape[0] != fast.n_modules:
+                state = memory.state = np.zeros(fast.n_modules)
+                memory.filtered = None
+            out = kernel.step(state, memory.filtered is not None, memory.n, self.smoothing,
+                              self.filter_domain == "log_likelihood", self.hard_switch, code)
+            if out is None:
+                self._reject_non_finite(fast, given)
+            memory.filtered = state
+            memory.n += 1
+            action, weights = out
+            if self._offset_np is not None:
+                action += self._offset_np
+            return torch.from_numpy(action), torch.from_numpy(weights)
         # one dot product per query, before anything the next step depends on changes: it
         # is finite exactly when every quadratic feature x_i x_j is (no NaN, no inf, none
         # whose square overflows)
@@ -603,11 +634,12 @@ class _StepMemory:
     """What :meth:`MosaicMixer.step` carries from one step to the next (a plain object: an
     attribute write on an ``nn.Module`` costs about 1 us)."""
 
-    __slots__ = ("filtered", "n")
+    __slots__ = ("filtered", "n", "state")
 
     def __init__(self) -> None:
-        self.filtered: list[float] | None = None   # the filter's state
+        self.filtered: list[float] | np.ndarray | None = None   # the filter's state
         self.n = 0                                               # steps since reset()
+        self.state: np.ndarray | None = None   # the compiled step's filter state (K,)
 
 
 def _put(out: np.ndarray, value, name: str) -> None:

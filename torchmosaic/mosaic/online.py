@@ -18,10 +18,20 @@ The coefficients are not derived here: the forward columns come from
 :mod:`torchmosaic.gmm.density`), the inverse ones from the GMR's own
 :meth:`~torchmosaic.gmm.regression.GaussianMixtureRegression.query_columns`, both re-expressed
 in physical units by the models' affine maps.
+
+Two evaluators read those columns. Where a C++ compiler is at hand, the whole step (the
+forward products, the filter, s*, the inverse products channel by channel and the blend)
+runs in ``csrc/online_step.cpp`` (:func:`step_extension`, built once and cached by
+:mod:`torchmosaic._ext`), one call per step. Elsewhere, or with ``TORCHMOSAIC_NO_EXT=1``,
+:class:`~torchmosaic.gmm.quadratic.CompiledQuery` evaluates them in numpy. Both give the
+same numbers up to rounding (the compiled step takes each group's log-sum-exp about its
+largest term, the numpy one about its largest normaliser); the tests run the step's
+properties on both.
 """
 
 from __future__ import annotations
 
+import math
 from bisect import bisect_right
 
 import numpy as np
@@ -171,7 +181,7 @@ class _FastPath:
         inverse model's GMR (group j: module j).
     """
 
-    def __init__(self, mixer) -> None:
+    def __init__(self, mixer, floor: float = 1000.0) -> None:
         modules = list(mixer.internal_models)
         self.n_modules = len(modules)
         self.d_s, self.d_a = ds, _ = modules[0].d_s, modules[0].d_a
@@ -188,12 +198,14 @@ class _FastPath:
         chained = [i for i, m in enumerate(inverses) if m.inputs == "chain"]
         self.chained = slice(None) if len(chained) == self.n_modules else np.array(chained)
         n = 2 * self.d_s + self.d_a
-        self.chain = ([CompiledQuery([chain_query_columns(inverses[i], j) for i in chained],
+        chain_columns = ({j: [chain_query_columns(inverses[i], j) for i in chained]
+                          for j in range(1, self.d_a)} if chained and self.d_a > 1 else {})
+        self.chain = ([CompiledQuery(chain_columns[j],
                                      QuadraticFeatures(n + j, rows=len(chained), shared=n))
-                       for j in range(1, self.d_a)] if chained and self.d_a > 1 else None)
-        self.inverse = CompiledQuery([_padded(chain_query_columns(m, 0), self.d_a)
-                                      if m.inputs == "chain" else inverse_columns(m)
-                                      for m in inverses], features)
+                       for j in range(1, self.d_a)] if chain_columns else None)
+        inverse_groups = [_padded(chain_query_columns(m, 0), self.d_a)
+                          if m.inputs == "chain" else inverse_columns(m) for m in inverses]
+        self.inverse = CompiledQuery(inverse_groups, features)
         self.x = features.x
         self.s_t, self.middle, self.a_prev = self.x[:ds], self.x[ds:2 * ds], self.x[2 * ds:]
         self.s_next = np.zeros(ds)                             # a given s_next_desired
@@ -217,6 +229,9 @@ class _FastPath:
             self.progress = [(m.reference[:, :ds].detach().double().cpu().numpy(),
                               m.reference_increments.detach().double().cpu().numpy())
                              for m in modules]
+        #: the compiled step (``csrc/online_step.cpp``) over the same columns, or None where
+        #: the C++ kernel is not available (the numpy path below is then used)
+        self.kernel = _compiled_step(self, groups, inverse_groups, chained, chain_columns, floor)
 
     def log_likelihoods(self) -> list[float]:
         """Per-module log-likelihoods (K floats), joint (eq. 13) or conditional, at the
@@ -259,3 +274,81 @@ class _FastPath:
         """:meth:`commands` for the inverse query ``x = (s_t, s_next, a_prev)``, shape (n,)."""
         self.x[:] = x
         return self.commands()
+
+
+# ------------------------------------------------------------------ the compiled step
+
+_STEP_EXT = None
+_STEP_EXT_TRIED = False
+
+#: ``desired`` codes of the compiled step: s_next given (or computed here), the time-indexed
+#: reference, the reference where the state has got to
+DESIRED_CODES = {"given": 0, "reference": 1, "progress": 2}
+
+
+def step_extension():
+    """The compiled step's module, or None (a build failure warns once)."""
+    global _STEP_EXT, _STEP_EXT_TRIED
+    if not _STEP_EXT_TRIED:
+        _STEP_EXT_TRIED = True
+        try:
+            from torchmosaic._ext import STEP, load_extension
+
+            _STEP_EXT = load_extension(STEP)
+        except Exception as exc:  # noqa: BLE001 - any build problem means: fall back
+            import warnings
+
+            warnings.warn(f"torchmosaic: the C++ online step could not be built ({exc}); "
+                          "MosaicMixer.step uses its numpy path, which is slower but gives "
+                          "the same values", RuntimeWarning, stacklevel=3)
+            _STEP_EXT = None
+    return _STEP_EXT
+
+
+def _kernel_query(ext, groups: list[QueryColumns]):
+    """``groups`` (over the same variables and number of values) as the kernel's dense
+    arrays: log terms, then values, every group's columns side by side."""
+    m = groups[0].n_values
+    matrix = np.concatenate([g.log_terms for g in groups] + [g.values for g in groups], axis=1)
+    sizes = [g.n_components for g in groups]
+    offsets = np.cumsum([0] + sizes).astype(np.int64)
+    index, whiten, shift, peak = [], [], [], []
+    for g, off in zip(groups, offsets):
+        if g.exact is not None:
+            index.append(g.exact[0] + off)
+            whiten.append(g.exact[1])
+            shift.append(g.exact[2])
+            peak.append(g.peaks[g.exact[0]])
+    n = int(round((math.sqrt(8 * matrix.shape[0] + 1) - 3) / 2))
+    if index:
+        index, whiten = np.concatenate(index), np.concatenate(whiten)
+        shift, peak = np.concatenate(shift), np.concatenate(peak)
+    else:
+        index, whiten = np.zeros(0, np.int64), np.zeros((0, n, n))
+        shift, peak = np.zeros((0, n)), np.zeros(0)
+    return ext.Query(np.ascontiguousarray(matrix), offsets, m, index.astype(np.int64),
+                     np.ascontiguousarray(whiten), np.ascontiguousarray(shift),
+                     np.ascontiguousarray(peak))
+
+
+def _compiled_step(fast: _FastPath, forward_groups, inverse_groups, chained, chain_columns,
+                   floor: float):
+    """The C++ step over the snapshot's columns, reading and writing ``fast.x`` (and
+    ``fast.s_next``) in place; None without the extension."""
+    ext = step_extension()
+    if ext is None:
+        return None
+    kernel = ext.Step(fast.n_modules, fast.d_s, fast.d_a, float(floor), fast.x, fast.s_next)
+    kernel.set_forward(_kernel_query(ext, forward_groups), fast.conditional)
+    if len(chained) == fast.n_modules and fast.d_a > 1:   # channel 0 alone, not padded
+        inverse_groups = [QueryColumns(g.log_terms, g.peaks, g.values[:, ::fast.d_a], 1, g.exact)
+                          for g in inverse_groups]
+    kernel.set_inverse(_kernel_query(ext, inverse_groups))
+    for j, columns in chain_columns.items():
+        for module, column in zip(chained, columns):
+            kernel.set_chain(module, j, _kernel_query(ext, [column]))
+    kernel.set_reference(np.ascontiguousarray(fast.increments))
+    for module, (x, f) in enumerate(fast.progress):
+        kernel.set_progress(module, np.ascontiguousarray(x, dtype=np.float64),
+                            np.ascontiguousarray(f, dtype=np.float64))
+    return kernel
