@@ -8,6 +8,8 @@
    (rounds that time each in turn; medians, so that both see the same machine load): one
    single-point ``predict`` of the ``gmr`` package on the 40-Gaussian inverse model
    (4 inputs -> 2 outputs). Target (issue 19): a full step >= 300x faster than that call.
+   The step runs in compiled code (``csrc/online_step.cpp``) where it is built; a row gives
+   the numpy path that stands in elsewhere.
    The same for other state/action dimensions (``d_s = d_a = 2``; ``d_s = 3``, ``d_a = 6``):
    forward models over ``2 d_s + d_a`` features, inverse models over ``2 d_s + 2 d_a``, the
    peer the 40-Gaussian inverse model's gmr predict (``2 d_s + d_a`` inputs -> ``d_a``).
@@ -119,6 +121,17 @@ def bench_step() -> list[tuple[str, float]]:
         q = queries[i]
         gated.step(q[0], q[1], (q[2], q[3]))
 
+    # the numpy path, which steps where the C++ step cannot be built (TORCHMOSAIC_NO_EXT=1)
+    numpy_path = build_mixer(np.random.default_rng(0))
+    numpy_path.reset()
+    compiled = numpy_path._fast.kernel is not None
+    numpy_path._fast.kernel = None
+
+    def one_step_numpy():
+        i = state["i"] = (state["i"] + 1) % 1000
+        q = queries[i]
+        numpy_path.step(q[0], q[1], (q[2], q[3]))
+
     # the batched torch path for a single time step, for comparison
     s = torch.zeros(1, 1, dtype=torch.float64)
     a = torch.zeros(1, 1, 2, dtype=torch.float64)
@@ -137,13 +150,18 @@ def bench_step() -> list[tuple[str, float]]:
                          "paper": (one_step_paper_filter, 2000),
                          "progress": (one_step_progress, 2000),
                          "state_gate": (one_step_state_gate, 2000),
+                         "numpy": (one_step_numpy, 2000),
                          "batched": (torch_forward, 20),
                          "gmr": (lambda: ref.predict(np.arange(4), x_in), 20)})
-    step, step_tensor, step_paper, step_progress, step_gated, batched, gmr_time = (
-        times[k] for k in ("step", "tensor", "paper", "progress", "state_gate", "batched",
-                           "gmr"))
+    step, step_tensor, step_paper, step_progress, step_gated, step_numpy, batched, gmr_time = (
+        times[k] for k in ("step", "tensor", "paper", "progress", "state_gate", "numpy",
+                           "batched", "gmr"))
+    if not compiled:
+        print("the C++ online step is not built here (TORCHMOSAIC_NO_EXT or no compiler): "
+              "every step() row below is the numpy path")
     rows = [
         ("step() floats in (3 modules: 25/40/15 Gaussians)", step),
+        ("step() floats in, the numpy path (no C++ step)", step_numpy),
         ("step() floats in, inverse_inputs=state_gate (no chain)", step_gated),
         ("step() tensor inputs", step_tensor),
         ("step() floats in, filter on the responsibilities", step_paper),
