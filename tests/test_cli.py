@@ -431,3 +431,26 @@ def test_help_lists_the_keys_and_hydra_help_stays(app, tmp_path):
     if app == "train":
         proc = run_cli(app, ["--hydra-help"], tmp_path, timeout=120)
         assert proc.returncode == 0 and "== Flags ==" in proc.stdout
+
+
+def test_a_sigterm_whose_exit_was_swallowed_still_ends_the_run_with_143():
+    """Python ignores an exception raised in a weakref callback or ``__del__``; a SIGTERM
+    handled there lost its SystemExit, and the run went on to exit 0 (seen once in
+    test_random_kills_lose_nothing). The block now exits 143 when it ends."""
+    import signal
+
+    from torchmosaic.cli import _exit_on_sigterm
+
+    previous = signal.getsignal(signal.SIGTERM)
+    swallowed = []
+    with pytest.raises(SystemExit) as exit_info:
+        with _exit_on_sigterm():
+            try:                        # what the weakref callback's machinery does
+                os.kill(os.getpid(), signal.SIGTERM)   # the handler runs right after
+                for _ in range(1000):
+                    pass
+            except SystemExit as exc:
+                swallowed.append(exc.code)
+    assert swallowed == [128 + signal.SIGTERM]
+    assert exit_info.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) == previous

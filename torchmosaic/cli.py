@@ -307,7 +307,8 @@ def _exit_on_sigterm() -> Iterator[None]:
     nothing itself: it may interrupt the writer while that holds its lock. An earlier Python
     handler (submitit's, for instance) is called instead, and comes back when the block
     ends. Signals go to the main thread only: elsewhere, and where SIGTERM is ignored,
-    nothing is installed.
+    nothing is installed. Where the handler ran inside a weakref callback or ``__del__``,
+    Python swallows its SystemExit and the block goes on; it then exits 143 when it ends.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -317,10 +318,13 @@ def _exit_on_sigterm() -> Iterator[None]:
         yield
         return
 
+    received = []
+
     def on_sigterm(signum, frame):
         if callable(previous):
             previous(signum, frame)
         else:
+            received.append(signum)
             raise SystemExit(128 + signum)
 
     signal.signal(signal.SIGTERM, on_sigterm)
@@ -328,6 +332,11 @@ def _exit_on_sigterm() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
+    if received:
+        # the block ended although SIGTERM came: the handler's SystemExit was swallowed
+        # (Python ignores an exception raised in a weakref callback or __del__, where a
+        # signal handler may run), so exit now, with the status a kill gives
+        raise SystemExit(128 + received[0])
 
 
 @contextlib.contextmanager
