@@ -36,7 +36,8 @@ struct Query {
   int K = 0;   // components, all groups
   int m = 0;   // values per component
   int C = 0;   // columns: K log terms, then K * m values
-  std::vector<double> W;          // (F, C) row-major
+  std::vector<double> W;          // (rows, C) row-major: the rows of phi that any column reads
+  std::vector<int> rows;          // which feature each row of W multiplies (rows[0] = 0)
   std::vector<int> offsets;       // (G + 1,) each group's first component
   std::vector<int> ex_index;      // components evaluated in the exact whitened form
   int ex_g = 0;                   // rows of each whitening matrix
@@ -56,7 +57,17 @@ struct Query {
     m = values;
     K = C / (1 + m);
     if (K * (1 + m) != C) throw std::invalid_argument("C must be K (1 + m)");
-    W = to_vector(matrix);
+    // keep only the features some column reads: a chained channel's columns, for one,
+    // read neither a_{t-1} nor its products, so about half of phi drops out (exact: the
+    // skipped terms are 0 * finite)
+    const double* full = matrix.data();
+    for (int r = 0; r < F; ++r) {
+      bool used = r == 0;
+      for (int c = 0; c < C && !used; ++c) used = full[static_cast<size_t>(r) * C + c] != 0.0;
+      if (!used) continue;
+      rows.push_back(r);
+      W.insert(W.end(), full + static_cast<size_t>(r) * C, full + static_cast<size_t>(r + 1) * C);
+    }
     offsets.assign(group_offsets.data(), group_offsets.data() + group_offsets.size());
     if (offsets.size() < 2 || offsets.front() != 0 || offsets.back() != K)
       throw std::invalid_argument("offsets must run from 0 to K");
@@ -88,8 +99,9 @@ struct Query {
     double* o = out.data();
     const double* w = W.data();
     for (int c = 0; c < C; ++c) o[c] = w[c];              // phi[0] = 1
-    for (int r = 1; r < F; ++r) {
-      const double pr = p[r];
+    const int n_rows = static_cast<int>(rows.size());
+    for (int r = 1; r < n_rows; ++r) {
+      const double pr = p[rows[r]];
       const double* row = w + static_cast<size_t>(r) * C;
       for (int c = 0; c < C; ++c) o[c] += pr * row[c];
     }
