@@ -75,8 +75,12 @@ def test_local_dask_cluster_gives_the_in_process_matrix():
     torch.testing.assert_close(remote, local, rtol=0, atol=1e-12)
 
 
-def test_bad_scheduler_address_is_a_config_error_naming_the_key():
+def test_bad_scheduler_address_is_a_config_error_naming_the_key(monkeypatch):
     pytest.importorskip("distributed")
+    import torchmosaic.distributed
+
+    # Dask retries a refused connection until the timeout: 1 s here instead of 10 s
+    monkeypatch.setattr(torchmosaic.distributed, "SCHEDULER_TIMEOUT", 1.0)
     episodes = [(s[:, :2], s[:, 2:]) for s in _series(n=4)]
     task = Task("reach", ("x", "y"), ("vx",))
     cluster = ClusterConfig(threshold=1.0, backend="dask",
@@ -84,7 +88,7 @@ def test_bad_scheduler_address_is_a_config_error_naming_the_key():
     with pytest.raises(ConfigError, match="cluster.scheduler_address") as error:
         discover_modules(episodes, task, cluster)
     assert error.value.key == "cluster.scheduler_address"
-    assert "127.0.0.1:9" in str(error.value)
+    assert "127.0.0.1:9" in str(error.value) and "within 1 s" in str(error.value)
 
 
 def test_missing_dask_is_a_config_error_naming_the_install(monkeypatch):

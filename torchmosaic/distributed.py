@@ -46,8 +46,12 @@ def _distributed():
     return distributed
 
 
+#: seconds :func:`dask_executor` waits for a scheduler to answer, unless told otherwise
+SCHEDULER_TIMEOUT = 10.0
+
+
 @contextmanager
-def dask_executor(scheduler_address: str | None = None, *, timeout: float = 10.0,
+def dask_executor(scheduler_address: str | None = None, *, timeout: float | None = None,
                   **local_cluster) -> Iterator:
     """A ``concurrent.futures.Executor`` on a Dask cluster, for ``pairwise(executor=...)``.
 
@@ -56,8 +60,8 @@ def dask_executor(scheduler_address: str | None = None, *, timeout: float = 10.0
     scheduler_address : str, optional
         ``"tcp://host:8786"`` of a running scheduler; ``None`` starts a ``LocalCluster`` on
         this machine for the duration of the block (and closes it afterwards).
-    timeout : float
-        Seconds to wait for the scheduler to answer.
+    timeout : float, optional
+        Seconds to wait for the scheduler to answer (default :data:`SCHEDULER_TIMEOUT`).
     **local_cluster
         Arguments of ``distributed.LocalCluster`` (``n_workers``, ``processes``, ...), used
         only when ``scheduler_address`` is ``None``.
@@ -70,6 +74,7 @@ def dask_executor(scheduler_address: str | None = None, *, timeout: float = 10.0
         Nothing answers at ``scheduler_address`` within ``timeout``, or it is malformed.
     """
     distributed = _distributed()
+    timeout = SCHEDULER_TIMEOUT if timeout is None else float(timeout)
     cluster = None
     if scheduler_address is None:
         cluster = distributed.LocalCluster(**local_cluster)
