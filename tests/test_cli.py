@@ -454,3 +454,22 @@ def test_a_sigterm_whose_exit_was_swallowed_still_ends_the_run_with_143():
     assert swallowed == [128 + signal.SIGTERM]
     assert exit_info.value.code == 128 + signal.SIGTERM
     assert signal.getsignal(signal.SIGTERM) == previous
+
+
+def test_a_checkpoint_run_at_another_control_rate_is_refused(tmp_path):
+    """A checkpoint's models regress one step's change at its data.rate; evaluated at
+    another rate (here data.rate=50, which robot.control_rate_hz follows) every step would
+    mean another step. Refused before any episode, with the rate that fits."""
+    from tests.mosaic.test_mosaic import random_models
+    from torchmosaic.checkpoint import save_checkpoint
+    from torchmosaic.data.preprocess import BOTTLE
+    from torchmosaic.mosaic import MosaicMixer
+
+    mosaic = MosaicMixer(random_models(7), task=BOTTLE, dt=0.01)     # trained at 100 Hz
+    single = MosaicMixer(random_models(8, sizes=((4, 3),)), task=BOTTLE, dt=0.01)
+    path = save_checkpoint(tmp_path / "checkpoint.pt", mosaic=mosaic, single=single)
+    proc = run_cli("evaluate", ["+exp=b4", f"checkpoint={path}", "episodes=1", "data.rate=50",
+                                "logger=quiet"], tmp_path)
+    assert_clean_error(proc, "robot.control_rate_hz=50", f"the models of {path}",
+                       "trained on demonstrations at 100 Hz", "fix:    data.rate=100")
+    assert not list(tmp_path.rglob("episodes.json"))

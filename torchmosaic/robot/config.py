@@ -259,3 +259,34 @@ def robot_config_from_dict(data) -> RobotConfig:
     if "controllers" in data:
         data["controllers"] = list(data["controllers"])
     return RobotConfig(**data)
+
+
+def check_control_rate(controllers: dict, robot: RobotConfig, source) -> None:
+    """Raise a ConfigError unless the robot's control rate is the one the checkpoint's
+    models were trained at (its ``data.rate``).
+
+    The models regress one step's change (of the state, and of the command from the previous
+    command), so run at another rate every step would mean something else: at twice the
+    rate a ramp would climb twice as fast.
+
+    Parameters
+    ----------
+    controllers : dict of str to MosaicMixer
+        As :func:`torchmosaic.checkpoint.load_controllers` returns them.
+    robot : RobotConfig
+    source : path or None
+        The checkpoint file, for the message.
+    """
+    from torchmosaic._config import ConfigError  # here: it imports the learning layers
+
+    for name, mixer in controllers.items():
+        rate = 1.0 / float(mixer.dt)
+        if not math.isclose(rate, float(robot.control_rate_hz), rel_tol=1e-9):
+            where = "the checkpoint" if source is None else str(source)
+            raise ConfigError(
+                f"robot.control_rate_hz={robot.control_rate_hz:g}: the models of {where} "
+                f"({name!r} and the others) were trained on demonstrations at {rate:g} Hz "
+                f"(its data.rate), and run at another rate each of their steps would mean "
+                f"another step", key="robot.control_rate_hz",
+                fix=f"data.rate={rate:g} on the command line (robot.control_rate_hz follows "
+                    f"it); in Python, RobotConfig(control_rate_hz={rate:g})")

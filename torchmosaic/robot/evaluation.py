@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from torchmosaic._io import atomic_write_json, write_png  # noqa: E402
 from torchmosaic.data.bottle import Bottle, load_bottle  # noqa: E402
 from torchmosaic.data.preprocess import DEFAULT_FEATURE_SCALE  # noqa: E402
-from torchmosaic.robot.config import RobotConfig  # noqa: E402
+from torchmosaic.robot.config import RobotConfig, check_control_rate  # noqa: E402
 
 __all__ = ["run_robot_evaluation", "summarize", "run_human", "bottle_record",
            "success_versus_seal", "DEFAULT_CYCLE_ANGLE", "evaluate_checkpoint",
@@ -169,7 +169,7 @@ def evaluate_checkpoint(checkpoint, config: dict, *, run_dir=None, writer=None) 
     :func:`run_robot_evaluation` of ``checkpoint`` with the settings of ``config`` (the run
     config as plain containers, :func:`robot_arguments`)."""
     return run_robot_evaluation(checkpoint, run_dir=run_dir, writer=writer,
-                                **robot_arguments(config))
+                                source=config.get("checkpoint"), **robot_arguments(config))
 
 
 def _legacy_reference(checkpoint: dict) -> dict:
@@ -381,7 +381,7 @@ def check_bottle_task(controllers: dict, source) -> None:
 
 def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
                          run_dir: str | os.PathLike, *, episodes: int = 20, seed: int = 0,
-                         writer=None) -> dict:
+                         writer=None, source: str | os.PathLike | None = None) -> dict:
     """Run the robot episodes for every controller and write the outputs.
 
     Parameters
@@ -402,6 +402,8 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
         Seed of the episodes' randomization.
     writer : SummaryWriter, optional
         TensorBoard writer for the figures and scalars.
+    source : path, optional
+        Where a ``checkpoint`` given as a dict came from, for the messages.
 
     Returns
     -------
@@ -438,11 +440,12 @@ def run_robot_evaluation(checkpoint, robot: RobotConfig, bottle: Bottle | str,
     if checkpoint is not None:
         from torchmosaic.checkpoint import load_checkpoint, load_controllers
 
-        source = None if isinstance(checkpoint, dict) else checkpoint
-        if source is not None:
+        if not isinstance(checkpoint, dict):
+            source = checkpoint
             checkpoint = load_checkpoint(source)
         controllers = load_controllers(checkpoint, source=source)
         check_bottle_task(controllers, source)
+        check_control_rate(controllers, robot, source)
         for name in ("mosaic", "single", "hard_switch"):
             if name in robot.controllers:
                 sources[name] = mixer_policy_source(controllers[name])

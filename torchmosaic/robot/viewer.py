@@ -107,7 +107,7 @@ def play_config(config: dict, *, log_dir=None) -> None:
     from torchmosaic.checkpoint import check_task, load_checkpoint, load_controllers
     from torchmosaic.data import BOTTLE
     from torchmosaic.data.bottle import bottle_from_dict
-    from torchmosaic.robot.config import robot_config_from_dict
+    from torchmosaic.robot.config import check_control_rate, robot_config_from_dict
     from torchmosaic.robot.episodes import mixer_policy_source, ramp_policy_source
 
     # torchmosaic.robot.evaluation's default, not imported here: it sets MUJOCO_GL=egl,
@@ -124,6 +124,7 @@ def play_config(config: dict, *, log_dir=None) -> None:
         controllers = load_controllers(checkpoint, source=path)
         check_task(controllers, BOTTLE, path,
                    fix="pass a checkpoint of a bottle run (python -m torchmosaic.train +exp=b4)")
+        check_control_rate(controllers, robot, path)
         source = mixer_policy_source(controllers[name])
         cycle_angle = robot.cycle_angle or float(checkpoint.get("cycle_angle")
                                                  or default_cycle_angle)
