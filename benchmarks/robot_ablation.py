@@ -14,7 +14,8 @@ depend on these options):
 - ``desired=progress|reference|constant``, ``responsibility=joint|conditional``,
   ``filter_domain=log_likelihood|responsibility``: the mixer's options;
 - ``offset=X``: Algorithm 2 line 16's compensation torque, ``mixer.action_offset=[X,0]``
-  (X N·m added to the commanded torque).
+  (X N·m added to the commanded torque);
+- ``smoothing=A``: the responsibility filter's coefficient (``mixer.smoothing``).
 
 Several changes join with ``+`` (``inputs=all+desired=reference``). Only b1 and b4 (the
 trained bottles) are accepted: the unseen bottles stay unseen for every choice made here
@@ -50,12 +51,14 @@ def variant_checkpoint(checkpoint: dict, variant: str) -> dict:
                 module["inverse_inputs"] = value
         elif key in MIXER_OPTIONS:
             spec[key] = value
+        elif key == "smoothing":
+            spec["smoothing"] = float(value)
         elif key == "offset":
             d_a = spec["modules"][0]["d_a"]
             spec["action_offset"] = [float(value)] + [0.0] * (d_a - 1) if float(value) else None
         else:
             raise SystemExit(f"unknown variant key {key!r} in {variant!r}; use inputs=, "
-                             f"offset= or one of {MIXER_OPTIONS}")
+                             f"offset=, smoothing= or one of {MIXER_OPTIONS}")
     return out
 
 
