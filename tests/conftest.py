@@ -1,6 +1,10 @@
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# Under pytest-xdist with a worker per core, each worker (and each run it starts) gets one
+# intra-op thread: two workers of two threads each on two cores spin against each other.
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0) >= (os.cpu_count() or 1):
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 import contextlib  # noqa: E402
