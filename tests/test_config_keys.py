@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import importlib
 import json
+import math
 import typing
 from pathlib import Path
 
@@ -1073,3 +1074,28 @@ def test_one_rate_sets_the_control_period_everywhere(folders, monkeypatch):
         got = _reach(patch, lambda: learn_from_config(lasa_plain, progress=False), pipeline,
                      "make_mixer")
     assert got.kwargs["rate"] == 10.0
+
+
+def test_model_selection_aic_scores_the_candidates_by_aic(demos):
+    """``model.selection=aic`` (gmm.selection's criterion, now a config value): every module
+    scores each candidate by ``-2 L + 2 p``, which differs from BIC's ``-2 L + p log N`` by
+    ``p (log N - 2)`` on the same fits, and keeps the candidate with the least."""
+    validate(_set(Config(), "model.selection", "aic"))
+    model = dataclasses.replace(_BASE_MODEL, forward_candidates=[1, 2, 3],
+                                inverse_candidates=[1, 2], selection_patience=None)
+    by_bic = _fit(demos, model)[1]
+    by_aic = _fit(demos, dataclasses.replace(model, selection="aic"))[1]
+    episodes = demos.episodes()
+    for label, fit_bic, fit_aic in zip((0, 1), by_bic, by_aic):
+        assert fit_aic["selection"] == "aic"
+        members = [episodes[i] for i, m in enumerate([0, 1, 0, 1]) if m == label]
+        rows = {"forward": demos.task.forward_rows(members),
+                "inverse": demos.task.inverse_rows(members)}
+        for part in ("forward", "inverse"):
+            bic, aic = fit_bic["bic"][part], fit_aic["bic"][part]
+            n, d = rows[part].shape
+            assert set(aic) == set(bic) == set(getattr(model, f"{part}_candidates"))
+            for k in aic:
+                p = k * (1 + d + d * (d + 1) / 2) - 1     # weights, means, covariances
+                assert bic[k] - aic[k] == pytest.approx(p * (math.log(n) - 2), rel=1e-9)
+            assert fit_aic["n_components"][part] == min(aic, key=aic.get)

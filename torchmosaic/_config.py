@@ -36,7 +36,7 @@ _CANDIDATES = [1, 2, 3, 4, 6, 8, 10, 12, 16, 20, 25, 30, 40, 50, 60]
 # ``metadata["choices"]``; :func:`validate` and ``--help`` read them from there.
 REFERENCES = ("barycenter", "medoid")
 BACKENDS = ("local", "dask")
-SELECTIONS = ("bic", "bic_effective", "heldout")   # of gmm.selection.CRITERIA: no AIC here
+SELECTIONS = ("bic", "aic", "bic_effective", "heldout")   # gmm.selection.CRITERIA
 TRAININGS = ("em", "gradient")
 
 
@@ -137,6 +137,7 @@ class ModelConfig:
     selection : str
         How the number of Gaussians is chosen (:func:`torchmosaic.gmm.select_n_components`):
         ``"bic"`` (the paper's Fig. 9, every 100 Hz sample counted as independent),
+        ``"aic"`` (``-2 L + 2 p``, which penalizes components less than BIC does),
         ``"bic_effective"`` (BIC with the effective sample size: each segment's samples
         divided by the integrated autocorrelation time of its features) or ``"heldout"``
         (the likelihood of held-out segments, leaving one training repetition out in turn,
