@@ -688,3 +688,13 @@ def test_the_step_runs_compiled_where_the_kernel_builds_and_numpy_where_it_does_
     assert paths[-1] == ("numpy", False)
     if online.step_extension() is not None:
         assert paths[0] == ("compiled", True)
+
+
+@pytest.mark.usefixtures("online_backend")
+def test_progress_without_a_reference_is_a_value_error_on_either_path():
+    """``desired="progress"`` reads each module's reference; a module without one is a
+    ValueError naming it on the compiled step as on the numpy one (not NaN actions)."""
+    mixer = MosaicMixer(random_models(9, reference=False), desired="progress")
+    mixer.reset()
+    with pytest.raises(ValueError, match="without a reference"):
+        mixer.step(0.1, 0.0, (0.0, 0.0))

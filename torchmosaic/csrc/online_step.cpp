@@ -154,7 +154,8 @@ struct Query {
 // numpy.interp for one float, held at the ends (as online.py's interp_float)
 double interp(double x, const std::vector<double>& xp, const std::vector<double>& fp) {
   const size_t n = xp.size();
-  if (n == 0) return std::numeric_limits<double>::quiet_NaN();
+  if (n == 0)   // ValueError in Python, as interp_float's
+    throw std::invalid_argument("interp_float: xp is empty (a module without a reference)");
   if (x > xp[n - 1]) return fp[n - 1];
   if (x < xp[0]) return fp[0];
   const size_t j = static_cast<size_t>(std::upper_bound(xp.begin(), xp.end(), x) - xp.begin()) - 1;
