@@ -226,6 +226,10 @@ def pytest_collection_modifyitems(config, items):
     items[:] = [item for chunk in chunks for item in chunk] + rest
 
 
+def _no_compiled_step(*args, **kwargs):
+    return None
+
+
 @pytest.fixture(params=["compiled", "numpy"])
 def online_backend(request, monkeypatch):
     """Run a test of ``MosaicMixer.step`` on both of its paths: the compiled step
@@ -238,12 +242,8 @@ def online_backend(request, monkeypatch):
         if online.step_extension() is None:
             pytest.skip("the C++ online step could not be built here")
     else:
-        monkeypatch.setattr(online, "_compiled_step", lambda *args, **kwargs: None)
+        monkeypatch.setattr(online, "_compiled_step", _no_compiled_step)
     return request.param
-
-
-def _no_compiled_step(*args, **kwargs):
-    return None
 
 
 def online_backends(monkeypatch, *mixers):

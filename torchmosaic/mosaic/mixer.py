@@ -38,7 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from torchmosaic.mosaic.models import InternalModel, as_states
-from torchmosaic.mosaic.online import _FastPath, interp_float
+from torchmosaic.mosaic.online import DESIRED_CODES, _FastPath, interp_float
 from torchmosaic.task import Task
 
 __all__ = ["MosaicMixer", "MixerOutput", "fine_tune", "LOG_LIKELIHOOD_FLOOR",
@@ -515,13 +515,9 @@ class MosaicMixer(nn.Module):
             _put(fast.s_next, s_next_desired, "s_next_desired")
         kernel = fast.kernel
         if kernel is not None:           # the whole step in compiled code (online.py)
-            if given:
-                code = 0
-            elif self.desired == "constant":
+            code = DESIRED_CODES["given" if given else self.desired]
+            if not given and self.desired == "constant":
                 np.add(fast.s_t, self.desired_velocity * self.dt, out=fast.s_next)
-                code = 0
-            else:
-                code = 1 if self.desired == "reference" else 2
             memory = self._memory
             state = memory.state
             if state is None or state.shape[0] != fast.n_modules:

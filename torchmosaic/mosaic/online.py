@@ -31,7 +31,6 @@ properties on both.
 
 from __future__ import annotations
 
-import math
 from bisect import bisect_right
 
 import numpy as np
@@ -181,7 +180,7 @@ class _FastPath:
         inverse model's GMR (group j: module j).
     """
 
-    def __init__(self, mixer, floor: float = 1000.0) -> None:
+    def __init__(self, mixer, floor: float) -> None:
         modules = list(mixer.internal_models)
         self.n_modules = len(modules)
         self.d_s, self.d_a = ds, _ = modules[0].d_s, modules[0].d_a
@@ -281,9 +280,10 @@ class _FastPath:
 _STEP_EXT = None
 _STEP_EXT_TRIED = False
 
-#: ``desired`` codes of the compiled step: s_next given (or computed here), the time-indexed
-#: reference, the reference where the state has got to
-DESIRED_CODES = {"given": 0, "reference": 1, "progress": 2}
+#: the compiled step's code for each ``desired``: 0 reads s_next from its buffer (given, or
+#: ``constant``'s, written by the mixer), 1 the time-indexed reference, 2 the reference where
+#: the state has got to
+DESIRED_CODES = {"given": 0, "constant": 0, "reference": 1, "progress": 2}
 
 
 def step_extension():
@@ -319,13 +319,11 @@ def _kernel_query(ext, groups: list[QueryColumns]):
             whiten.append(g.exact[1])
             shift.append(g.exact[2])
             peak.append(g.peaks[g.exact[0]])
-    n = int(round((math.sqrt(8 * matrix.shape[0] + 1) - 3) / 2))
     if index:
         index, whiten = np.concatenate(index), np.concatenate(whiten)
         shift, peak = np.concatenate(shift), np.concatenate(peak)
-    else:
-        index, whiten = np.zeros(0, np.int64), np.zeros((0, n, n))
-        shift, peak = np.zeros((0, n)), np.zeros(0)
+    else:                     # none: the kernel reads no whitening
+        index, whiten, shift, peak = np.zeros(0, np.int64), np.zeros(0), np.zeros(0), np.zeros(0)
     return ext.Query(np.ascontiguousarray(matrix), offsets, m, index.astype(np.int64),
                      np.ascontiguousarray(whiten), np.ascontiguousarray(shift),
                      np.ascontiguousarray(peak))
