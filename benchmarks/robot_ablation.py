@@ -15,7 +15,10 @@ depend on these options):
   ``filter_domain=log_likelihood|responsibility``: the mixer's options;
 - ``offset=X``: Algorithm 2 line 16's compensation torque, ``mixer.action_offset=[X,0]``
   (X N·m added to the commanded torque);
-- ``smoothing=A``: the responsibility filter's coefficient (``mixer.smoothing``).
+- ``smoothing=A``: the responsibility filter's coefficient (``mixer.smoothing``);
+- ``damping=B``: the robot's, not the models': the wrist's rendered hand damping about the
+  mixer's planned speed (``robot.rendered_damping``, N·m·s/rad). It applies to every
+  mixer (MOSAIC here); the human is the demonstrator and does not change.
 
 Several changes join with ``+`` (``inputs=all+desired=reference``). Only b1 and b4 (the
 trained bottles) are accepted: the unseen bottles stay unseen for every choice made here
@@ -38,6 +41,19 @@ TRAINED = ("b1", "b4")
 MIXER_OPTIONS = ("desired", "responsibility", "filter_domain")
 
 
+ROBOT_OPTIONS = {"damping": "rendered_damping"}
+
+
+def robot_changes(variant: str) -> dict:
+    """The RobotConfig fields that ``variant`` sets (its ``damping=`` part)."""
+    changes = {}
+    for change in variant.split("+"):
+        key, _, value = change.partition("=")
+        if key in ROBOT_OPTIONS:
+            changes[ROBOT_OPTIONS[key]] = float(value)
+    return changes
+
+
 def variant_checkpoint(checkpoint: dict, variant: str) -> dict:
     """A copy of ``checkpoint`` whose MOSAIC mixer has the changes of ``variant``."""
     out = copy.deepcopy(checkpoint)
@@ -46,6 +62,8 @@ def variant_checkpoint(checkpoint: dict, variant: str) -> dict:
     spec = out["controllers"]["mosaic"]["spec"]
     for change in variant.split("+"):
         key, _, value = change.partition("=")
+        if key in ROBOT_OPTIONS:
+            continue
         if key == "inputs":
             for module in spec["modules"]:
                 module["inverse_inputs"] = value
@@ -58,7 +76,7 @@ def variant_checkpoint(checkpoint: dict, variant: str) -> dict:
             spec["action_offset"] = [float(value)] + [0.0] * (d_a - 1) if float(value) else None
         else:
             raise SystemExit(f"unknown variant key {key!r} in {variant!r}; use inputs=, "
-                             f"offset=, smoothing= or one of {MIXER_OPTIONS}")
+                             f"offset=, smoothing=, damping= or one of {MIXER_OPTIONS}")
     return out
 
 
@@ -120,7 +138,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
             checkpoint = variant_checkpoint(base, variant)
             for bottle in bottles:
                 with tempfile.TemporaryDirectory() as tmp:
-                    robot = run_robot_evaluation(checkpoint, robot_cfg, bottle, tmp,
+                    cfg = dataclasses.replace(robot_cfg, **robot_changes(variant))
+                    robot = run_robot_evaluation(checkpoint, cfg, bottle, tmp,
                                                  episodes=args.episodes, seed=0)
                 r = row(f"{path} [{variant}]", bottle, robot)
                 r.update(checkpoint=path, variant=variant)

@@ -303,11 +303,16 @@ def test_step_equals_batched_forward(responsibility, hard_switch, desired_given,
         out = mixer(s, sp, ap, sn)
     for i in range(b):
         mixer.reset()
+        assert mixer.desired_state is None
         for n in range(t):
             action, resp = mixer.step(s[i, n], float(sp[i, n]), ap[i, n],
                                       None if sn is None else sn[i, n])
             np.testing.assert_allclose(action.detach().numpy(), out.actions[i, n].detach().numpy(), rtol=1e-9,
                                        atol=1e-10)
+            # the s*_{t+1} the step fed its inverse models, as the batched path used it
+            np.testing.assert_allclose(mixer.desired_state.numpy(),
+                                       out.s_next_desired[i, n].reshape(1).numpy(),
+                                       rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(resp.detach().numpy(), out.responsibilities[i, n].detach().numpy(),
                                        atol=1e-11)
     if hard_switch:
@@ -352,6 +357,7 @@ def test_step_rejects_non_finite_input_and_keeps_its_state(argument, channel, ba
                 with pytest.raises(ValueError, match=rf"step: {argument} channel {channel} "
                                                      rf"\('{name}'\) is -?(nan|inf).*unchanged"):
                     mixer.step(**poisoned)
+                assert mixer.desired_state is None      # no plan from a rejected step
             action, resp = mixer.step(**args)
             action_clean, resp_clean = clean.step(**args)
             assert torch.equal(action, action_clean) and torch.equal(resp, resp_clean)

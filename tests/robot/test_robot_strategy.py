@@ -106,6 +106,54 @@ def test_line16_compensation_lets_the_commanded_torque_turn_the_heavy_wrist():
     assert tracking([sliding])["torque"] < 0.10  # once the scripted torque stops pushing
 
 
+class _Planned(_Scripted):
+    """A scripted torque with a planned cap speed, as a mixer's desired next state gives."""
+
+    def __init__(self, profile, grip, speed):
+        super().__init__(profile, grip)
+        self.speed = speed
+
+    def planned_speed(self, s_t):
+        return self.speed
+
+
+def _speeds(turn, dt=0.01):
+    return np.diff(np.asarray(turn["s"])) / dt
+
+
+def test_rendered_damping_turns_a_sliding_cap_at_the_planned_speed():
+    """A torque equal to the running friction leaves a rendered inertia's speed undetermined:
+    the cap creeps at whatever speed the seal break left. With the rendered hand's damping
+    about the plan (robot.rendered_damping, the demonstrator's forearm 0.12 N·m·s/rad), the
+    cap turns at the planned speed; a plan slower than the cap never brakes it."""
+    bottle = load_bottle("b1").replace(seal_drag=0.0)
+    friction = bottle.kinetic_torque
+    profile = lambda t: min(0.32, 0.8 * t) if t < 0.42 else friction
+    _, plain = _scripted_turn(bottle, profile, rendered_damping=0.0)
+    _, damped = _scripted_turn(bottle, lambda t: profile(t), rendered_damping=0.12)
+    # the _Scripted policy has no plan: damping changes nothing for it
+    assert plain["s"] == damped["s"]
+
+    from torchmosaic.robot.episodes import make_episodes, run_episode
+
+    def planned(speed, damping):
+        cfg = _cfg(cycles=1, max_cycles=1, turn_timeout=2.0, friction_randomization=0.0,
+                   rendered_damping=damping)
+        spec = make_episodes(bottle, cfg, 1, seed=0)[0]
+        result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=3.0,
+                             policy=_Planned(profile, _human_grip, speed))
+        return result.turns[0]
+
+    creep = _speeds(planned(1.2, 0.0))[80:150]
+    held = _speeds(planned(1.2, 0.12))[80:150]
+    assert abs(np.median(held) - 1.2) < 0.1, np.median(held)
+    assert abs(np.median(creep) - 1.2) > 0.3, np.median(creep)
+    # a plan below the cap's own speed: the same trajectory as without the damping
+    slow = planned(0.0, 0.12)
+    assert slow["s"] == planned(0.0, 0.0)["s"]
+    assert np.allclose(slow["s"], plain["s"])
+
+
 class _RobotOnly:
     """What a real robot has: encoders, the F/T sensor, the fingertips, and its actuators.
 

@@ -504,6 +504,7 @@ class MosaicMixer(nn.Module):
             the step counter changes, so the caller can skip the sample: the next step gives
             what it would have given without it.
         """
+        self._memory.calls += 1
         fast = self._current_fast_path()
         # one query buffer: (s_t, s_prev, a_prev) for the forward models, then s_prev's
         # place takes s*_{t+1} for the inverse ones
@@ -582,6 +583,20 @@ class MosaicMixer(nn.Module):
         memory.n += 1
         return torch.from_numpy(action), torch.from_numpy(weights)
 
+    @property
+    def desired_state(self) -> Tensor | None:
+        """The desired next state ``s*_{t+1}`` (shape ``(d_s,)``, float64) that the last
+        :meth:`step` fed the inverse models: the one given, or the mixer's own (``desired``).
+
+        None after :meth:`reset` and after a step that raised. A robot can track it with its
+        own impedance, as a person's hand follows the motion it plans (the wrist's
+        ``rendered_damping``, :mod:`torchmosaic.robot.wrist`).
+        """
+        memory, fast = self._memory, self._fast
+        if fast is None or memory.n == 0 or memory.calls != memory.n:
+            return None
+        return torch.from_numpy(fast.middle.copy())
+
     def _reject_non_finite(self, fast: _FastPath, given: bool) -> None:
         """Raise the ValueError of :meth:`step` for the first NaN or inf among its
         arguments (already in the snapshot's query buffers), else for the largest value."""
@@ -630,11 +645,12 @@ class _StepMemory:
     """What :meth:`MosaicMixer.step` carries from one step to the next (a plain object: an
     attribute write on an ``nn.Module`` costs about 1 us)."""
 
-    __slots__ = ("filtered", "n", "state")
+    __slots__ = ("filtered", "n", "calls", "state")
 
     def __init__(self) -> None:
         self.filtered: list[float] | np.ndarray | None = None   # the filter's state
         self.n = 0                                               # steps since reset()
+        self.calls = 0                            # step() calls since reset(), raised or not
         self.state: np.ndarray | None = None   # the compiled step's filter state (K,)
 
 

@@ -112,6 +112,11 @@ class RobotConfig:
     rendered_inertia : float
         Inertia (kg·m²) the wrist renders about the cap axis while the cap turns; the
         default is the demonstrator's hand (1e-3, an estimate from de Leva 1996).
+    rendered_damping : float
+        Damping (N·m·s/rad) of that rendered hand about the speed the policy plans (a
+        mixer's desired next state ``s*_{t+1}``) while the cap turns; it pushes a cap that
+        lags the plan and never brakes one. 0 (the paper's wrist) leaves it out; the
+        demonstrator's forearm has 0.12. See :mod:`torchmosaic.robot.wrist`.
     velocity_noise : float
         Standard deviation (rad/s) of joint 7's velocity reading in the physics-rate loop.
     grip_noise : float
@@ -165,6 +170,7 @@ class RobotConfig:
     previous_action: str = field(default="measured", metadata={"choices": PREVIOUS_ACTIONS})
     compensation: bool = True
     rendered_inertia: float = 1.0e-3
+    rendered_damping: float = 0.0
     velocity_noise: float = 0.001
     grip_noise: float = 0.2
     grip_integral_gain: float = 20.0
@@ -200,7 +206,7 @@ class RobotConfig:
             positive(key)
         for key in ("angle_noise", "torque_noise", "grasp_offset_std", "min_grip",
                     "joint_damping", "jacobian_tolerance", "wrist_margin",
-                    "velocity_noise", "grip_noise", "grip_integral_gain"):
+                    "velocity_noise", "grip_noise", "grip_integral_gain", "rendered_damping"):
             non_negative(key)
         if self.physics_dt > 0.005:
             raise ValueError(f"robot.physics_dt must be <= 0.005 s (use 0.001 or 0.002), "

@@ -68,6 +68,12 @@ class MixerPolicy:
                                                                  float(a_prev[1])))
         return np.asarray(action, dtype=float), np.asarray(responsibilities, dtype=float)
 
+    def planned_speed(self, s_t: float) -> float:
+        """The cap speed (rad/s) the last step planned: ``(s*_{t+1} - s_t) / dt``, from the
+        mixer's desired next state (learned from the demonstrations' motion)."""
+        desired = self.mixer.desired_state
+        return 0.0 if desired is None else (float(desired[0]) - s_t) / self.mixer.dt
+
 
 class RampPolicy:
     """Fixed torque-ramp baseline: torque rises at ``rate`` to ``max_torque``, grip follows.
@@ -85,6 +91,10 @@ class RampPolicy:
 
     def reset(self) -> None:
         pass
+
+    def planned_speed(self, s_t: float) -> float:
+        """No plan of the motion: the ramp commands torque only."""
+        return 0.0
 
     def step(self, s_t: float, s_prev: float, a_prev: np.ndarray, t: float
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -206,7 +216,8 @@ class Episode:
         self._axis7 = float(jac[5, 6])
         self.wrist = CapTorqueController(wrist.inertia / self._axis7**2,
                                          wrist.damping / self._axis7**2, cfg.physics_dt,
-                                         WristGains(rendered_inertia=cfg.rendered_inertia))
+                                         WristGains(rendered_inertia=cfg.rendered_inertia,
+                                                    rendered_damping=cfg.rendered_damping))
         self.result = EpisodeResult()
         self._finger_force = np.zeros(2)
         self._grip_target = 0.0      # total squeeze (N) the hand is asked for
@@ -215,6 +226,7 @@ class Episode:
         self._arm_torque = np.zeros(7)
         self._cap_command = 0.0
         self._cap_previous = 0.0
+        self._planned_speed = 0.0    # rad/s, the policy's plan (rendered_damping)
         self._turning_now = False
         self._period_torque = 0.0
         self._period_grip = 0.0
@@ -253,6 +265,7 @@ class Episode:
         turning, opening, compensation = self._turning_now, self._opening, cfg.compensation
         torque_noise, velocity_noise, axis7 = cfg.torque_noise, cfg.velocity_noise, self._axis7
         previous, change = self._cap_previous, self._cap_command - self._cap_previous
+        planned = self._planned_speed
         grip_target, grip_integral = self._grip_target, self._grip_integral
         grip_gain = cfg.grip_integral_gain * cfg.physics_dt
         read_wrist, step, pad_total, wrist = plant.read_wrist, plant.step, plant.pad_total, \
@@ -267,7 +280,8 @@ class Episode:
             if turning:
                 command = previous + change * ((i + 1) / n)
                 speed = axis7 * qd7 + velocity_noise * noise[i][1]
-                applied = wrist(command, speed, ft_read) if compensation else command
+                applied = (wrist(command, speed, ft_read, planned) if compensation
+                           else command)
                 tau[6] = min(max(base7 + axis7 * (applied - command), -limit7), limit7)
                 self._last_applied = applied
             if opening:
@@ -401,6 +415,10 @@ class Episode:
                                 "responsibilities")}
         free_ticks = release_ticks = 0
         self._cap_previous = 0.0
+        self._planned_speed = 0.0
+        # a policy that plans the motion (planned_speed) gets the rendered hand's damping
+        planner = (getattr(self.policy, "planned_speed", None) if cfg.rendered_damping > 0.0
+                   else None)
         self._turning_now = True
         try:
             while True:
@@ -428,6 +446,8 @@ class Episode:
                 self._grip_target = grip
                 self._cap_previous = self._cap_command
                 self._cap_command = torque
+                if planner is not None:
+                    self._planned_speed = float(planner(s_t))
                 q_ref = self.q_grasp.copy()
                 q_ref[6] = sensors.q[6]
                 self._hold(sensors, q_ref, cap_torque=torque)
@@ -479,7 +499,7 @@ class Episode:
                     return
         finally:
             self._turning_now = False
-            self._cap_command = self._cap_previous = 0.0
+            self._cap_command = self._cap_previous = self._planned_speed = 0.0
             turn["cycle"] = cycle
             turn["duration"] = len(turn["s"]) * self.control_dt
             self.result.turns.append(turn)

@@ -13,10 +13,20 @@ reading. It has two modes:
   applies the command plus an integral of the F/T error (``tau_ft -> tau_c``), and the
   joint's viscous damping;
 - **turning** (the cap gives: the wrist turns, or the F/T reads less than the arm applies):
-  the wrist renders a light hand, ``I_h * alpha = tau_c - tau_ft``: the arm adds its own
-  inertia times that acceleration (joint 7 + hand + armature, read from the MuJoCo model,
-  :meth:`~torchmosaic.robot.scene.Scene.wrist_dynamics`) and its damping. Braking never
-  reverses the wrist, and the speed stays under joint 7's limit.
+  the wrist renders a light hand, ``I_h * alpha = tau_c - tau_ft + b_h * max(w* - w, 0)``:
+  the arm adds its own inertia times that acceleration (joint 7 + hand + armature, read from
+  the MuJoCo model, :meth:`~torchmosaic.robot.scene.Scene.wrist_dynamics`) and its damping.
+  Braking never reverses the wrist, and the speed stays under joint 7's limit.
+
+The last term is the rendered hand's own damping ``b_h`` (``rendered_damping``, off by
+default) about the speed ``w*`` the policy plans (for a MOSAIC mixer, its desired next state
+``s*_{t+1}``, learned from the demonstrations' motion). It is what the F/T sensor cannot
+teach. While a cap slides, its thread friction is Coulomb friction, whatever the speed, so
+the demonstrations' torque is the friction and carries no speed; a person's forearm sets
+the speed with its own impedance about the motion it plans (the demonstrator's
+``wrist_damping``). A torque command equal to the friction leaves a rendered inertia's speed
+undetermined, and the cap creeps. The term only pushes a cap that lags the plan: it never
+brakes one, so a plan that ends short of the cycle angle cannot hold the wrist there.
 
 The F/T error never feeds an acceleration while the cap is held: against a rigid seal, a
 light rendered inertia behind a sampled force loop is unstable (its loop gain is
@@ -57,6 +67,10 @@ class WristGains:
         ``max_speed``.
     max_speed : float
         Wrist speed limit (rad/s): joint 7's 2.356 rad/s, less a margin.
+    rendered_damping : float
+        Damping (N·m·s/rad) of the rendered hand about the planned speed while the cap turns
+        (0: none, the paper's wrist). The demonstrator's forearm has 0.12
+        (:class:`~torchmosaic.data.synthesize.Demonstrator`).
     """
 
     rendered_inertia: float = 1.0e-3
@@ -68,6 +82,7 @@ class WristGains:
     give_share: float = 0.1
     stop_time: float = 0.02
     max_speed: float = 2.2
+    rendered_damping: float = 0.0
 
 
 class CapTorqueController:
@@ -96,7 +111,8 @@ class CapTorqueController:
         self.integral = 0.0
         self.applied = 0.0
 
-    def __call__(self, command: float, speed: float, ft_torque: float) -> float:
+    def __call__(self, command: float, speed: float, ft_torque: float,
+                 planned_speed: float = 0.0) -> float:
         """The cap-axis torque (N·m) to apply in the next physics step.
 
         Parameters
@@ -107,11 +123,17 @@ class CapTorqueController:
             Measured wrist speed about the cap axis (rad/s), + opening.
         ft_torque : float
             Measured F/T torque (N·m), + opening.
+        planned_speed : float
+            The speed (rad/s, + opening) the policy plans for the cap; it acts only with
+            ``rendered_damping`` and only while the cap turns.
         """
         g = self.gains
         self.turning = speed > (g.hold_speed if self.turning else g.turn_speed)
         if self.turning:
-            acceleration = (command - ft_torque) / g.rendered_inertia   # the light hand
+            drive = command - ft_torque
+            if planned_speed > speed:              # the hand's impedance about its plan
+                drive += g.rendered_damping * (planned_speed - speed)
+            acceleration = drive / g.rendered_inertia                  # the light hand
             low = -max(speed, 0.0) / g.stop_time                       # brake to rest, no further
             high = (g.max_speed - speed) / g.stop_time
             acceleration = min(max(acceleration, low), high)
