@@ -47,7 +47,7 @@ def assert_clean_error(proc, *expected: str) -> str:
 @pytest.mark.parametrize("override, expected", [
     ("+mixer.smothing=0.5", ["did you mean mixer.smoothing?", "fix:    mixer.smoothing=0.5"]),
     ("mixer.smothing=0.5", ["did you mean mixer.smoothing?", "fix:    mixer.smoothing=0.5"]),
-    ("mixer.smoothing=1.5", ["field: mixer.smoothing", "mixer.smoothing=0.95"]),
+    ("mixer.smoothing=1.5", ["field: mixer.smoothing", "mixer.smoothing=0.8"]),
     ("robot.physics_dt=0.1", ["field: robot.physics_dt", "<= 0.005"]),
     # a value the schema's type refuses: ours, not OmegaConf's merge error (exit 1)
     ("data.repetitions=abc", ["data.repetitions takes an integer", "gives 'abc'",

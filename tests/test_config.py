@@ -421,7 +421,7 @@ def test_help_lists_every_key_with_its_description_choices_and_default():
         if key in option_choices():
             assert "{" + ", ".join(option_choices()[key][0]) + "}" in lines[at], key
     composed = _compose()
-    for key, shown in [("mixer.smoothing", "0.95"), ("bottle.seal_torque", "3.0"),
+    for key, shown in [("mixer.smoothing", "0.8"), ("bottle.seal_torque", "3.0"),
                        ("robot.control_rate_hz", "${data.rate}"), ("data.folder", "null"),
                        ("robot.compensation", "true"), ("lasa.rate", "25.0")]:
         assert f"    {key} = {shown}" in text

@@ -49,6 +49,10 @@ HERE = "tests/test_config_keys.py"
 COVERED_ELSEWHERE = {
     # ``train checkpoint=X`` is refused, naming evaluate (evaluate and play read the key)
     "checkpoint": "tests/test_config.py::test_train_refuses_a_checkpoint_and_names_evaluate",
+    # the scripted policy of test_turn_key plans no motion; this one does
+    "robot.rendered_damping":
+        "tests/robot/test_robot_strategy.py::"
+        "test_rendered_damping_turns_a_sliding_cap_at_the_planned_speed",
 }
 
 

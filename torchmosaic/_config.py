@@ -236,7 +236,9 @@ class MixerConfig:
         the filter. On the responsibilities (``filter_domain=responsibility``, the paper's)
         ``lambda_bar_t = alpha * lambda_bar_{t-1} + (1 - alpha) * lambda_t``; on the
         log-likelihoods (``filter_domain=log_likelihood``, the default) the same recursion
-        runs before the softmax, and 0.95 averages the evidence over about 0.2 s at 100 Hz.
+        runs before the softmax. The default 0.8 averages the evidence over about 0.05 s at
+        100 Hz (issue 18: chosen on the trained bottles b1 and b4, data seeds 0-2, with the
+        wrist's ``robot.rendered_damping``; 0.95, the earlier default, about 0.2 s).
     filter_domain : str
         ``"log_likelihood"`` (default) or ``"responsibility"`` (the paper's sec. 4.4); see
         :class:`torchmosaic.mosaic.MosaicMixer`.
@@ -264,7 +266,7 @@ class MixerConfig:
     trained at, and the robot's ``robot.control_rate_hz`` is ``data.rate`` too.
     """
 
-    smoothing: float = 0.95
+    smoothing: float = 0.8
     filter_domain: str = field(default="log_likelihood",
                                metadata={"choices": FILTER_DOMAINS})
     responsibility: str = field(default="joint", metadata={"choices": RESPONSIBILITIES})

@@ -255,7 +255,7 @@ def validate(cfg: Any) -> Any:
     smoothing = number("mixer.smoothing")
     if not 0.0 <= smoothing < 1.0:
         fail("mixer.smoothing", "the low-pass filter coefficient must lie in [0, 1)",
-             "set mixer.smoothing=0.95 (0 disables the filter)")
+             "set mixer.smoothing=0.8 (0 disables the filter)")
     offset = _get(cfg, "mixer.action_offset")
     if offset is not None:
         values = [offset] if isinstance(offset, (int, float, str)) else list(offset)

@@ -40,8 +40,8 @@ def _human_grip(torque):
 def _scripted_turn(bottle, profile, grip=_human_grip, **changes):
     from torchmosaic.robot.episodes import make_episodes, run_episode
 
-    cfg = _cfg(cycles=1, max_cycles=1, turn_timeout=2.0, friction_randomization=0.0,
-               **changes)
+    cfg = _cfg(**{"cycles": 1, "max_cycles": 1, "turn_timeout": 2.0,
+                  "friction_randomization": 0.0, **changes})
     spec = make_episodes(bottle, cfg, 1, seed=0)[0]
     result = run_episode(spec, ("ramp", {}), cfg, cycle_angle=3.0,
                          policy=_Scripted(profile, grip))
@@ -152,6 +152,26 @@ def test_rendered_damping_turns_a_sliding_cap_at_the_planned_speed():
     slow = planned(0.0, 0.12)
     assert slow["s"] == planned(0.0, 0.0)["s"]
     assert np.allclose(slow["s"], plain["s"])
+
+
+def test_a_turn_ends_when_the_policy_unloads_a_stopped_cap():
+    """The demonstrations end each stroke by unloading, then releasing. A policy that stops
+    pushing short of the cycle angle, with its grip still up, ends the turn once the cap has
+    stopped (controller.UNLOAD_SHARE of the turning torque); one that keeps pushing a
+    stopped cap goes on to the turn timeout."""
+    from torchmosaic.robot.controller import UNLOAD_SHARE
+
+    bottle = load_bottle("b1").replace(seal_drag=0.0)
+    friction = bottle.kinetic_torque
+    push = lambda t: min(0.32, 0.8 * t) if t < 0.42 else friction + 0.03
+    unload = lambda t: push(t) if t < 0.9 else 0.2 * UNLOAD_SHARE * friction
+    hold = lambda t: push(t) if t < 0.9 else 0.9 * friction   # below the friction: it stops
+    grip = lambda torque: 30.0                                 # never let go
+    _, unloaded = _scripted_turn(bottle, unload, grip, turn_timeout=3.0)
+    _, held = _scripted_turn(bottle, hold, grip, turn_timeout=3.0)
+    assert max(unloaded["s"]) > 0.3 and max(held["s"]) > 0.3     # both turned, then stopped
+    assert unloaded["duration"] < 1.6, unloaded["duration"]
+    assert held["duration"] >= 2.99, held["duration"]
 
 
 class _RobotOnly:

@@ -137,7 +137,7 @@ class MosaicMixer(nn.Module):
         ``d_s``, ``d_a`` if None.
     """
 
-    def __init__(self, internal_models: Sequence[InternalModel], *, smoothing: float = 0.95,
+    def __init__(self, internal_models: Sequence[InternalModel], *, smoothing: float = 0.8,
                  responsibility: str = "joint", action_offset: Sequence[float] | None = None,
                  hard_switch: bool = False, desired: str = "progress",
                  desired_velocity: float = 1.0, dt: float = 0.01,

@@ -115,8 +115,9 @@ class RobotConfig:
     rendered_damping : float
         Damping (N·m·s/rad) of that rendered hand about the speed the policy plans (a
         mixer's desired next state ``s*_{t+1}``) while the cap turns; it pushes a cap that
-        lags the plan and never brakes one. 0 (the paper's wrist) leaves it out; the
-        demonstrator's forearm has 0.12. See :mod:`torchmosaic.robot.wrist`.
+        lags the plan and never brakes one. The default is the demonstrator's forearm (0.12,
+        :class:`~torchmosaic.data.synthesize.Demonstrator`, taken as it is, not tuned); 0
+        leaves it out (the paper's wrist). See :mod:`torchmosaic.robot.wrist`.
     velocity_noise : float
         Standard deviation (rad/s) of joint 7's velocity reading in the physics-rate loop.
     grip_noise : float
@@ -170,7 +171,7 @@ class RobotConfig:
     previous_action: str = field(default="measured", metadata={"choices": PREVIOUS_ACTIONS})
     compensation: bool = True
     rendered_inertia: float = 1.0e-3
-    rendered_damping: float = 0.0
+    rendered_damping: float = 0.12
     velocity_noise: float = 0.001
     grip_noise: float = 0.2
     grip_integral_gain: float = 20.0

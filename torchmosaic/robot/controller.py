@@ -48,6 +48,10 @@ PHASES = ("reaching", "turning", "releasing", "restoring", "lifting")
 #: Grasp pose of joint 7 at the start of each turn (rad). Opening turns the wrist toward the
 #: lower limit (the flange axis points down), so the start sits near the upper one.
 Q7_START = 2.7
+#: A turn ends once the cap has stopped and the command has fallen below this share of the
+#: mean command while the cap turned: the policy has unloaded, as a person does at the end of
+#: a stroke (chosen on data seed 1's b4 traces, a trained bottle).
+UNLOAD_SHARE = 0.5
 #: Cumulative finger-cap slip (rad) per counted slip event.
 SLIP_EVENT = 0.05
 
@@ -91,10 +95,6 @@ class RampPolicy:
 
     def reset(self) -> None:
         pass
-
-    def planned_speed(self, s_t: float) -> float:
-        """No plan of the motion: the ramp commands torque only."""
-        return 0.0
 
     def step(self, s_t: float, s_prev: float, a_prev: np.ndarray, t: float
              ) -> tuple[np.ndarray, np.ndarray]:
@@ -413,7 +413,8 @@ class Episode:
         truth = truth0
         turn = {k: [] for k in ("s", "torque", "grip", "torque_measured", "grip_measured",
                                 "responsibilities")}
-        free_ticks = release_ticks = 0
+        free_ticks = release_ticks = turning_ticks = 0
+        turning_torque = 0.0   # sum of the commands while the cap turned (speed > 0.3 rad/s)
         self._cap_previous = 0.0
         self._planned_speed = 0.0
         # a policy that plans the motion (planned_speed) gets the rendered hand's damping
@@ -490,8 +491,16 @@ class Episode:
                         return
                 else:
                     free_ticks = 0
-                # the models let go: their grip has dropped to the minimum after a stroke
-                released = turned > 0.2 and grip <= 1.5 * cfg.min_grip
+                # the models let go: their grip has dropped to the minimum after a stroke, or
+                # they have unloaded: the cap has stopped and the command has fallen below
+                # UNLOAD_SHARE of the torque that turned it (the demonstrations end each
+                # stroke by unloading, then releasing)
+                if speed > 0.3:
+                    turning_torque += torque
+                    turning_ticks += 1
+                unloaded = (turning_ticks > 0 and abs(speed) < 0.05
+                            and torque < UNLOAD_SHARE * turning_torque / turning_ticks)
+                released = turned > 0.2 and (grip <= 1.5 * cfg.min_grip or unloaded)
                 release_ticks = release_ticks + 1 if released else 0
                 if release_ticks >= 5:
                     return
