@@ -250,6 +250,8 @@ def main() -> None:
     parser.add_argument("--bottle", default="b4")
     parser.add_argument("--controller", default="mosaic")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--rendered-damping", type=float, default=None,
+                        help="robot.rendered_damping (default: the RobotConfig default)")
     parser.add_argument("--profile", action="store_true",
                         help="print the time per part of one episode (the default settings)")
     parser.add_argument("--pool", type=int, default=0, metavar="N",
@@ -258,6 +260,8 @@ def main() -> None:
     torch.set_num_threads(1)
 
     cfg = RobotConfig(workers=1, progress=False)
+    if args.rendered_damping is not None:
+        cfg = dataclasses.replace(cfg, rendered_damping=args.rendered_damping)
     if args.checkpoint:
         from torchmosaic.checkpoint import load_checkpoint, load_controllers
 
