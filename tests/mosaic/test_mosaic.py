@@ -704,3 +704,34 @@ def test_progress_without_a_reference_is_a_value_error_on_either_path():
     mixer.reset()
     with pytest.raises(ValueError, match="without a reference"):
         mixer.step(0.1, 0.0, (0.0, 0.0))
+
+
+@pytest.mark.usefixtures("online_backend")
+def test_the_robot_policy_plans_the_mixers_desired_speed():
+    """robot.controller.MixerPolicy.planned_speed is the speed of the mixer's desired next
+    state: desired_velocity under desired="constant", whatever the state; the progress
+    reference's speed at the angle reached under "progress" (held still before its onset)."""
+    from torchmosaic.robot.controller import MixerPolicy
+
+    policy = MixerPolicy(MosaicMixer(random_models(8), desired="constant",
+                                     desired_velocity=1.3, dt=0.01))
+    policy.reset()
+    assert policy.planned_speed(0.0) == 0.0                     # no step yet: no plan
+    for s in (0.0, 0.4, 1.1):
+        policy.step(s, s - 0.01, np.array([0.2, 10.0]), 0.0)
+        assert policy.planned_speed(s) == pytest.approx(1.3, rel=1e-12)
+    ramps = []   # references that turn at 0.6, 1.0 and 1.4 rad/s (0.006-0.014 rad per step)
+    for j, m in enumerate(random_models(8, reference=False)):
+        angle = torch.arange(150, dtype=torch.float64) * (0.006 + 0.004 * j)
+        ref = torch.stack([angle, torch.ones_like(angle), 10 * torch.ones_like(angle)], -1)
+        ramps.append(InternalModel(m.forward_model, m.inverse_model, ref, name=m.name))
+    mixer = MosaicMixer(ramps, desired="progress", dt=0.01)
+    policy = MixerPolicy(mixer)
+    policy.reset()
+    _, weights = policy.step(0.0, 0.0, np.array([0.2, 10.0]), 0.0)
+    assert policy.planned_speed(0.0) == 0.0                     # a cap that has not moved
+    s = 0.3
+    _, weights = policy.step(s, s - 0.01, np.array([0.2, 10.0]), 0.0)
+    expected = sum(w * v for w, v in zip(weights, (0.6, 1.0, 1.4)))
+    assert 0.6 <= expected <= 1.4
+    assert policy.planned_speed(s) == pytest.approx(expected, rel=1e-9)
