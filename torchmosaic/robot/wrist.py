@@ -18,8 +18,8 @@ reading. It has two modes:
   the MuJoCo model, :meth:`~torchmosaic.robot.scene.Scene.wrist_dynamics`) and its damping.
   Braking never reverses the wrist, and the speed stays under joint 7's limit.
 
-The last term is the rendered hand's own damping ``b_h`` (``rendered_damping``, off by
-default) about the speed ``w*`` the policy plans (for a MOSAIC mixer, its desired next state
+The last term is the rendered hand's own damping ``b_h`` (``WristGains.rendered_damping``,
+0 here; the robot's ``robot.rendered_damping`` gives it the demonstrator's 0.12) about the speed ``w*`` the policy plans (for a MOSAIC mixer, its desired next state
 ``s*_{t+1}``, learned from the demonstrations' motion). It is what the F/T sensor cannot
 teach. While a cap slides, its thread friction is Coulomb friction, whatever the speed, so
 the demonstrations' torque is the friction and carries no speed; a person's forearm sets
