@@ -76,7 +76,8 @@ class MixerPolicy:
         """The cap speed (rad/s) the last step planned: ``(s*_{t+1} - s_t) / dt``, from the
         mixer's desired next state (learned from the demonstrations' motion)."""
         desired = self.mixer.desired_state
-        return 0.0 if desired is None else (float(desired[0]) - s_t) / self.mixer.dt
+        # through numpy: indexing the tensor costs about 1 us, a fifth of the step
+        return 0.0 if desired is None else (float(desired.numpy()[0]) - s_t) / self.mixer.dt
 
 
 class RampPolicy:
